@@ -1,0 +1,67 @@
+"""The one settings object. Every knob a deployment may turn is read here, from the
+environment (prefix PATHFARM_) or a `.env` file; nothing else reads os.environ for
+configuration."""
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Limits(BaseSettings):
+    """Bounds enforced on every job, with a 4xx (API) or a clear error (CLI)."""
+
+    model_config = SettingsConfigDict(env_prefix="PATHFARM_LIMIT_", env_file=".env", extra="ignore")
+
+    upload_bytes: int = Field(256 * 1024 * 1024, gt=0)
+    resolution: int = Field(4096, gt=0, description="largest width or height in pixels")
+    spp: int = Field(65536, gt=0)
+    frames: int = Field(10000, gt=0)
+    max_depth: int = Field(64, gt=0)
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="PATHFARM_", env_file=".env", extra="ignore")
+
+    redis_url: str | None = Field(
+        None,
+        description="Celery broker and state store. Unset: `run`/`demo` use the in-process executor.",
+    )
+    store: Path = Field(Path("pathfarm-store"), description="folder holding one folder per job")
+    tokens: str = Field("", description="comma-separated token:owner pairs, or @file with one per line")
+    variant: str | None = Field(None, description="Mitsuba variant; default cuda_ad_rgb if a GPU answers, else llvm_ad_rgb")
+    libllvm_path: Path = Field(Path("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"))
+    glossy_threshold: float = Field(0.1, gt=0, description="Beckmann roughness below which a glossy lobe is R/T, not D")
+    limits: Limits = Field(default_factory=Limits)
+
+    @field_validator("tokens")
+    @classmethod
+    def _tokens_parse(cls, value: str) -> str:
+        cls.parse_tokens(value)  # fail at start-up, not at the first request
+        return value
+
+    @staticmethod
+    def parse_tokens(value: str) -> dict[str, str]:
+        """token -> owner. `@path` reads one `token:owner` per line."""
+        text = Path(value[1:]).read_text() if value.startswith("@") else value.replace(",", "\n")
+        pairs: dict[str, str] = {}
+        for line in text.splitlines():
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            token, sep, owner = line.partition(":")
+            if not sep or not token or not owner:
+                raise ValueError(f"PATHFARM_TOKENS entry {line!r} is not token:owner")
+            pairs[token] = owner
+        return pairs
+
+    @property
+    def token_owners(self) -> dict[str, str]:
+        return self.parse_tokens(self.tokens)
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,92 @@
+"""Multi-layer OpenEXR frames: `layer.channel` names readable by OpenImageIO, Nuke and
+Blender (DESIGN.md, "Frame file").
+
+In memory a frame is a dict of layer name -> float32 array (H, W, C). The channel
+letters follow from the layer name, so every stage writes the same names.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+
+from services.store.atomic import atomic_path
+
+_XYZ_LAYERS = {"normal", "position"}
+
+
+def channel_letters(layer: str, channels: int) -> str:
+    """The channel suffixes of a layer: RGB for colour, XY for motion, XYZ for
+    normal/position, Z for depth, Y for single masks. `.var` keeps its base's letters."""
+    base = layer[: -len(".var")] if layer.endswith(".var") else layer
+    leaf = base.rsplit(".", 1)[-1]
+    if leaf in ("motion", "motion_prev", "flow_fwd", "flow_bwd"):
+        letters = "XY"
+    elif leaf in _XYZ_LAYERS:
+        letters = "XYZ"
+    elif leaf == "depth":
+        letters = "Z"
+    elif channels == 1:
+        letters = "Y"
+    else:
+        letters = "RGB"
+    if len(letters) != channels:
+        raise ValueError(f"layer {layer!r} has {channels} channels, expected {len(letters)} ({letters})")
+    return letters
+
+
+def sanitize(array: np.ndarray) -> tuple[np.ndarray, int]:
+    """Replace NaN/Inf by 0 and say how many there were; an EXR never holds them."""
+    bad = ~np.isfinite(array)
+    count = int(bad.sum())
+    if count:
+        array = np.where(bad, 0.0, array).astype(np.float32)
+    return array, count
+
+
+def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, str] | None = None) -> int:
+    """Write `layers` atomically as FLOAT channels; returns the count of non-finite
+    values replaced (also stored in the header as `pathfarm.nonfinite`)."""
+    if not layers:
+        raise ValueError("an EXR frame needs at least one layer")
+    shapes = {a.shape[:2] for a in layers.values()}
+    if len(shapes) != 1:
+        raise ValueError(f"layers differ in size: {sorted(shapes)}")
+    channels: dict[str, np.ndarray] = {}
+    nonfinite = 0
+    for name, array in layers.items():
+        array = np.asarray(array, dtype=np.float32)
+        if array.ndim == 2:
+            array = array[:, :, None]
+        array, bad = sanitize(array)
+        nonfinite += bad
+        for i, letter in enumerate(channel_letters(name, array.shape[2])):
+            channels[f"{name}.{letter}"] = np.ascontiguousarray(array[:, :, i])
+    header = {
+        "compression": OpenEXR.ZIP_COMPRESSION,
+        "type": OpenEXR.scanlineimage,
+        "pathfarm.nonfinite": str(nonfinite),
+    }
+    for key, value in (attributes or {}).items():
+        header[key if key.startswith("pathfarm.") else f"pathfarm.{key}"] = str(value)
+    with atomic_path(Path(path)) as tmp, OpenEXR.File(header, channels) as exr:
+        exr.write(str(tmp))
+    return nonfinite
+
+
+def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """Return (layers, pathfarm.* attributes without their prefix)."""
+    with OpenEXR.File(str(path), separate_channels=True) as exr:
+        # The header first: OpenEXR 3.5's binding empties it once pixels are touched.
+        header = dict(exr.header())
+        grouped: dict[str, dict[str, np.ndarray]] = {}
+        for name, channel in exr.channels().items():
+            layer, _, letter = name.rpartition(".")
+            grouped.setdefault(layer or name, {})[letter] = np.asarray(channel.pixels, dtype=np.float32)
+    layers = {}
+    for layer, by_letter in grouped.items():
+        letters = channel_letters(layer, len(by_letter))
+        layers[layer] = np.stack([by_letter[c] for c in letters], axis=-1)
+    attributes = {k[len("pathfarm."):]: str(v) for k, v in header.items() if k.startswith("pathfarm.")}
+    return layers, attributes
