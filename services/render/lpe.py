@@ -357,57 +357,60 @@ class ComponentAutomaton:
             state = int(self.transition[state, SYMBOL_ID[symbol]])
         return self.names[int(self.emit[state])]
 
-    def _vertices_to_reach(self, origin: int, symbol_ids: list[int], max_vertices: int | None) -> dict[int, int]:
-        """Every state reachable from `origin` over these symbols, with the fewest vertices
-        that reach it (breadth-first, so a depth bound cuts exactly the longer paths)."""
-        depth = {origin: 0}
+    def _shortest_words(self, origin: int, symbol_ids: list[int], max_vertices: int | None) -> dict[int, str]:
+        """Every state reachable from `origin` over these symbols, with the shortest word
+        that reaches it (breadth-first, so a bound on vertices cuts exactly the longer
+        paths; ties go to the earlier symbol in D, R, T)."""
+        words = {origin: ""}
         frontier = deque([origin])
         while frontier:
             state = frontier.popleft()
-            if max_vertices is not None and depth[state] >= max_vertices:
+            if max_vertices is not None and len(words[state]) >= max_vertices:
                 continue
             for symbol_id in symbol_ids:
                 target = int(self.transition[state, symbol_id])
-                if target not in depth:
-                    depth[target] = depth[state] + 1
+                if target not in words:
+                    words[target] = words[state] + SYMBOLS[symbol_id]
                     frontier.append(target)
-        return depth
+        return words
 
-    def _reachable_emissions(self, alphabet: set[str], light_reachable: bool,
-                             nee_symbols: set[str] | None, max_vertices: int | None) -> set[int]:
-        """Component indices of every path E w L with w over `alphabet`, |w| <= max_vertices.
-
-        A path ends at L either by hitting an emitter (only if one is hittable:
-        `light_reachable`) or by next-event estimation from its last vertex, which
-        needs at least one vertex whose symbol is in `nee_symbols` (lobes that can be
-        evaluated towards a light: not delta lobes).
-        """
-        unknown = set(alphabet) - set(SYMBOLS)
+    def example_path(self, component: str, alphabet: set[str], light_reachable: bool = True,
+                     nee_symbols: set[str] | None = None, max_vertices: int | None = None) -> str | None:
+        """The shortest path over these scattering symbols that ends in this component
+        (such as "ERDL"), or None if there is none; arguments as for `can_produce`."""
+        index = self.index(component)
+        alphabet = set(alphabet)
+        unknown = alphabet - set(SYMBOLS)
         if unknown:
             raise LPEError(f"alphabet holds {sorted(unknown)}; scattering symbols are D R T")
+        nee = alphabet if nee_symbols is None else set(nee_symbols) & alphabet
         symbol_ids = [SYMBOL_ID[s] for s in SYMBOLS if s in alphabet]
-        nee_ids = [SYMBOL_ID[s] for s in SYMBOLS if s in (alphabet if nee_symbols is None else nee_symbols & set(alphabet))]
-        depth = self._vertices_to_reach(self.start, symbol_ids, max_vertices)
-        emitted: set[int] = set()
-        if light_reachable:
-            emitted.update(int(self.emit[state]) for state in depth)
-        for state, vertices in depth.items():
-            if max_vertices is None or vertices < max_vertices:
-                emitted.update(int(self.emit[self.transition[state, symbol_id]]) for symbol_id in nee_ids)
-        return emitted
+        nee_ids = [SYMBOL_ID[s] for s in SYMBOLS if s in nee]
+        candidates = []
+        for state, word in self._shortest_words(self.start, symbol_ids, max_vertices).items():
+            if light_reachable and int(self.emit[state]) == index:
+                candidates.append(word)  # the path hits an emitter after its last vertex
+            if max_vertices is None or len(word) < max_vertices:
+                # next-event estimation from one more vertex whose lobe can face the light
+                candidates.extend(word + SYMBOLS[s] for s in nee_ids if int(self.emit[self.transition[state, s]]) == index)
+        if not candidates:
+            return None
+        return EYE + min(candidates, key=lambda word: (len(word), word)) + LIGHT
 
     def can_produce(self, component: str, alphabet: set[str], light_reachable: bool = True,
                     nee_symbols: set[str] | None = None, max_vertices: int | None = None) -> bool:
         """Can any path over these scattering symbols end in this component?
 
-        `light_reachable`: a path can hit an emitter (area light, environment map);
-        without one only next-event estimation reaches lights (point, spot,
-        directional), so `EL` is impossible and the last vertex must be one of
-        `nee_symbols` (default: the whole alphabet). `max_vertices`: the most
-        scattering vertices a path may have (Mitsuba's max_depth - 1), None for no bound.
+        A path reaches L by hitting an emitter after its last vertex — only where one
+        is hittable (`light_reachable`: area lights, environment maps) — or by
+        next-event estimation from its last vertex. Delta lights (point, spot,
+        directional) are reached only the second way, so `EL` is impossible without a
+        hittable emitter, and the last vertex must be a lobe that can be evaluated
+        towards a light: one of `nee_symbols` (default the whole alphabet; delta lobes
+        such as smooth glass cannot). `max_vertices`: the most scattering vertices a
+        path may have (Mitsuba's max_depth - 1), None for no bound.
         """
-        return self.index(component) in self._reachable_emissions(
-            set(alphabet), light_reachable, nee_symbols, max_vertices)
+        return self.example_path(component, alphabet, light_reachable, nee_symbols, max_vertices) is not None
 
     def first_symbols(self, component: str, alphabet: set[str] | None = None) -> set[str]:
         """The first letters after E of this component's paths over `alphabet`:
@@ -418,7 +421,7 @@ class ComponentAutomaton:
         symbol_ids = [SYMBOL_ID[s] for s in SYMBOLS if s in alphabet]
         for symbol_id in symbol_ids:
             after_first = int(self.transition[self.start, symbol_id])
-            if any(int(self.emit[q]) == index for q in self._vertices_to_reach(after_first, symbol_ids, None)):
+            if any(int(self.emit[q]) == index for q in self._shortest_words(after_first, symbol_ids, None)):
                 first.add(SYMBOLS[symbol_id])
         return first
 

@@ -318,3 +318,17 @@ def test_run_rejects_malformed_paths(default):
         default.run("EDD")
     with pytest.raises(LPEError, match="position 2: 'X' is not one of D R T"):
         default.run("EDXL")
+
+
+def test_example_path_is_the_shortest_witness(default):
+    assert default.example_path("reflection", {"D", "R"}) == "ERDL"
+    assert default.example_path("diffuse_indirect", {"D"}) == "EDDL"
+    assert default.example_path(RESIDUAL, {"D", "T"}) == "ETL"
+    assert default.example_path(RESIDUAL, {"D", "T"}, light_reachable=False) == "ETL"
+    assert default.example_path(RESIDUAL, {"D", "T"}, light_reachable=False, nee_symbols={"D"}) is None
+    assert default.example_path(RESIDUAL, {"D", "R", "T"}, light_reachable=False, nee_symbols={"D"}) == "ERTDL"
+    assert default.example_path("transmission", {"D", "T"}, max_vertices=1) is None
+    assert default.example_path("emission", set()) == "EL"
+    for name in default.names:
+        path = default.example_path(name, set(SYMBOLS))
+        assert default.run(path) == name
