@@ -1,0 +1,289 @@
+"""The FSM path tracer: Mitsuba's `path` integrator (next-event estimation and
+multiple importance sampling, the same max_depth / rr_depth semantics) that in the
+same pass splits every contribution into light-path components (seed-notes §1).
+
+Each lane carries the state of one deterministic automaton (services/render/lpe.py,
+compiled once per job). Sampling a BSDF lobe emits that lobe's symbol (D, R or T,
+services/render/lobes.py) and moves the state by one gather from the transition
+table; a contribution that reaches a light, by hitting an emitter or by next-event
+estimation, belongs to the component `emit[state]`. Next-event estimation splits the
+BSDF value by lobe when a BSDF has several non-delta lobes (a rough coating over a
+diffuse base feeds both `ER...` and `ED...`), so each lobe's share follows its own
+symbol.
+
+The AOVs are, per component, the sample mean and the sample second moment (the
+per-pixel variance of the mean follows from both, given a box reconstruction
+filter), the albedo of the primary hit (to factor the diffuse components into
+albedo × irradiance) and the features of the first non-specular vertex.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import numpy as np
+
+from services.mitsuba_env import mitsuba
+from services.render.lobes import NULL, LobeTable
+from services.render.lpe import ComponentAutomaton, compile_components
+
+mi = mitsuba()
+
+PLUGIN_NAME = "pathfarm_fsm"
+
+# Features of the first non-specular vertex (DESIGN.md "Frame file"), with channels.
+FEATURES = (("albedo", 3), ("normal", 3), ("position", 3), ("depth", 1), ("visibility", 1))
+PRIMARY_ALBEDO = "primary_albedo"
+SECOND_MOMENT = ".sq"
+
+
+@dataclass(frozen=True)
+class RenderPlan:
+    """What one job's integrator computes: which components, which of them are
+    diffuse (carry albedo × irradiance), and the lobe classification of the scene."""
+
+    automaton: ComponentAutomaton
+    lobes: LobeTable
+    components: tuple[str, ...]
+    diffuse_components: tuple[str, ...]
+
+    @classmethod
+    def for_scene(cls, scene, automaton: ComponentAutomaton | None = None, threshold: float = 0.1) -> "RenderPlan":
+        automaton = automaton or compile_components()
+        diffuse = tuple(name for name in automaton.names[:-1] if automaton.first_symbols(name) == {"D"})
+        return cls(automaton, LobeTable.build(scene, threshold), automaton.names, diffuse)
+
+    def aov_layers(self) -> list[tuple[str, int]]:
+        """(layer, channels) in AOV order: component means, their second moments,
+        the primary albedo if any component is diffuse, features and theirs."""
+        layers = [(c, 3) for c in self.components]
+        layers += [(c + SECOND_MOMENT, 3) for c in self.components]
+        if self.diffuse_components:
+            layers.append((PRIMARY_ALBEDO, 3))
+        layers += list(FEATURES)
+        layers += [(name + SECOND_MOMENT, n) for name, n in FEATURES]
+        return layers
+
+
+def _mis_weight(pdf_a, pdf_b):
+    """Power heuristic, as Mitsuba's own integrators use it."""
+    a2, b2 = dr.square(pdf_a), dr.square(pdf_b)
+    w = a2 / (a2 + b2)
+    return dr.select(dr.isfinite(w), w, 0)
+
+
+class FSMIntegrator(mi.SamplingIntegrator):
+    def __init__(self, props: mi.Properties):
+        super().__init__(props)
+        max_depth = props.get("max_depth", -1)
+        if max_depth < 0 and max_depth != -1:
+            raise ValueError('"max_depth" must be -1 (infinite) or a value >= 0')
+        self.max_depth = max_depth if max_depth != -1 else 0xFFFFFFFF
+        self.rr_depth = props.get("rr_depth", 5)
+        if self.rr_depth <= 0:
+            raise ValueError('"rr_depth" must be greater than zero')
+        self.plan: RenderPlan | None = None
+        self._tables = None
+
+    def configure(self, plan: RenderPlan) -> None:
+        """Set the job's components and the scene's lobes (changes the AOV list)."""
+        self.plan = plan
+        a, lobes = plan.automaton, plan.lobes
+        self._tables = (
+            mi.UInt32(a.transition.astype(np.uint32).ravel()),
+            mi.UInt32(a.emit.astype(np.uint32)),
+            mi.UInt32(lobes.symbol),
+            mi.UInt32(lobes.has_diffuse),
+            mi.UInt32(lobes.smooth_symbol),
+        )
+
+    def _plan_for(self, scene) -> RenderPlan:
+        if self.plan is None:  # loaded as a plain plugin: default components
+            self.configure(RenderPlan.for_scene(scene))
+        return self.plan
+
+    def aov_names(self):
+        if self.plan is None:
+            return []
+        from services.store.exr import channel_letters
+
+        return [f"{layer}.{letter}" for layer, n in self.plan.aov_layers() for letter in channel_letters(layer, n)]
+
+    def to_string(self):
+        return f"FSMIntegrator[max_depth={self.max_depth}, rr_depth={self.rr_depth}]"
+
+    @dr.syntax
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        plan = self._plan_for(scene)
+        transition, emit, lobe_symbol, lobe_has_diffuse, smooth_symbol = self._tables
+        n_lobes = plan.lobes.lobes
+        split_nee_by_lobe = plan.lobes.several_smooth_lobes
+        n_components = len(plan.components)
+        want_primary_albedo = bool(plan.diffuse_components)
+        bsdf_ctx = mi.BSDFContext()
+
+        # --------------------- Configure loop state ----------------------
+        ray = mi.Ray3f(ray)
+        depth = mi.UInt32(0)
+        β = mi.Spectrum(1)
+        η = mi.Float(1)
+        active = mi.Bool(active)
+        state = mi.UInt32(plan.automaton.start)      # automaton state after E
+        del plan  # Dr.Jit would treat it as loop state
+        L_c = [mi.Spectrum(0) for _ in range(n_components)]  # radiance per component
+
+        # Previous vertex, for MIS of emitters hit by BSDF sampling
+        prev_si = dr.zeros(mi.SurfaceInteraction3f)
+        prev_bsdf_pdf = mi.Float(1.0)
+        prev_bsdf_delta = mi.Bool(True)
+
+        # Features of the first non-specular vertex, and the primary hit's albedo
+        feature_found = mi.Bool(False)
+        f_albedo = mi.Color3f(0)
+        f_normal = mi.Vector3f(0)
+        f_position = mi.Point3f(0)
+        f_depth = mi.Float(0)
+        f_visibility = mi.Float(0)
+        path_length = mi.Float(0)
+        primary_albedo = mi.Color3f(0)
+
+        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
+        if dr.hint(self.hide_emitters, mode="scalar"):
+            # Hidden area emitters are seen through, as in `path`
+            skip = pi.is_valid() & (pi.shape.emitter() != None) & active  # noqa: E711 (Dr.Jit pointer test)
+            si_skip = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, skip)
+            pi[skip] = self.skip_area_emitters(scene, si_skip.spawn_ray(ray.d), True, skip)
+
+        while dr.hint(active, max_iterations=self.max_depth, label="pathfarm FSM path tracer"):
+            si = pi.compute_surface_interaction(ray, ray_flags=mi.RayFlags.All)
+            bsdf = si.bsdf(ray)
+            bsdf_rid = dr.reinterpret_array(mi.UInt32, bsdf)
+
+            # -------- 1. Emitter hit: the path reads L in its current state --------
+            visible = mi.Bool(active)
+            if dr.hint(self.hide_emitters, mode="scalar"):
+                visible &= ~((depth == 0) & ~si.is_valid())  # hidden environment
+            ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
+            em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_bsdf_delta)
+            mis_bsdf = _mis_weight(prev_bsdf_pdf, em_pdf)
+            Le = β * mis_bsdf * ds.emitter.eval(si, visible & (prev_bsdf_pdf > 0))
+            hit_component = dr.gather(mi.UInt32, emit, state, active)
+            L_c = _route(L_c, Le, hit_component)
+
+            # -------- 2. Features of the first non-specular vertex -----------------
+            path_length += dr.select(si.is_valid(), si.t, 0)
+            non_specular = dr.gather(mi.UInt32, lobe_has_diffuse, bsdf_rid, active & si.is_valid()) != 0
+            record = active & ~feature_found & (non_specular | ~si.is_valid())
+            if dr.hint(want_primary_albedo, mode="scalar"):
+                first_hit = active & (depth == 0) & si.is_valid()
+                primary_albedo[first_hit] = bsdf.eval_diffuse_reflectance(si, first_hit)
+            record_valid = record & si.is_valid()
+            f_albedo[record_valid] = bsdf.eval_diffuse_reflectance(si, record_valid)
+            f_normal[record_valid] = si.sh_frame.n
+            f_position[record_valid] = si.p
+            f_depth[record_valid] = path_length
+            feature_found |= record
+
+            # Should we continue tracing to reach one more vertex?
+            active_next = active & (depth + 1 < self.max_depth) & si.is_valid()
+
+            # -------- 3. Next-event estimation: L read after this vertex's lobe ----
+            active_em = active_next & mi.has_flag(bsdf.flags(), mi.BSDFFlags.Smooth)
+            ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True, active_em)
+            active_em &= ds.pdf != 0.0
+            wo = si.to_local(ds.d)
+            bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
+            mis_em = dr.select(ds.delta, 1, _mis_weight(ds.pdf, bsdf_pdf_em))
+            weight_em = β * mis_em * em_weight
+            if dr.hint(split_nee_by_lobe, mode="scalar"):
+                # Split by lobe: each lobe's share follows its own symbol.
+                for k in range(n_lobes):
+                    lobe_ctx = mi.BSDFContext()
+                    lobe_ctx.component = k
+                    lobe_value = bsdf.eval(lobe_ctx, si, wo, active_em)
+                    lobe_sym = dr.gather(mi.UInt32, lobe_symbol, bsdf_rid * n_lobes + k, active_em)
+                    L_c = _route(L_c, weight_em * lobe_value,
+                                 _nee_component(transition, emit, state, lobe_sym, active_em))
+            else:
+                lobe_sym = dr.gather(mi.UInt32, smooth_symbol, bsdf_rid, active_em)
+                L_c = _route(L_c, weight_em * bsdf_value_em,
+                             _nee_component(transition, emit, state, lobe_sym, active_em))
+            f_visibility[record_valid] = dr.select(active_em & (dr.max(em_weight) > 0), 1.0, 0.0)
+
+            # -------- 4. BSDF sampling: the sampled lobe's symbol moves the state --
+            bsdf_sample, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), active_next)
+            sampled_sym = dr.gather(mi.UInt32, lobe_symbol, bsdf_rid * n_lobes + bsdf_sample.sampled_component,
+                                    active_next)
+            moved = active_next & (sampled_sym != NULL)
+            state[moved] = dr.gather(mi.UInt32, transition, state * 3 + sampled_sym, moved)
+
+            # ---- Update loop variables based on current interaction -----
+            ray = si.spawn_ray(si.to_world(bsdf_sample.wo))
+            η *= bsdf_sample.eta
+            β *= bsdf_weight
+            prev_si = dr.detach(si, True)
+            prev_bsdf_pdf = bsdf_sample.pdf
+            prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+
+            # -------------------- Stopping criterion ---------------------
+            β_max = dr.max(β)
+            active_next &= β_max != 0
+            # Russian roulette (cancels η² to compare unitless throughput), as in `path`
+            rr_prob = dr.minimum(β_max * η**2, 0.95)
+            rr_active = depth >= self.rr_depth
+            β[rr_active] *= dr.rcp(rr_prob)
+            rr_continue = sampler.next_1d() < rr_prob
+            active_next &= ~rr_active | rr_continue
+
+            # ----------------- Find the next interaction -----------------
+            pi = scene.ray_intersect_preliminary(ray, coherent=False, active=active_next)
+            depth[si.is_valid()] += 1
+            active = active_next
+
+        # ----------------------------- AOVs -----------------------------
+        primary = [primary_albedo] if want_primary_albedo else []
+        features = [f_albedo, f_normal, f_position, f_depth, f_visibility]
+        return _sum(L_c), mi.Bool(True), _aov_channels(L_c, primary, features)
+
+
+def _nee_component(transition, emit, state, lobe_sym, active):
+    """Component of a path that goes through a lobe with symbol `lobe_sym`, then L."""
+    after = dr.select(lobe_sym == NULL, state, dr.gather(mi.UInt32, transition, state * 3 + lobe_sym, active))
+    return dr.gather(mi.UInt32, emit, after, active)
+
+
+def _sum(values):
+    total = values[0]
+    for value in values[1:]:
+        total = total + value
+    return total
+
+
+def _channels(values) -> list:
+    """Flatten vectors and scalars into one Float per channel."""
+    out = []
+    for value in values:
+        out += [value[i] for i in range(3)] if dr.size_v(value) == 3 else [value]
+    return out
+
+
+def _aov_channels(L_c, primary, features) -> list:
+    """The AOVs in RenderPlan.aov_layers order."""
+    means = _channels(L_c)
+    feature_means = _channels(features)
+    return (means + [x * x for x in means] + _channels(primary)
+            + feature_means + [x * x for x in feature_means])
+
+
+def _route(L_c, contribution, component):
+    return [L + dr.select(component == c, contribution, 0) for c, L in enumerate(L_c)]
+
+
+def register() -> None:
+    """Make `pathfarm_fsm` loadable by name (idempotent)."""
+    if not getattr(register, "done", False):
+        mi.register_integrator(PLUGIN_NAME, lambda props: FSMIntegrator(props))
+        register.done = True
+
+
+register()
