@@ -1,0 +1,391 @@
+"""Scene bundle intake (DESIGN.md, "Security of scene bundles").
+
+A SCENE is a Mitsuba 3 XML file (its folder is the bundle), a .zip with exactly one
+.xml at its root, or `builtin:NAME`. Every file the XML names, through includes too,
+must be a regular file inside the bundle: absolute paths, `..`, links that leave the
+bundle and missing files are rejected here, before Mitsuba reads anything, with a
+message that names the file, the line and the attribute.
+
+`check_references` returns the scene as one flattened XML tree (includes inlined,
+`<default>` parameters substituted, every file reference replaced by the checked
+absolute path) that the loader rewrites and hands to Mitsuba.
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import stat
+import tempfile
+import xml.etree.ElementTree as ET
+import xml.parsers.expat
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+
+from services.settings import get_settings
+
+BUILTIN_PREFIX = "builtin:"
+MAX_ZIP_ENTRIES = 10_000
+MAX_INCLUDE_DEPTH = 16
+
+# Tags of Mitsuba 3's scene format; a plugin tag's `type` must name a plugin of that kind.
+PLUGIN_TAGS = {
+    "shape": "Shape", "bsdf": "BSDF", "emitter": "Emitter", "sensor": "Sensor",
+    "integrator": "Integrator", "texture": "Texture", "film": "Film",
+    "rfilter": "ReconstructionFilter", "sampler": "Sampler", "medium": "Medium",
+    "phase": "PhaseFunction", "volume": "Volume",
+}
+VALUE_TAGS = {
+    "integer", "float", "boolean", "string", "vector", "point", "rgb", "spectrum",
+    "transform", "translate", "rotate", "scale", "matrix", "lookat",
+}
+STRUCTURE_TAGS = {"scene", "include", "default", "ref", "alias", "path"}
+KNOWN_TAGS = set(PLUGIN_TAGS) | VALUE_TAGS | STRUCTURE_TAGS
+
+# A <string> whose value ends in one of these names a file, whatever its parameter name.
+FILE_SUFFIX = re.compile(r"\.[A-Za-z][A-Za-z0-9]{0,9}$")
+SUBSTITUTION = re.compile(r"\$([A-Za-z_][A-Za-z0-9_]*)")
+
+
+class SceneError(ValueError):
+    """A scene the farm will not load; the message names the file, line and attribute."""
+
+
+@dataclass(frozen=True)
+class SceneSource:
+    """What a SCENE argument names: a checked XML file in its bundle, or a builtin."""
+
+    xml_path: Path | None = None
+    bundle_root: Path | None = None
+    builtin_name: str | None = None
+
+    @property
+    def is_builtin(self) -> bool:
+        return self.builtin_name is not None
+
+
+@dataclass
+class SceneDocument:
+    """The flattened, checked scene: `root` is a `<scene>` element safe to hand to
+    Mitsuba; `files` are the bundle files it references (resolved, inside the bundle)."""
+
+    root: ET.Element
+    xml_path: Path
+    bundle_root: Path
+    files: list[Path] = field(default_factory=list)
+    _origins: dict[int, str] = field(default_factory=dict, repr=False)
+
+    def origin(self, element: ET.Element) -> str:
+        """'scene.xml line 12' for an element of the user's files, '' for one the
+        loader added."""
+        return self._origins.get(id(element), "")
+
+    def elements_in_order(self) -> list[ET.Element]:
+        return list(self.root.iter())
+
+
+# --- zip bundles --------------------------------------------------------------------
+
+
+def _zip_entry_problem(info: zipfile.ZipInfo) -> str | None:
+    name = info.filename
+    if "\x00" in name:
+        return "has a NUL byte in its name"
+    normalised = name.replace("\\", "/")
+    if normalised.startswith("/") or re.match(r"^[A-Za-z]:", normalised):
+        return "is an absolute path"
+    if ".." in PurePosixPath(normalised).parts:
+        return "contains '..'"
+    mode = info.external_attr >> 16
+    if stat.S_ISLNK(mode):
+        return "is a symbolic link"
+    if mode and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+        return "is not a regular file or folder"
+    return None
+
+
+def extract_zip(zip_path: Path, dest: Path, *, max_total_bytes: int | None = None) -> Path:
+    """Unpack a scene bundle into `dest` (missing or empty) and return its one root .xml.
+
+    Rejects entries that are absolute, contain `..`, are links or special files, or
+    would land outside `dest`, and bundles whose uncompressed size exceeds
+    `max_total_bytes` (default: the upload limit), counted while extracting so a
+    lying header does not help."""
+    zip_path, dest = Path(zip_path), Path(dest)
+    limit = max_total_bytes if max_total_bytes is not None else get_settings().limits.upload_bytes
+    if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
+        raise SceneError(f"cannot unpack {zip_path.name} into {dest}: it exists and is not an empty folder")
+    try:
+        archive = zipfile.ZipFile(zip_path)
+    except (zipfile.BadZipFile, OSError) as error:
+        raise SceneError(f"{zip_path.name} is not a readable zip file: {error}") from None
+    with archive:
+        entries = archive.infolist()
+        if len(entries) > MAX_ZIP_ENTRIES:
+            raise SceneError(f"{zip_path.name} has {len(entries)} entries, more than the limit of {MAX_ZIP_ENTRIES}")
+        names = set()
+        for info in entries:
+            problem = _zip_entry_problem(info)
+            if problem:
+                raise SceneError(f"{zip_path.name}: entry {info.filename!r} {problem}")
+            key = info.filename.replace("\\", "/").rstrip("/")
+            if key in names:
+                raise SceneError(f"{zip_path.name}: entry {info.filename!r} appears twice")
+            names.add(key)
+        if sum(info.file_size for info in entries) > limit:
+            raise SceneError(f"{zip_path.name} unpacks to more than the limit of {limit} bytes")
+        root_xmls = [n for n in names if "/" not in n and n.lower().endswith(".xml")]
+        if len(root_xmls) != 1:
+            nested = sorted(n for n in names if n.lower().endswith(".xml") and "/" in n)
+            found = f"found {sorted(root_xmls)}" if root_xmls else "found none"
+            hint = f" (.xml in subfolders: {nested[:5]})" if nested and not root_xmls else ""
+            raise SceneError(f"{zip_path.name} must hold exactly one .xml at its root; {found}{hint}")
+
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+        try:
+            staging_real = staging.resolve()
+            written = 0
+            for info in entries:
+                target = (staging / info.filename.replace("\\", "/")).resolve()
+                if staging_real not in target.parents and target != staging_real:
+                    raise SceneError(f"{zip_path.name}: entry {info.filename!r} escapes the bundle")
+                if info.is_dir():
+                    target.mkdir(parents=True, exist_ok=True)
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with archive.open(info) as source, open(target, "xb") as sink:
+                    while chunk := source.read(1 << 20):
+                        written += len(chunk)
+                        if written > limit:
+                            raise SceneError(f"{zip_path.name} unpacks to more than the limit of {limit} bytes")
+                        sink.write(chunk)
+            if dest.exists():
+                dest.rmdir()
+            os.rename(staging, dest)
+        except zipfile.BadZipFile as error:  # a CRC or header error found while reading
+            shutil.rmtree(staging, ignore_errors=True)
+            raise SceneError(f"{zip_path.name} is corrupt: {error}") from None
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+    return dest / root_xmls[0]
+
+
+# --- XML parsing with source lines ---------------------------------------------------
+
+
+def _parse_with_lines(path: Path, label: str, origins: dict[int, str]) -> ET.Element:
+    """Parse one XML file into an ElementTree, remembering each element's line.
+
+    DOCTYPE and entity declarations are refused: Mitsuba's format has none, and they
+    are the way to entity-expansion bombs and external entity reads."""
+    parser = xml.parsers.expat.ParserCreate()
+    stack: list[ET.Element] = []
+    roots: list[ET.Element] = []
+
+    def start(tag, attributes):
+        element = ET.Element(tag, attributes)
+        origins[id(element)] = f"{label} line {parser.CurrentLineNumber}"
+        (stack[-1].append(element) if stack else roots.append(element))
+        stack.append(element)
+
+    def end(tag):
+        stack.pop()
+
+    def refuse_doctype(*_):
+        raise SceneError(f"{label} line {parser.CurrentLineNumber}: DOCTYPE/ENTITY declarations are not allowed in scene files")
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.StartDoctypeDeclHandler = refuse_doctype
+    parser.EntityDeclHandler = refuse_doctype
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise SceneError(f"cannot read {label}: {error.strerror}") from None
+    try:
+        parser.Parse(data, True)
+    except xml.parsers.expat.ExpatError as error:
+        raise SceneError(f"{label} is not well-formed XML: {xml.parsers.expat.errors.messages[error.code]} "
+                         f"at line {error.lineno}, column {error.offset + 1}") from None
+    root = roots[0]
+    if root.tag != "scene":
+        raise SceneError(f"{label} line 1: the root element is <{root.tag}>, expected <scene>")
+    return root
+
+
+# --- reference checks ---------------------------------------------------------------
+
+
+class _Checker:
+    def __init__(self, xml_path: Path, bundle_root: Path):
+        self.bundle_root = Path(os.path.realpath(bundle_root))
+        self.xml_path = Path(xml_path)
+        self.origins: dict[int, str] = {}
+        self.files: list[Path] = []
+        self._plugin_manager = None
+
+    def label(self, path: Path) -> str:
+        try:
+            return str(Path(os.path.realpath(path)).relative_to(self.bundle_root))
+        except ValueError:
+            return path.name
+
+    def where(self, element: ET.Element) -> str:
+        return self.origins.get(id(element), "scene")
+
+    def resolve(self, value: str, base_dir: Path, element: ET.Element, attribute: str) -> Path:
+        """The checked real path a reference names, or a SceneError saying why not."""
+        where = f"{self.where(element)}, <{element.tag}> {attribute}={value!r}"
+        if not value or "\x00" in value:
+            raise SceneError(f"{where}: empty or invalid file name")
+        posix = value.replace("\\", "/")
+        if posix.startswith("/") or re.match(r"^[A-Za-z]:", posix) or posix.startswith("~"):
+            raise SceneError(f"{where}: absolute paths are not allowed; name files relative to the bundle")
+        if ".." in PurePosixPath(posix).parts:
+            raise SceneError(f"{where}: '..' is not allowed; the scene may only use files inside its bundle")
+        candidates = [base_dir / posix]
+        if base_dir != self.bundle_root:
+            candidates.append(self.bundle_root / posix)
+        for candidate in candidates:
+            if not os.path.lexists(candidate):
+                continue
+            real = Path(os.path.realpath(candidate))
+            if self.bundle_root not in real.parents:
+                raise SceneError(f"{where}: a symbolic link leads outside the bundle")
+            if not real.is_file():
+                raise SceneError(f"{where}: not a regular file")
+            return real
+        raise SceneError(f"{where}: file not found in the bundle")
+
+    def check_plugin(self, element: ET.Element) -> None:
+        if element.tag not in KNOWN_TAGS:
+            raise SceneError(f"{self.where(element)}: unknown element <{element.tag}>")
+        kind = PLUGIN_TAGS.get(element.tag)
+        if kind is None or "type" not in element.attrib:
+            return
+        if self._plugin_manager is None:
+            from services.mitsuba_env import mitsuba
+
+            self._plugin_manager = mitsuba().PluginManager.instance()
+        plugin = element.attrib["type"]
+        found = self._plugin_manager.plugin_type(plugin).name
+        if found == "Unknown":
+            raise SceneError(f"{self.where(element)}: unknown {element.tag} plugin type {plugin!r}")
+        if found != kind:
+            raise SceneError(f"{self.where(element)}: {plugin!r} is a {found} plugin, not a {element.tag}")
+
+    def substitute(self, root: ET.Element, defaults: dict[str, str]) -> None:
+        for element in root.iter():
+            for attribute, value in element.attrib.items():
+                if "$" not in value:
+                    continue
+
+                def replace(match, element=element, attribute=attribute):
+                    name = match.group(1)
+                    if name not in defaults:
+                        raise SceneError(f"{self.where(element)}: {attribute}={element.attrib[attribute]!r} uses ${name}, "
+                                         f"which no <default name={name!r}> defines")
+                    return defaults[name]
+
+                element.set(attribute, SUBSTITUTION.sub(replace, value))
+
+    def load(self, path: Path, depth: int, defaults: dict[str, str]) -> ET.Element:
+        """Parse `path`, inline its includes and check every reference, recursively."""
+        if depth > MAX_INCLUDE_DEPTH:
+            raise SceneError(f"{self.label(path)}: includes nest deeper than {MAX_INCLUDE_DEPTH} (a cycle?)")
+        root = _parse_with_lines(path, self.label(path), self.origins)
+        for element in root.findall("default"):
+            name, value = element.get("name"), element.get("value")
+            if not name or value is None:
+                raise SceneError(f"{self.where(element)}: <default> needs name and value")
+            defaults.setdefault(name, value)
+            root.remove(element)
+        self.substitute(root, defaults)
+        base_dir = Path(os.path.realpath(path)).parent
+        self._check_tree(root, base_dir)
+        self._inline_includes(root, base_dir, depth, defaults, version=root.get("version"))
+        return root
+
+    def _check_tree(self, root: ET.Element, base_dir: Path) -> None:
+        for element in root.iter():
+            self.check_plugin(element)
+            if element.tag == "include":
+                continue  # resolved when it is inlined
+            if "filename" in element.attrib:
+                real = self.resolve(element.attrib["filename"], base_dir, element, "filename")
+                element.set("filename", str(real))
+                self.files.append(real)
+            if element.tag == "string" and self._names_file(element):
+                real = self.resolve(element.get("value", ""), base_dir, element, f"{element.get('name')!r} value")
+                element.set("value", str(real))
+                self.files.append(real)
+
+    @staticmethod
+    def _names_file(element: ET.Element) -> bool:
+        name, value = element.get("name", ""), element.get("value", "")
+        return "filename" in name or "/" in value or "\\" in value or bool(FILE_SUFFIX.search(value))
+
+    def _inline_includes(self, root: ET.Element, base_dir: Path, depth: int, defaults: dict[str, str], version) -> None:
+        for parent in list(root.iter()):
+            for index, child in reversed(list(enumerate(parent))):
+                if child.tag != "include":
+                    continue
+                path = self.resolve(child.get("filename", ""), base_dir, child, "filename")
+                self.files.append(path)
+                included = self.load(path, depth + 1, defaults)
+                other = included.get("version")
+                if version and other and other.split(".")[0] != version.split(".")[0]:
+                    raise SceneError(f"{self.where(child)}: included {self.label(path)} has scene version {other}, "
+                                     f"the including file {version}; convert it to the same version")
+                parent.remove(child)
+                for offset, grandchild in enumerate(list(included)):
+                    parent.insert(index + offset, grandchild)
+
+
+def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDocument:
+    """Parse the scene at `xml_path`, follow its includes, and check that every file it
+    names is a regular file inside `bundle_root` (default: the XML's folder).
+
+    Raises SceneError naming the file, line and attribute of the first problem:
+    malformed XML, an unknown element or plugin type, an absolute path, `..`, a link
+    leaving the bundle, a missing file, an undefined `$parameter`."""
+    xml_path = Path(xml_path)
+    bundle_root = Path(bundle_root) if bundle_root is not None else xml_path.parent
+    if not bundle_root.is_dir():
+        raise SceneError(f"scene bundle folder {bundle_root} does not exist")
+    checker = _Checker(xml_path, bundle_root)
+    real_xml = Path(os.path.realpath(xml_path))
+    if checker.bundle_root not in real_xml.parents:
+        raise SceneError(f"scene file {xml_path} is not inside its bundle {bundle_root}")
+    if not real_xml.is_file():
+        raise SceneError(f"scene file {xml_path} does not exist")
+    root = checker.load(real_xml, depth=0, defaults={})
+    return SceneDocument(root=root, xml_path=real_xml, bundle_root=checker.bundle_root,
+                         files=checker.files, _origins=checker.origins)
+
+
+def resolve_scene(scene: str | os.PathLike, *, unpack_dir: Path | None = None) -> SceneSource:
+    """Turn a SCENE argument into a SceneSource. A .zip is unpacked into `unpack_dir`
+    (default: a fresh temporary folder) and its root .xml becomes the scene."""
+    text = os.fspath(scene)
+    if text.startswith(BUILTIN_PREFIX):
+        from services.scene.builtin import builtin_names
+
+        name = text[len(BUILTIN_PREFIX):]
+        if name not in builtin_names():
+            raise SceneError(f"unknown built-in scene {text!r}; built-ins: {', '.join(BUILTIN_PREFIX + n for n in builtin_names())}")
+        return SceneSource(builtin_name=name)
+    path = Path(text)
+    if not path.exists():
+        raise SceneError(f"scene {text!r} does not exist (expected an .xml file, a .zip bundle or builtin:NAME)")
+    suffix = path.suffix.lower()
+    if suffix == ".zip":
+        dest = Path(unpack_dir) if unpack_dir is not None else Path(tempfile.mkdtemp(prefix="pathfarm-bundle-")) / "bundle"
+        xml_path = extract_zip(path, dest)
+        return SceneSource(xml_path=xml_path, bundle_root=dest)
+    if suffix == ".xml":
+        return SceneSource(xml_path=path, bundle_root=path.parent)
+    raise SceneError(f"scene {text!r} is neither an .xml file, a .zip bundle nor builtin:NAME")
