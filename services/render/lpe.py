@@ -375,7 +375,8 @@ class ComponentAutomaton:
         return words
 
     def example_path(self, component: str, alphabet: set[str], light_reachable: bool = True,
-                     nee_symbols: set[str] | None = None, max_vertices: int | None = None) -> str | None:
+                     nee_symbols: set[str] | None = None, max_vertices: int | None = None,
+                     hide_emitters: bool = False) -> str | None:
         """The shortest path over these scattering symbols that ends in this component
         (such as "ERDL"), or None if there is none; arguments as for `can_produce`."""
         index = self.index(component)
@@ -388,7 +389,7 @@ class ComponentAutomaton:
         nee_ids = [SYMBOL_ID[s] for s in SYMBOLS if s in nee]
         candidates = []
         for state, word in self._shortest_words(self.start, symbol_ids, max_vertices).items():
-            if light_reachable and int(self.emit[state]) == index:
+            if light_reachable and int(self.emit[state]) == index and (word or not hide_emitters):
                 candidates.append(word)  # the path hits an emitter after its last vertex
             if max_vertices is None or len(word) < max_vertices:
                 # next-event estimation from one more vertex whose lobe can face the light
@@ -398,7 +399,8 @@ class ComponentAutomaton:
         return EYE + min(candidates, key=lambda word: (len(word), word)) + LIGHT
 
     def can_produce(self, component: str, alphabet: set[str], light_reachable: bool = True,
-                    nee_symbols: set[str] | None = None, max_vertices: int | None = None) -> bool:
+                    nee_symbols: set[str] | None = None, max_vertices: int | None = None,
+                    hide_emitters: bool = False) -> bool:
         """Can any path over these scattering symbols end in this component?
 
         A path reaches L by hitting an emitter after its last vertex — only where one
@@ -408,9 +410,11 @@ class ComponentAutomaton:
         hittable emitter, and the last vertex must be a lobe that can be evaluated
         towards a light: one of `nee_symbols` (default the whole alphabet; delta lobes
         such as smooth glass cannot). `max_vertices`: the most scattering vertices a
-        path may have (Mitsuba's max_depth - 1), None for no bound.
+        path may have (Mitsuba's max_depth - 1), None for no bound. `hide_emitters`:
+        emitters seen directly from the eye are not drawn (Mitsuba's integrator flag).
         """
-        return self.example_path(component, alphabet, light_reachable, nee_symbols, max_vertices) is not None
+        return self.example_path(component, alphabet, light_reachable, nee_symbols, max_vertices,
+                                 hide_emitters) is not None
 
     def first_symbols(self, component: str, alphabet: set[str] | None = None) -> set[str]:
         """The first letters after E of this component's paths over `alphabet`:

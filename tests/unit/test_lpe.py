@@ -332,3 +332,9 @@ def test_example_path_is_the_shortest_witness(default):
     for name in default.names:
         path = default.example_path(name, set(SYMBOLS))
         assert default.run(path) == name
+
+
+def test_hidden_emitters_remove_only_the_directly_seen_light(default):
+    assert not default.can_produce("emission", {"D"}, hide_emitters=True)
+    assert default.can_produce("diffuse_direct", {"D"}, hide_emitters=True)
+    assert default.example_path(RESIDUAL, {"R"}, hide_emitters=True) == "ERL"
