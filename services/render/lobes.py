@@ -31,16 +31,11 @@ def bsdf_roughness(bsdf) -> float | None:
     """Smallest microfacet alpha among the BSDF's parameters, or None if it has none."""
     alphas = []
     for key, value in mi.traverse(bsdf).items():
-        leaf = [part for part in key.split(".") if part not in ("value", "data")][-1:]
-        if not leaf:
-            continue
-        mean = float(np.mean(np.asarray(value))) if np.size(np.asarray(value)) else None
-        if mean is None:
-            continue
-        if leaf[0] in ("alpha", "alpha_u", "alpha_v"):
-            alphas.append(mean)
-        elif leaf[0] == "roughness":
-            alphas.append(mean * mean)
+        names = [part for part in key.split(".") if part not in ("value", "data")]
+        leaf = names[-1] if names else ""
+        if leaf in ("alpha", "alpha_u", "alpha_v", "roughness"):
+            mean = float(np.mean(np.asarray(value, dtype=np.float64)))
+            alphas.append(mean * mean if leaf == "roughness" else mean)
     return min(alphas) if alphas else None
 
 
@@ -107,7 +102,6 @@ class LobeTable:
     has_diffuse: np.ndarray
     smooth_symbol: np.ndarray
     several_smooth_lobes: bool
-    symbols_by_bsdf: dict[str, tuple[str, ...]]
 
     @classmethod
     def build(cls, scene, threshold: float) -> "LobeTable":
@@ -118,14 +112,12 @@ class LobeTable:
         has_diffuse = np.zeros(size, dtype=np.uint32)
         smooth_symbol = np.full(size, NULL, dtype=np.uint32)
         several = False
-        by_bsdf = {}
         for bsdf in bsdfs:
             rid, symbols = registry_id(bsdf), classify_bsdf(bsdf, threshold)
-            by_bsdf[bsdf.id()] = symbols
             symbol[rid * lobes : rid * lobes + len(symbols)] = [SYMBOL_IDS[s] for s in symbols]
             has_diffuse[rid] = "D" in symbols
             smooth = [k for k in range(bsdf.component_count()) if int(bsdf.flags(k)) & int(mi.BSDFFlags.Smooth)]
             several |= len(smooth) > 1
             if smooth:
                 smooth_symbol[rid] = SYMBOL_IDS[symbols[smooth[0]]]
-        return cls(lobes, symbol, has_diffuse, smooth_symbol, several, by_bsdf)
+        return cls(lobes, symbol, has_diffuse, smooth_symbol, several)

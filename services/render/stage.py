@@ -1,0 +1,192 @@
+"""render(t): one multi-layer EXR per frame (DESIGN.md "Frame file").
+
+The scene is loaded once per job and process (a bounded cache, so a worker neither
+reloads nor recompiles between a job's frames), moved to frame t in place, analysed
+once ("what does this scene require?") and rendered by the FSM integrator. The
+integrator's AOVs are sample means and second moments; here they become the frame's
+layers: components, their variance of the mean, albedo × irradiance for the diffuse
+components, and the features.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import drjit as dr
+import numpy as np
+
+from services.mitsuba_env import mitsuba
+from services.pipeline.spec import JobSpec
+from services.render.integrator import FEATURES, PLUGIN_NAME, PRIMARY_ALBEDO, SECOND_MOMENT, RenderPlan
+from services.render.lobes import LobeTable
+from services.render.lpe import compile_components
+from services.scene.analysis import SceneAnalysis, analyze_scene
+from services.scene.animation import AnimationSpec
+from services.scene.bundle import SceneError, resolve_scene
+from services.scene.loader import LoadedScene, load_scene
+from services.settings import get_settings
+from services.store.exr import write_exr
+from services.store.layout import JobLayout
+
+mi = mitsuba()
+
+# Where the true albedo is below this, the albedo layer holds 1 instead, so the
+# irradiance stays finite and albedo × irradiance is still the component.
+ALBEDO_FLOOR = 1e-3
+SCENE_CACHE_SIZE = 2
+
+
+@dataclass
+class PreparedScene:
+    """A job's scene as loaded, analysed and wired to its integrator."""
+
+    loaded: LoadedScene
+    analysis: SceneAnalysis
+    plan: RenderPlan
+    integrator: object
+    animation: AnimationSpec | None
+    load_seconds: float
+
+
+_cache: OrderedDict[tuple, PreparedScene] = OrderedDict()
+
+
+def scene_argument(layout: JobLayout, spec: JobSpec) -> str:
+    """The SCENE a job renders: its builtin, or the one .xml at the root of its bundle."""
+    if spec.scene and spec.scene.startswith("builtin:"):
+        return spec.scene
+    xmls = sorted(layout.scene_dir.glob("*.xml"))
+    if len(xmls) != 1:
+        raise SceneError(f"job bundle {layout.scene_dir} must hold exactly one .xml at its root, found {len(xmls)}")
+    return str(xmls[0])
+
+
+def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:
+    """Load, analyse and configure (cached per scene, resolution and components)."""
+    components = tuple((c.name, c.expression) for c in spec.components) if spec.components else None
+    key = (scene, spec.resolution, spec.max_depth, components)
+    if key in _cache:
+        _cache.move_to_end(key)
+        return _cache[key]
+    started = time.perf_counter()
+    settings = get_settings()
+    loaded = load_scene(resolve_scene(scene), resolution=spec.resolution)
+    animation = spec.animation or loaded.default_animation
+    if animation is not None:
+        loaded.check_animation(animation)
+    integrator_settings = dict(loaded.integrator_settings)
+    if spec.max_depth is not None:
+        integrator_settings["max_depth"] = spec.max_depth
+    automaton = compile_components(list(components) if components else None)
+    lobes = LobeTable.build(loaded.scene, settings.glossy_threshold)
+    moving = animation is not None and bool(animation.tracks) and len(spec.frame_range) > 1
+    analysis = analyze_scene(loaded, automaton, None, moving=moving,
+                             max_depth=integrator_settings["max_depth"],
+                             hide_emitters=integrator_settings["hide_emitters"],
+                             glossy_threshold=settings.glossy_threshold)
+    plan = RenderPlan(analysis.automaton, lobes, tuple(analysis.components), tuple(analysis.diffuse_components))
+    integrator = mi.load_dict({"type": PLUGIN_NAME, **integrator_settings})
+    integrator.configure(plan)
+    prepared = PreparedScene(loaded, analysis, plan, integrator, animation, time.perf_counter() - started)
+    _cache[key] = prepared
+    while len(_cache) > SCENE_CACHE_SIZE:
+        _cache.popitem(last=False)
+    return prepared
+
+
+def frame_seed(job_id: str, t: int, purpose: str = "render") -> int:
+    """Deterministic 32-bit seed: the same job and frame give the same samples."""
+    digest = hashlib.sha256(f"{job_id}/{t}/{purpose}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def variance_of_mean(mean: np.ndarray, second_moment: np.ndarray, spp: int) -> np.ndarray:
+    """Unbiased variance of the pixel mean from the per-pixel sample moments.
+
+    With one sample a pixel has no sample variance; the spread of its 3x3
+    neighbourhood stands in for it, which is what a denoiser at 1 spp can know."""
+    if spp > 1:
+        return np.maximum(second_moment - mean * mean, 0.0) / (spp - 1)
+    local_mean = cv2.blur(mean, (3, 3), borderType=cv2.BORDER_REFLECT)
+    local_second = cv2.blur(mean * mean, (3, 3), borderType=cv2.BORDER_REFLECT)
+    spread = np.maximum(local_second - local_mean * local_mean, 0.0) * (9.0 / 8.0)
+    return spread.reshape(mean.shape)
+
+
+def frame_layers(aovs: dict[str, np.ndarray], plan: RenderPlan, spp: int,
+                 skip_zero: set[str]) -> tuple[dict[str, np.ndarray], list[str]]:
+    """Frame-file layers from the integrator's AOVs; returns (layers, components written)."""
+    layers: dict[str, np.ndarray] = {}
+    written = [c for c in plan.components if not (c in skip_zero and not np.any(aovs[c]))]
+    layers["color"] = np.sum([aovs[c] for c in plan.components], axis=0, dtype=np.float64).astype(np.float32)
+    for c in written:
+        mean = aovs[c]
+        var = variance_of_mean(mean, aovs[c + SECOND_MOMENT], spp)
+        layers[c] = mean
+        layers[c + ".var"] = var
+        if c in plan.diffuse_components:
+            true_albedo = aovs[PRIMARY_ALBEDO]
+            albedo = np.where(true_albedo > ALBEDO_FLOOR, true_albedo, 1.0).astype(np.float32)
+            layers[c + ".albedo"] = albedo
+            layers[c + ".irradiance"] = mean / albedo
+            layers[c + ".irradiance.var"] = var / (albedo * albedo)
+    for name, _ in FEATURES:
+        layers[name] = aovs[name]
+        layers[name + ".var"] = variance_of_mean(aovs[name], aovs[name + SECOND_MOMENT], spp)
+    return layers, written
+
+
+def split_aovs(image: np.ndarray, plan: RenderPlan) -> dict[str, np.ndarray]:
+    """The rendered tensor (H, W, base + AOV channels) as named (H, W, C) arrays."""
+    layers = plan.aov_layers()
+    base = image.shape[2] - sum(n for _, n in layers)
+    out, offset = {}, base
+    for name, n in layers:
+        out[name] = np.ascontiguousarray(image[:, :, offset : offset + n], dtype=np.float32)
+        offset += n
+    return out
+
+
+def render_aovs(prepared: PreparedScene, spp: int, seed: int) -> dict[str, np.ndarray]:
+    image = mi.render(prepared.loaded.scene, integrator=prepared.integrator, spp=spp, seed=seed)
+    return split_aovs(np.array(image), prepared.plan)
+
+
+def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
+    """Render frame t of the job into `render/TTTT.exr` and return its path."""
+    if t not in spec.frame_range:
+        raise ValueError(f"frame {t} is outside the job's frames {spec.frame_range.start}:{spec.frame_range.stop}")
+    prepared = prepare_scene(scene_argument(layout, spec), spec)
+    loaded, analysis = prepared.loaded, prepared.analysis
+    seed = frame_seed(layout.root.name, t)
+
+    loaded.set_frame(prepared.animation, t)
+    started = time.perf_counter()
+    aovs = render_aovs(prepared, spec.spp, seed)
+    dr.sync_thread()
+    render_seconds = time.perf_counter() - started
+
+    skip_zero = set() if analysis.residual_nonzero else {"residual"}
+    layers, written = frame_layers(aovs, prepared.plan, spec.spp, skip_zero)
+    attributes = {
+        "frame": t,
+        "spp": spec.spp,
+        "seed": seed,
+        "scene": loaded.name,
+        "variant": mi.variant(),
+        "components": ",".join(written),
+        "diffuse_components": ",".join(c for c in analysis.diffuse_components if c in written),
+        "specular_components": ",".join(c for c in analysis.specular_components if c in written),
+        "analysis": json.dumps(analysis.to_dict()),
+        "render_seconds": f"{render_seconds:.6f}",
+        "frame_update_seconds": f"{loaded.frame_update_seconds[-1]:.6f}",
+        "scene_load_seconds": f"{prepared.load_seconds:.6f}",
+    }
+    path = layout.render(t)
+    write_exr(path, layers, attributes)
+    return path
