@@ -176,7 +176,7 @@ def _why_kept(example: str, paths: _ScenePaths, emitters: list[dict]) -> str:
 
 
 def analyze_scene(loaded, automaton: ComponentAutomaton, lobe_symbols: dict[str, tuple[str, ...]] | None = None,
-                  *, moving: bool, max_depth: int | None = None, hide_emitters: bool = False,
+                  *, moving: bool, max_depth: int | None = None, hide_emitters: bool | None = None,
                   glossy_threshold: float | None = None) -> SceneAnalysis:
     """Which of `automaton`'s components this scene can produce, and why.
 
@@ -184,10 +184,16 @@ def analyze_scene(loaded, automaton: ComponentAutomaton, lobe_symbols: dict[str,
     `lobe_symbols`: BSDF id -> symbol per lobe (`lobes.classify_scene_lobes`); None
     classifies each BSDF here with `glossy_threshold` (default from settings), which
     also works where several BSDFs share an id (inline BSDFs of `mi.load_dict`).
-    `max_depth`, `hide_emitters`: the integrator's settings, as Mitsuba reads them
-    (max_depth -1 or None: unbounded).
+    `max_depth`, `hide_emitters`: the integrator's settings as Mitsuba reads them
+    (max_depth -1: unbounded); None takes them from a LoadedScene's
+    `integrator_settings`, or unbounded / False for a bare mitsuba Scene.
     """
     scene = _scene_of(loaded)
+    integrator_settings = getattr(loaded, "integrator_settings", {})
+    if max_depth is None:
+        max_depth = integrator_settings.get("max_depth")
+    if hide_emitters is None:
+        hide_emitters = bool(integrator_settings.get("hide_emitters", False))
     if max_depth is not None and max_depth != -1 and max_depth < 1:
         raise ValueError(f"max_depth {max_depth}: use -1 for unbounded or at least 1 (1 shows only emitters)")
     unbounded = max_depth is None or max_depth == -1

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import pytest
 
@@ -182,8 +182,9 @@ def test_bad_inputs_are_named():
 
 def test_accepts_a_loaded_scene_and_serialises():
     @dataclass
-    class Loaded:  # the loader's LoadedScene exposes its mitsuba scene as `.scene`
+    class Loaded:  # what analysis reads of the loader's LoadedScene
         scene: object
+        integrator_settings: dict = field(default_factory=lambda: {"max_depth": -1, "hide_emitters": False})
 
     glass = scene(light=AREA_LIGHT, ball=sphere({"type": "dielectric", "id": "glass"}))
     analysis = analyze_scene(Loaded(glass), DEFAULT, classify_scene_lobes(glass, 0.1), moving=True)
@@ -200,3 +201,28 @@ def test_accepts_a_loaded_scene_and_serialises():
     assert report["dropped"]["transmission"] == "no diffuse BSDF (lobes seen: R, T)"
     assert report["residual_nonzero"] is True
     assert report["needs_path_space_motion"] is False
+    # the loaded scene's own integrator settings apply unless the caller overrides them
+    shallow = Loaded(glass, {"max_depth": 2, "hide_emitters": True})
+    analysis = analyze_scene(shallow, DEFAULT, classify_scene_lobes(glass, 0.1), moving=False)
+    assert analysis.max_depth == 2 and analysis.hide_emitters is True
+    assert "diffuse_indirect" in analysis.dropped and "emission" in analysis.dropped
+    deeper = analyze_scene(shallow, DEFAULT, classify_scene_lobes(glass, 0.1), moving=False, max_depth=-1,
+                           hide_emitters=False)
+    assert deeper.components == list(DEFAULT.names)
+
+
+@pytest.mark.parametrize("builtin, dropped", [
+    ("diffuse-box", {"reflection", "transmission"}),
+    ("cornell-glass", set()),
+    ("studio", set()),
+])
+def test_builtin_scenes_through_the_loader(builtin, dropped):
+    from services.scene.loader import load_scene
+
+    loaded = load_scene(f"builtin:{builtin}", resolution=(8, 8))
+    analysis = analyze_scene(loaded, DEFAULT, moving=True)
+    assert set(analysis.dropped) == dropped
+    assert analysis.components == [name for name in DEFAULT.names if name not in dropped]
+    assert analysis.max_depth == loaded.integrator_settings["max_depth"] == 8
+    assert analysis.residual_nonzero is (not dropped)
+    assert analysis.needs_path_space_motion is (not dropped)
