@@ -35,6 +35,10 @@ class Settings(BaseSettings):
     libllvm_path: Path = Field(Path("/usr/lib/x86_64-linux-gnu/libLLVM.so.19.1"))
     glossy_threshold: float = Field(0.1, gt=0, description="Beckmann roughness below which a glossy lobe is R/T, not D")
     limits: Limits = Field(default_factory=Limits)
+    task_attempts: int = Field(3, ge=1, description="starts of one stage instance (a lost worker counts) before it is marked failed")
+    retry_backoff_s: float = Field(2.0, ge=0, description="first retry delay; doubles with each further attempt")
+    visibility_timeout_s: int = Field(
+        7200, gt=0, description="broker redelivers a task whose worker vanished after this long; must exceed the longest task")
 
     @field_validator("tokens")
     @classmethod

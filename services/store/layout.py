@@ -15,6 +15,24 @@ class JobLayout:
         return self.root / "spec.json"
 
     @property
+    def meta(self) -> Path:
+        """Who owns the job and when it was made (job.json; never changes after creation)."""
+        return self.root / "job.json"
+
+    @property
+    def state_dir(self) -> Path:
+        """One record per finished or failed stage instance: attempts, timings, errors."""
+        return self.root / "state"
+
+    def task_record(self, name: str) -> Path:
+        """`name` is a stage instance's file name, e.g. `render-0003` or `finalize`."""
+        return self.state_dir / f"{name}.json"
+
+    @property
+    def cancelled_marker(self) -> Path:
+        return self.state_dir / "cancelled"
+
+    @property
     def scene_dir(self) -> Path:
         """The job's own copy of the scene bundle (validated before Mitsuba sees it)."""
         return self.root / "scene"

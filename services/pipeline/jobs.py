@@ -1,0 +1,240 @@
+"""Jobs: creating one (spec checked, scene bundle checked and copied in, spec.json and
+job.json written), finding, listing and deleting them in the store.
+
+A job is a folder (DESIGN.md's layout); `job.json` says who owns it and when it was
+made, `spec.json` is the complete spec it runs with (the animation of a built-in
+scene filled in, depth limits applied), `scene/` its own copy of the bundle.
+"""
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from services.pipeline.spec import JobSpec
+from services.settings import get_settings
+from services.store.atomic import write_bytes_atomic
+from services.store.layout import JobLayout
+
+JOB_ID = re.compile(r"^[0-9a-f]{12}$")
+BUILTIN_PREFIX = "builtin:"
+
+# Mitsuba scene loading is not something to do from many request threads at once.
+_scene_check_lock = threading.Lock()
+
+
+class JobError(ValueError):
+    """A job that cannot be made; `field` names what was wrong (`spec.spp`, `bundle`, ...)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
+@dataclass(frozen=True)
+class Job:
+    id: str
+    layout: JobLayout
+    spec: JobSpec
+    owner: str
+    created: float
+
+    @property
+    def cancelled(self) -> bool:
+        return self.layout.cancelled_marker.exists()
+
+
+def new_job_id() -> str:
+    return uuid.uuid4().hex[:12]
+
+
+def store_root() -> Path:
+    return Path(get_settings().store)
+
+
+def _copy_xml_bundle(xml_path: Path, dest: Path) -> Path:
+    """Copy the scene file and the files it references (checked to stay inside its
+    folder) into `dest`, at the same relative paths; returns the copied scene file."""
+    from services.scene.bundle import check_references
+
+    document = check_references(xml_path, xml_path.parent)
+    root = document.bundle_root
+    dest.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(document.xml_path, dest / document.xml_path.name)
+    for path in document.files:
+        relative = path.relative_to(root)
+        if relative.parent == Path(".") and relative.suffix.lower() == ".xml":
+            raise JobError("bundle", f"included file {relative} sits beside {xml_path.name}; a bundle holds exactly one "
+                                     f".xml at its root, so move includes into a subfolder")
+        (dest / relative).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path, dest / relative)
+    return dest / document.xml_path.name
+
+
+def _intake_scene(scene: str | Path, layout: JobLayout):
+    """Put the scene where the render stage reads it; return a SceneSource for it."""
+    from services.scene.bundle import SceneSource, check_references, extract_zip, resolve_scene
+
+    text = str(scene)
+    if text.startswith(BUILTIN_PREFIX):
+        return resolve_scene(text)
+    path = Path(scene)
+    suffix = path.suffix.lower()
+    if suffix == ".zip":
+        xml_path = extract_zip(path, layout.scene_dir)
+    elif suffix == ".xml":
+        if not path.is_file():
+            raise JobError("bundle", f"scene file {path} does not exist")
+        xml_path = _copy_xml_bundle(path, layout.scene_dir)
+    else:
+        raise JobError("bundle", f"scene {text!r} is neither an .xml file, a .zip bundle nor builtin:NAME")
+    check_references(xml_path, layout.scene_dir)  # the copy is what workers load: check it too
+    return SceneSource(xml_path=xml_path, bundle_root=layout.scene_dir)
+
+
+def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
+    """Load the scene once to check what only Mitsuba can tell: that it loads, that
+    the animation's targets exist and can move, and the film and depth it would
+    render with against the limits. Returns the spec the job runs with."""
+    from services.scene.loader import load_scene
+
+    limits = get_settings().limits
+    with _scene_check_lock:
+        loaded = load_scene(source)
+    data = spec.model_dump()
+    data["scene"] = scene_label
+    animation = spec.animation or loaded.default_animation
+    if animation is not None:
+        try:
+            loaded.check_animation(animation)
+        except ValueError as error:
+            raise JobError("spec.animation", str(error)) from None
+        data["animation"] = animation.model_dump()
+    if spec.resolution is None and max(loaded.film_size) > limits.resolution:
+        width, height = loaded.film_size
+        raise JobError("spec.resolution", f"the scene's film is {width}x{height}, over the limit of "
+                                          f"{limits.resolution} pixels a side; pass a smaller resolution")
+    if spec.max_depth is None:
+        depth = int(loaded.integrator_settings.get("max_depth", -1))
+        if depth < 0 or depth > limits.max_depth:
+            data["max_depth"] = limits.max_depth  # an unbounded or too deep scene renders at the limit
+    try:
+        return JobSpec.model_validate(data)
+    except ValidationError as error:  # frames past the end of the scene's own animation
+        raise JobError("spec.frames", "; ".join(e["msg"].removeprefix("Value error, ") for e in error.errors())) from None
+
+
+def create_job(
+    spec: JobSpec,
+    scene: str | Path | None = None,
+    *,
+    root: Path | None = None,
+    owner: str = "local",
+    job_id: str | None = None,
+) -> Job:
+    """Make a job folder ready to run: `root` (default: a new folder in the store).
+
+    `scene` is builtin:NAME (else `spec.scene`), an .xml file whose folder is its
+    bundle, or a .zip with one .xml at its root. Raises JobError naming the field
+    (spec.*, bundle) for anything the job could not run with. A `root` that already
+    holds the same job is returned as is, so `pathfarm run` resumes."""
+    from services.scene.bundle import SceneError
+
+    scene = scene if scene is not None else spec.scene
+    if scene is None:
+        raise JobError("spec.scene", "no scene: upload a bundle or give scene as builtin:NAME")
+    try:
+        spec.check_limits(get_settings().limits)
+    except ValueError as error:
+        field = str(error).split()[0]
+        raise JobError(f"spec.{field if field in JobSpec.model_fields else 'frames'}", str(error)) from None
+
+    job_id = job_id or new_job_id()
+    layout = JobLayout(Path(root) if root is not None else store_root() / job_id)
+    if layout.meta.exists():
+        existing = load_job(layout.root)
+        if existing.spec.model_dump(exclude={"scene", "animation", "max_depth"}) == spec.model_dump(
+                exclude={"scene", "animation", "max_depth"}):
+            return existing
+        raise JobError("out", f"{layout.root} already holds job {existing.id} with another spec; "
+                              "use a new folder or delete that one")
+    created_root = not layout.root.exists()
+    layout.root.mkdir(parents=True, exist_ok=True)
+    try:
+        source = _intake_scene(scene, layout)
+        label = str(scene) if str(scene).startswith(BUILTIN_PREFIX) else None
+        completed = _complete_spec(spec, source, label)
+        write_bytes_atomic(layout.spec, completed.model_dump_json(indent=2).encode())
+        meta = {"id": job_id, "owner": owner, "created": time.time(),
+                "scene": label or Path(str(scene)).name}
+        write_bytes_atomic(layout.meta, json.dumps(meta, indent=2).encode())
+    except SceneError as error:
+        _discard(layout, created_root)
+        raise JobError("bundle", str(error)) from None
+    except BaseException:
+        _discard(layout, created_root)
+        raise
+    return Job(job_id, layout, completed, owner, meta["created"])
+
+
+def _discard(layout: JobLayout, created_root: bool) -> None:
+    if created_root:
+        shutil.rmtree(layout.root, ignore_errors=True)
+    else:
+        shutil.rmtree(layout.scene_dir, ignore_errors=True)
+
+
+def load_job(root: Path) -> Job:
+    layout = JobLayout(Path(root))
+    meta = json.loads(layout.meta.read_text())
+    spec = JobSpec.model_validate_json(layout.spec.read_bytes())
+    return Job(meta["id"], layout, spec, meta["owner"], meta["created"])
+
+
+def find_job(job_id: str, store: Path | None = None) -> Job | None:
+    """The job with this id in the store, or None (also for ids that are not ids)."""
+    if not JOB_ID.match(job_id):
+        return None
+    root = (store or store_root()) / job_id
+    try:
+        return load_job(root)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+
+
+def iter_jobs(store: Path | None = None) -> Iterator[Job]:
+    """Every complete job in the store, newest first."""
+    folder = store or store_root()
+    if not folder.is_dir():
+        return
+    jobs = []
+    for child in folder.iterdir():
+        if JOB_ID.match(child.name):
+            try:
+                jobs.append(load_job(child))
+            except (FileNotFoundError, NotADirectoryError, ValueError):
+                continue  # being created or deleted right now
+    yield from sorted(jobs, key=lambda job: job.created, reverse=True)
+
+
+def mark_cancelled(job: Job) -> None:
+    write_bytes_atomic(job.layout.cancelled_marker, f"{time.time()}\n".encode())
+
+
+def clear_cancelled(job: Job) -> None:
+    job.layout.cancelled_marker.unlink(missing_ok=True)
+
+
+def delete_job(job: Job) -> None:
+    """Remove the job's folder. Renamed first, so readers never see half of it."""
+    doomed = job.layout.root.with_name(f".deleted-{job.layout.root.name}-{uuid.uuid4().hex[:6]}")
+    job.layout.root.rename(doomed)
+    shutil.rmtree(doomed, ignore_errors=True)
