@@ -1,0 +1,99 @@
+"""The render EXR as the flow and filter stages read it (DESIGN.md, "Frame file").
+
+A frame names its components (attribute `components`, `residual` last) and which of
+them are diffuse (`diffuse_components`); a diffuse component is also stored as
+albedo × irradiance. Motion layers are optional: a render without path-space motion
+simply has no `<c>.motion`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from services.store.exr import read_exr
+
+RESIDUAL = "residual"
+
+
+def _names(attributes: dict[str, str], key: str) -> list[str]:
+    return [name.strip() for name in attributes.get(key, "").split(",") if name.strip()]
+
+
+@dataclass
+class RenderFrame:
+    path: Path
+    layers: dict[str, np.ndarray]
+    attributes: dict[str, str]
+    components: list[str]
+    diffuse_components: list[str]
+
+    @classmethod
+    def read(cls, path: Path) -> "RenderFrame":
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"render frame {path} does not exist")
+        layers, attributes = read_exr(path)
+        return cls.from_layers(layers, attributes, path)
+
+    @classmethod
+    def from_layers(cls, layers: dict[str, np.ndarray], attributes: dict[str, str],
+                    path: Path = Path("<memory>")) -> "RenderFrame":
+        components = _names(attributes, "components")
+        if not components:
+            raise ValueError(f"{path}: the attribute 'components' is missing or empty")
+        diffuse = _names(attributes, "diffuse_components")
+        unknown = [c for c in diffuse if c not in components]
+        if unknown:
+            raise ValueError(f"{path}: diffuse_components {unknown} are not among components {components}")
+        required = ["color"]
+        for c in components:
+            required += [c, f"{c}.var"]
+        for c in diffuse:
+            required += [f"{c}.albedo", f"{c}.irradiance", f"{c}.irradiance.var"]
+        missing = [name for name in required if name not in layers]
+        if missing:
+            raise ValueError(f"{path}: layers {missing} are missing")
+        return cls(path, layers, attributes, components, diffuse)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.layers["color"].shape[:2]
+
+    @property
+    def index(self) -> int | None:
+        frame = self.attributes.get("frame")
+        return int(frame) if frame not in (None, "") else None
+
+    def is_diffuse(self, component: str) -> bool:
+        return component in self.diffuse_components
+
+    def filtered_signal(self, component: str) -> tuple[np.ndarray, np.ndarray]:
+        """What the flow and the filter work on: the irradiance of a diffuse
+        component (smooth; the albedo texture is multiplied back afterwards), the
+        component itself otherwise. Returns (value, variance of the mean)."""
+        if self.is_diffuse(component):
+            return self.layers[f"{component}.irradiance"], self.layers[f"{component}.irradiance.var"]
+        return self.layers[component], self.layers[f"{component}.var"]
+
+    def motion(self, component: str, direction: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """The renderer's motion of `component` to frame t+1 ('next') or t-1 ('prev')
+        and its validity mask, or None when the render carries no such motion."""
+        suffix = {"next": "motion", "prev": "motion_prev"}[direction]
+        vectors = self.layers.get(f"{component}.{suffix}")
+        if vectors is None:
+            return None
+        valid = self.layers.get(f"{component}.{suffix}_valid")
+        if valid is None:
+            valid = np.ones(vectors.shape[:2] + (1,), np.float32)
+        return vectors, valid[..., 0]
+
+    def flowed_components(self) -> list[str]:
+        """The components the flow stage estimates image motion for: the irradiance
+        of every diffuse component and the residual (seed-notes §3), plus any other
+        component for which the render has no motion of its own (reflection and
+        transmission before path-space motion exists): the apparent motion of that
+        very image is a sounder stand-in than the motion of some other component."""
+        return [c for c in self.components
+                if self.is_diffuse(c) or c == RESIDUAL or f"{c}.motion" not in self.layers]

@@ -1,0 +1,72 @@
+"""flow(t, t+1): image-based motion for the components that have no motion of their
+own from the renderer (DESIGN.md, "Stages and their data"), written to flow/TTTT.exr.
+
+Layers per flowed component c (for a diffuse component, the flow of its irradiance):
+`c.flow_fwd` (t -> t+1, at the pixels of t), `c.flow_bwd` (t+1 -> t, at the pixels of
+t+1), and their forward-backward consistency masks `c.flow_fwd_valid`,
+`c.flow_bwd_valid` (1 valid, 0 occluded).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from services.flow.estimate import CAUSTIC_SMOOTHNESS, FlowParams, flow_between
+from services.flow.inputs import RenderFrame
+from services.store.exr import write_exr
+from services.store.layout import JobLayout
+
+CAUSTIC_CARRIER = "diffuse_indirect"
+SPECULAR_COMPONENTS = ("reflection", "transmission")
+
+
+def smoothness_for(component: str, frame: RenderFrame, params: FlowParams) -> float:
+    """λ of seed-notes §3: 0.25 for indirect irradiance that carries caustics. Caustics
+    need a specular surface between light and diffuse receiver, so a scene whose
+    decomposition has a reflection or transmission component is taken to have them."""
+    if component == CAUSTIC_CARRIER and any(c in frame.components for c in SPECULAR_COMPONENTS):
+        return CAUSTIC_SMOOTHNESS
+    return params.smoothness
+
+
+def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams = FlowParams()
+                ) -> tuple[dict, dict[str, str]]:
+    """The flow layers and attributes between two render frames."""
+    if frame_t.shape != frame_t1.shape:
+        raise ValueError(f"frames {frame_t.path} and {frame_t1.path} differ in size: {frame_t.shape} vs {frame_t1.shape}")
+    if frame_t.components != frame_t1.components:
+        raise ValueError(f"frames {frame_t.path} and {frame_t1.path} have different components: "
+                         f"{frame_t.components} vs {frame_t1.components}")
+    layers, attributes = {}, {}
+    flowed = frame_t.flowed_components()
+    started = time.perf_counter()
+    for c in flowed:
+        image_t, var_t = frame_t.filtered_signal(c)
+        image_t1, var_t1 = frame_t1.filtered_signal(c)
+        component_params = replace(params, smoothness=smoothness_for(c, frame_t, params))
+        result = flow_between(image_t, image_t1, var_t, var_t1, component_params)
+        layers[f"{c}.flow_fwd"] = result.forward
+        layers[f"{c}.flow_bwd"] = result.backward
+        layers[f"{c}.flow_fwd_valid"] = result.forward_valid
+        layers[f"{c}.flow_bwd_valid"] = result.backward_valid
+        attributes[f"flow.{c}.source"] = "irradiance" if frame_t.is_diffuse(c) else "color"
+        attributes[f"flow.{c}.smoothness"] = f"{component_params.smoothness:g}"
+        attributes[f"flow.{c}.presmooth_sigma"] = f"{result.presmooth_sigma:.3f}"
+        attributes[f"flow.{c}.fwd_valid_fraction"] = f"{float(result.forward_valid.mean()):.4f}"
+    attributes["flowed_components"] = ",".join(flowed)
+    attributes["flow_seconds"] = f"{time.perf_counter() - started:.4f}"
+    return layers, attributes
+
+
+def flow_pair(layout: JobLayout, t: int, params: FlowParams = FlowParams()) -> Path:
+    """Read render t and t+1, write flow/TTTT.exr; returns its path."""
+    frame_t = RenderFrame.read(layout.render(t))
+    frame_t1 = RenderFrame.read(layout.render(t + 1))
+    layers, attributes = flow_frames(frame_t, frame_t1, params)
+    attributes.update({"frame": str(t), "frame_next": str(t + 1)})
+    if not layers:
+        raise ValueError(f"{layout.render(t)} has no component to flow")
+    out = layout.flow(t)
+    write_exr(out, layers, attributes)
+    return out

@@ -1,0 +1,70 @@
+"""Bilinear warping by a motion field: the neighbour frame seen from frame t.
+
+`warp(image, motion)[p] = image(p + motion(p))`, with the border replicated, plus
+whether p + motion(p) lies inside the image. Warping a noisy image blends up to four
+independent pixels with weights w_i, so the variance of the warped value is
+Σ w_i² Var_i, less than the plain interpolation of the variances; the filter's
+variance-cancelling distance needs the right one.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+
+@njit(inline="always", cache=True)
+def _taps(position: float, size: int):
+    """Left tap index, right tap index and the right tap's weight, border replicated."""
+    if not np.isfinite(position):
+        position = 0.0
+    position = min(max(position, 0.0), size - 1.0)
+    left = min(int(np.floor(position)), size - 1)
+    right = min(left + 1, size - 1)
+    return left, right, position - left
+
+
+@njit(parallel=True, fastmath=False, cache=True)
+def _warp(image, variance, motion, with_variance):
+    height, width, channels = image.shape
+    warped = np.empty((height, width, channels), np.float32)
+    warped_variance = np.empty((height, width, channels) if with_variance else (1, 1, channels), np.float32)
+    inside = np.empty((height, width), np.bool_)
+    for y in prange(height):
+        for x in range(width):
+            target_x = x + motion[y, x, 0]
+            target_y = y + motion[y, x, 1]
+            inside[y, x] = 0.0 <= target_x <= width - 1 and 0.0 <= target_y <= height - 1
+            x0, x1, wx = _taps(target_x, width)
+            y0, y1, wy = _taps(target_y, height)
+            w00 = (1 - wx) * (1 - wy)
+            w01 = wx * (1 - wy)
+            w10 = (1 - wx) * wy
+            w11 = wx * wy
+            for c in range(channels):
+                warped[y, x, c] = (w00 * image[y0, x0, c] + w01 * image[y0, x1, c]
+                                   + w10 * image[y1, x0, c] + w11 * image[y1, x1, c])
+                if with_variance:
+                    warped_variance[y, x, c] = (w00 * w00 * variance[y0, x0, c] + w01 * w01 * variance[y0, x1, c]
+                                                + w10 * w10 * variance[y1, x0, c] + w11 * w11 * variance[y1, x1, c])
+    return warped, warped_variance, inside
+
+
+def _as_hwc(array: np.ndarray) -> np.ndarray:
+    array = np.ascontiguousarray(array, np.float32)
+    return array[:, :, None] if array.ndim == 2 else array
+
+
+def warp(image: np.ndarray, motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(image(p + motion(p)) as (H, W, C), inside mask (H, W))."""
+    image = _as_hwc(image)
+    warped, _, inside = _warp(image, image[:1, :1], np.ascontiguousarray(motion, np.float32), False)
+    return warped, inside
+
+
+def warp_with_variance(image: np.ndarray, variance: np.ndarray, motion: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(warped image, Σ w_i² Var_i, inside mask)."""
+    image, variance = _as_hwc(image), _as_hwc(variance)
+    if image.shape != variance.shape:
+        raise ValueError(f"image {image.shape} and variance {variance.shape} differ in shape")
+    return _warp(image, variance, np.ascontiguousarray(motion, np.float32), True)

@@ -1,0 +1,137 @@
+"""Flow stage: endpoint error on synthetic pairs with known motion, occlusion masks,
+HDR handling, tiny images, and the flow/TTTT.exr layout."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.flow import FlowParams, flow_between, flow_pair
+from services.flow.estimate import log_grey, presmooth_sigma
+from services.quality.synthetic import MovingTexture, SyntheticScene, endpoint_error
+from services.store.exr import read_exr, write_exr
+from services.store.layout import JobLayout
+
+BORDER = 12  # motion near the edges partly leaves the image
+
+
+@pytest.mark.parametrize("shift,rotation,bound", [((0.37, -0.61), 0.6, 0.1), ((0.3, 0.45), 0.0, 0.1),
+                                                  ((-1.7, 2.2), 1.5, 0.15)])  # up to 4 px
+def test_subpixel_shift_and_rotation_is_recovered(shift, rotation, bound):
+    texture = MovingTexture(192, 224, shift=shift, rotation_deg=rotation)
+    result = flow_between(texture.frame(0), texture.frame(1))
+    assert result.forward.shape == (192, 224, 2) and result.forward.dtype == np.float32
+    assert endpoint_error(result.forward, texture.forward_motion(), BORDER) < bound
+    assert endpoint_error(result.backward, texture.backward_motion(), BORDER) < bound
+    # Without occlusions nearly every pixel passes the forward-backward check.
+    assert result.forward_valid[BORDER:-BORDER, BORDER:-BORDER].mean() > 0.97
+    assert result.backward_valid[BORDER:-BORDER, BORDER:-BORDER].mean() > 0.97
+
+
+def test_flow_does_not_depend_on_exposure_and_keeps_highlights():
+    texture = MovingTexture(128, 128, dynamic_range=12.0)  # e^12: highlights 1.6e5x the shadows
+    frame_0, frame_1 = texture.frame(0), texture.frame(1)
+    dim = flow_between(frame_0, frame_1)
+    bright = flow_between(frame_0 * 1e4, frame_1 * 1e4)
+    assert endpoint_error(bright.forward, texture.forward_motion(), BORDER) < 0.1
+    assert np.abs(bright.forward - dim.forward).max() < 1e-2
+    grey_0, grey_1, _ = log_grey(frame_0, frame_1)
+    # No clamp: the brightest pixels are still distinct values above the 0..255 range.
+    assert grey_0.max() > 255 and len(np.unique(grey_0[grey_0 > 255])) > 10
+
+
+def test_occlusion_mask_marks_pixels_that_get_covered():
+    height, width, speed = 96, 96, 6
+    background = MovingTexture(height, width, shift=(0, 0), rotation_deg=0, seed=3).frame(0)
+    square = MovingTexture(height, width, shift=(speed, 0), rotation_deg=0, seed=4, dynamic_range=3)
+    frames = []
+    for step in (0, 1):
+        image = background.copy()
+        left = 30 + speed * step
+        image[30:66, left:left + 30] = square.frame(step)[30:66, left:left + 30] * 4
+        frames.append(image)
+    result = flow_between(*frames)
+    # Background columns 60..65 are covered at t+1; the smoothness term smears the
+    # square's motion a few pixels either side, and the round trip catches that band.
+    occlusion_band = result.forward_valid[34:62, 58:74]
+    background_far = result.forward_valid[75:90, 10:85]
+    assert occlusion_band.mean() < 0.5
+    assert background_far.mean() > 0.95
+    inside_square = result.forward[36:60, 36:54]
+    assert np.abs(inside_square[..., 0] - speed).mean() < 0.2
+
+
+def test_noise_sets_presmoothing_and_flow_stays_close():
+    texture = MovingTexture(160, 160)
+    rng = np.random.default_rng(5)
+    clean = [texture.frame(0), texture.frame(1)]
+    variance = [(0.1 * f) ** 2 for f in clean]
+    noisy = [f + np.sqrt(v) * rng.standard_normal(f.shape).astype(np.float32) for f, v in zip(clean, variance)]
+    _, _, noise = log_grey(*noisy, *variance)
+    assert presmooth_sigma(0.0, FlowParams()) == 0.0
+    assert 0 < presmooth_sigma(noise, FlowParams()) <= FlowParams().max_presmooth_sigma
+    result = flow_between(*noisy, *variance)
+    assert result.presmooth_sigma > 0
+    assert endpoint_error(result.forward, texture.forward_motion(), BORDER) < 0.15
+
+
+@pytest.mark.parametrize("height,width", [(1, 1), (2, 3), (3, 2), (9, 40)])
+def test_tiny_images_give_finite_flow_of_the_right_size(height, width):
+    rng = np.random.default_rng(0)
+    frame_0 = rng.uniform(0, 2, (height, width, 3)).astype(np.float32)
+    result = flow_between(frame_0, frame_0.copy())
+    for array in (result.forward, result.backward):
+        assert array.shape == (height, width, 2) and np.isfinite(array).all()
+    assert result.forward_valid.shape == (height, width)
+
+
+def test_black_and_constant_images_have_zero_flow():
+    black = np.zeros((32, 32, 3), np.float32)
+    result = flow_between(black, black)
+    assert np.all(result.forward == 0) and np.all(result.backward == 0)
+
+
+def _write_render(layout: JobLayout, scene: SyntheticScene, t: int, spp: int = 4096):
+    layers, attributes = scene.noisy(t, spp)
+    write_exr(layout.render(t), layers, attributes)
+
+
+def test_flow_pair_writes_the_flow_file(tmp_path):
+    layout = JobLayout(tmp_path)
+    scene = SyntheticScene(64, 80, shift=(0.6, -0.3), rotation_deg=0.0)
+    for t in (0, 1):
+        _write_render(layout, scene, t)
+    path = flow_pair(layout, 0)
+    assert path == layout.flow(0)
+    layers, attributes = read_exr(path)
+    # No path-space motion in these renders, so reflection, transmission and emission
+    # are flowed on their own images too.
+    flowed = attributes["flowed_components"].split(",")
+    assert flowed == list(scene.components)
+    for c in flowed:
+        assert layers[f"{c}.flow_fwd"].shape == (64, 80, 2)
+        assert layers[f"{c}.flow_bwd"].shape == (64, 80, 2)
+        assert layers[f"{c}.flow_fwd_valid"].shape == (64, 80, 1)
+        assert set(np.unique(layers[f"{c}.flow_bwd_valid"])) <= {0.0, 1.0}
+    assert attributes["flow.diffuse_direct.source"] == "irradiance"
+    assert attributes["flow.residual.source"] == "color"
+    # The scene has reflection and transmission, so indirect irradiance may carry caustics.
+    assert attributes["flow.diffuse_indirect.smoothness"] == "0.25"
+    assert attributes["flow.diffuse_direct.smoothness"] == "0.75"
+    truth = scene._signal["diffuse_direct"].forward_motion()
+    assert endpoint_error(layers["diffuse_direct.flow_fwd"], truth, 8) < 0.2
+
+
+def test_components_with_render_motion_are_not_flowed(tmp_path):
+    layout = JobLayout(tmp_path)
+    scene = SyntheticScene(48, 48, with_motion=True)
+    for t in (0, 1):
+        _write_render(layout, scene, t)
+    _, attributes = read_exr(flow_pair(layout, 0))
+    assert attributes["flowed_components"] == "diffuse_direct,diffuse_indirect,residual"
+
+
+def test_flow_pair_names_a_missing_frame(tmp_path):
+    layout = JobLayout(tmp_path)
+    _write_render(layout, SyntheticScene(16, 16), 0)
+    with pytest.raises(FileNotFoundError, match="0001.exr"):
+        flow_pair(layout, 0)
