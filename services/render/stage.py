@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-import drjit as dr
 import numpy as np
 
 from services.mitsuba_env import mitsuba
@@ -158,7 +157,10 @@ def render_aovs(prepared: PreparedScene, spp: int, seed: int) -> dict[str, np.nd
 
 
 def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
-    """Render frame t of the job into `render/TTTT.exr` and return its path."""
+    """Render frame t of the job into `render/TTTT.exr` and return its path.
+
+    The file holds no timings, so the same job, frame and spp give the same bytes;
+    `PreparedScene.load_seconds` and `LoadedScene.frame_update_seconds` have them."""
     if t not in spec.frame_range:
         raise ValueError(f"frame {t} is outside the job's frames {spec.frame_range.start}:{spec.frame_range.stop}")
     prepared = prepare_scene(scene_argument(layout, spec), spec)
@@ -166,10 +168,7 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
     seed = frame_seed(layout.root.name, t)
 
     loaded.set_frame(prepared.animation, t)
-    started = time.perf_counter()
     aovs = render_aovs(prepared, spec.spp, seed)
-    dr.sync_thread()
-    render_seconds = time.perf_counter() - started
 
     skip_zero = set() if analysis.residual_nonzero else {"residual"}
     layers, written = frame_layers(aovs, prepared.plan, spec.spp, skip_zero)
@@ -183,9 +182,6 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
         "diffuse_components": ",".join(c for c in analysis.diffuse_components if c in written),
         "specular_components": ",".join(c for c in analysis.specular_components if c in written),
         "analysis": json.dumps(analysis.to_dict()),
-        "render_seconds": f"{render_seconds:.6f}",
-        "frame_update_seconds": f"{loaded.frame_update_seconds[-1]:.6f}",
-        "scene_load_seconds": f"{prepared.load_seconds:.6f}",
     }
     path = layout.render(t)
     write_exr(path, layers, attributes)

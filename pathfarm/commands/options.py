@@ -1,0 +1,76 @@
+"""Options shared by `render`, `run` and `submit`: SCENE and what to render of it."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+from pydantic import ValidationError
+
+from services.pipeline.spec import DEFAULT_SPP, FilterSpec, JobSpec
+from services.scene.animation import AnimationSpec
+from services.scene.bundle import BUILTIN_PREFIX
+
+SceneArgument = typer.Argument(..., help="a Mitsuba 3 .xml (its folder is the bundle), a .zip bundle, or builtin:NAME")
+AnimationOption = typer.Option(None, "--animation", help="animation spec (JSON, DESIGN.md); default: the builtin's own")
+FramesOption = typer.Option(None, "--frames", help="start:stop, stop exclusive; default: the whole animation")
+SppOption = typer.Option(DEFAULT_SPP, "--spp", min=1, help="samples per pixel")
+WidthOption = typer.Option(None, "--width", min=1, help="film width in pixels (with --height)")
+HeightOption = typer.Option(None, "--height", min=1, help="film height in pixels (with --width)")
+OutOption = typer.Option(..., "--out", help="the job folder (created if missing)")
+
+
+def fail(message: str) -> "typer.Exit":
+    """Print a one-line error (no traceback) and leave with status 2."""
+    typer.secho(f"error: {message}", err=True, fg=typer.colors.RED)
+    return typer.Exit(2)
+
+
+def validation_message(error: ValidationError) -> str:
+    parts = []
+    for item in error.errors():
+        where = ".".join(str(p) for p in item["loc"]) or "spec"
+        parts.append(f"{where}: {item['msg']}")
+    return "; ".join(parts)
+
+
+def load_animation(path: Optional[Path]) -> Optional[AnimationSpec]:
+    if path is None:
+        return None
+    try:
+        return AnimationSpec.model_validate(json.loads(Path(path).read_text()))
+    except FileNotFoundError:
+        raise fail(f"animation file {path} does not exist") from None
+    except json.JSONDecodeError as e:
+        raise fail(f"animation file {path} is not JSON: {e}") from None
+    except ValidationError as e:
+        raise fail(f"animation file {path}: {validation_message(e)}") from None
+
+
+def job_spec_from_options(scene: str, animation: Optional[Path], frames: Optional[str], spp: int,
+                          width: Optional[int], height: Optional[int], filter_method: Optional[str] = None) -> JobSpec:
+    """A validated JobSpec, or a clean exit naming the bad option."""
+    if (width is None) != (height is None):
+        raise fail("give --width and --height together")
+    animation_spec = load_animation(animation)
+    if animation_spec is None and scene.startswith(BUILTIN_PREFIX):
+        from services.scene.builtin import builtin_names, builtin_scene
+
+        name = scene[len(BUILTIN_PREFIX):]
+        if name not in builtin_names():
+            raise fail(f"unknown built-in scene {scene!r}; built-ins: {', '.join(BUILTIN_PREFIX + n for n in builtin_names())}")
+        animation_spec = builtin_scene(name)[1]
+    fields = {
+        "scene": scene if scene.startswith(BUILTIN_PREFIX) else None,
+        "animation": animation_spec,
+        "frames": frames,
+        "spp": spp,
+        "resolution": (width, height) if width else None,
+    }
+    if filter_method is not None:
+        fields["filter"] = FilterSpec(method=filter_method)
+    try:
+        return JobSpec.model_validate(fields)
+    except ValidationError as e:
+        raise fail(validation_message(e)) from None
