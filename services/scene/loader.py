@@ -121,6 +121,8 @@ class LoadedScene:
         animated = {track.target for track in animation.tracks} if animation is not None else set()
         for target in sorted((animated | self._moved) - {SENSOR_TARGET}):
             matrix = self.object_transform(animation, target, t)
+            if target not in self._moved and _is_identity(matrix):
+                continue  # already as loaded
             self._place_shape(self._animatables[target], matrix)
             if _is_identity(matrix):
                 self._moved.discard(target)
@@ -411,3 +413,19 @@ def _index_scene(loaded: LoadedScene, mi) -> None:
             loaded._fixed_ids[shape_id] = repr(shape).split("[", 1)[0]
             continue
         loaded.object_ids.add(shape_id)
+    _canonicalize(loaded)
+
+
+def _canonicalize(loaded: LoadedScene) -> None:
+    """Write every animatable transform back once, so "as loaded" is the state a
+    restored frame returns to bit for bit. (A sphere recomputes its centre and radius
+    from `to_world` when it changes, which differs in the last bit from the values it
+    was built with; without this, frame 0 would depend on which frames ran before.)
+    Meshes need nothing: writing their vertices and normals back restores them exactly."""
+    mi = mitsuba()
+    for shape in loaded._animatables.values():
+        if shape.kind == "transform":
+            loaded._capture(shape)
+            loaded.params[shape.key] = _as_transform(mi, loaded.params[shape.key], shape.loaded)
+    loaded.params[loaded._sensor_key] = _as_transform(mi, loaded.params[loaded._sensor_key], loaded._sensor_loaded)
+    loaded.params.update()

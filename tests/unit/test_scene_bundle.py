@@ -1,0 +1,276 @@
+"""Scene bundle intake: zips and XML references that leave the bundle, are missing or
+malformed are rejected with a SceneError naming the problem; valid bundles load."""
+from __future__ import annotations
+
+import shutil
+import stat
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.scene.bundle import SceneError, check_references, extract_zip, resolve_scene
+from services.scene.loader import load_scene
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "scenes" / "cornell-xml"
+
+SENSOR = """
+    <sensor type="perspective">
+        <transform name="to_world"><lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>
+        <film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="8"/></film>
+    </sensor>"""
+
+
+def write_scene(folder: Path, body: str, name: str = "scene.xml") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    path.write_text(f'<scene version="3.0.0">{SENSOR}\n{body}\n</scene>\n')
+    return path
+
+
+def obj_shape(filename: str) -> str:
+    return f'<shape type="obj" id="thing"><string name="filename" value="{filename}"/></shape>'
+
+
+def make_zip(path: Path, entries: dict[str, bytes], symlinks: dict[str, str] = {}) -> Path:
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in entries.items():
+            archive.writestr(zipfile.ZipInfo(name), data)
+        for name, target in symlinks.items():
+            info = zipfile.ZipInfo(name)
+            info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            archive.writestr(info, target)
+    return path
+
+
+def scene_xml_bytes() -> bytes:
+    return (DATA / "scene.xml").read_bytes()
+
+
+# --- zips ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("entries, symlinks, expected", [
+    ({"scene.xml": b"<scene/>", "../evil": b"x"}, {}, "'../evil' contains '..'"),
+    ({"scene.xml": b"<scene/>", "meshes/../../evil": b"x"}, {}, "contains '..'"),
+    ({"scene.xml": b"<scene/>", "/etc/evil": b"x"}, {}, "'/etc/evil' is an absolute path"),
+    ({"scene.xml": b"<scene/>", "C:/evil": b"x"}, {}, "is an absolute path"),
+    ({"scene.xml": b"<scene/>"}, {"mesh.obj": "/etc/passwd"}, "'mesh.obj' is a symbolic link"),
+    ({"a.xml": b"<scene/>", "b.xml": b"<scene/>"}, {}, "exactly one .xml at its root; found ['a.xml', 'b.xml']"),
+    ({"mesh.obj": b"v 0 0 0"}, {}, "exactly one .xml at its root; found none"),
+    ({"inner/scene.xml": b"<scene/>"}, {}, "subfolders: ['inner/scene.xml']"),
+])
+def test_bad_zip_entries_are_rejected_naming_the_entry(tmp_path, entries, symlinks, expected):
+    archive = make_zip(tmp_path / "bundle.zip", entries, symlinks)
+    with pytest.raises(SceneError) as error:
+        extract_zip(archive, tmp_path / "out")
+    assert expected in str(error.value)
+    assert not (tmp_path / "out").exists(), "nothing is left behind after a rejected bundle"
+    assert not (tmp_path / "evil").exists() and not (tmp_path.parent / "evil").exists()
+
+
+def test_zip_over_the_size_limit_is_rejected_even_when_headers_lie(tmp_path):
+    archive = make_zip(tmp_path / "big.zip", {"scene.xml": b"<scene/>", "data.bin": b"\0" * 5000})
+    with pytest.raises(SceneError, match="more than the limit of 4096 bytes"):
+        extract_zip(archive, tmp_path / "out", max_total_bytes=4096)
+    # Shrink the declared size in both headers: the count while extracting still stops it.
+    raw = bytearray(archive.read_bytes())
+    for offset in (i for i in range(len(raw) - 4) if raw[i:i + 4] in (b"PK\x03\x04", b"PK\x01\x02")):
+        size_at = offset + (22 if raw[offset + 2] == 3 else 24)
+        if int.from_bytes(raw[size_at:size_at + 4], "little") == 5000:
+            raw[size_at:size_at + 4] = (100).to_bytes(4, "little")
+    archive.write_bytes(bytes(raw))
+    with pytest.raises(SceneError, match="more than the limit|corrupt"):
+        extract_zip(archive, tmp_path / "out2", max_total_bytes=4096)
+
+
+def test_not_a_zip_and_non_empty_destination_are_clear_errors(tmp_path):
+    fake = tmp_path / "fake.zip"
+    fake.write_text("hello")
+    with pytest.raises(SceneError, match="fake.zip is not a readable zip file"):
+        extract_zip(fake, tmp_path / "out")
+    archive = make_zip(tmp_path / "ok.zip", {"scene.xml": scene_xml_bytes()})
+    (tmp_path / "busy").mkdir()
+    (tmp_path / "busy" / "other").write_text("x")
+    with pytest.raises(SceneError, match="not an empty folder"):
+        extract_zip(archive, tmp_path / "busy")
+
+
+def test_valid_zip_bundle_extracts_and_loads(tmp_path):
+    entries = {
+        "scene.xml": scene_xml_bytes(),
+        "parts/materials.xml": (DATA / "parts" / "materials.xml").read_bytes(),
+        "meshes/": b"",
+        "parts/": b"",
+        "meshes/block.obj": (DATA / "meshes" / "block.obj").read_bytes(),
+    }
+    archive = make_zip(tmp_path / "cornell.zip", entries)
+    xml_path = extract_zip(archive, tmp_path / "bundle")
+    assert xml_path == tmp_path / "bundle" / "scene.xml"
+    assert (tmp_path / "bundle" / "meshes" / "block.obj").read_bytes() == entries["meshes/block.obj"]
+    loaded = load_scene(archive, resolution=(16, 12))
+    assert loaded.film_size == (16, 12)
+    assert {"block", "glass_ball", "sensor"} <= loaded.object_ids
+
+
+# --- references in the XML -------------------------------------------------------
+
+
+def test_the_example_bundle_passes_and_names_its_files():
+    document = check_references(DATA / "scene.xml")
+    names = sorted(p.relative_to(DATA.resolve()).as_posix() for p in document.files)
+    assert names == ["meshes/block.obj", "parts/materials.xml"]
+    # The include is inlined and references are the checked absolute paths.
+    assert document.root.find("include") is None
+    assert [b.get("id") for b in document.root.findall("bsdf")] == ["white", "red", "green", "glass"]
+    filename = document.root.find("shape[@id='block']/string[@name='filename']").get("value")
+    assert filename == str((DATA / "meshes" / "block.obj").resolve())
+    # $spp and $res were substituted from <default>.
+    assert document.root.find("sensor/sampler/integer").get("value") == "16"
+
+
+@pytest.mark.parametrize("reference, expected", [
+    ("/etc/passwd", "absolute paths are not allowed"),
+    ("../x.obj", "'..' is not allowed"),
+    ("meshes/../../x.obj", "'..' is not allowed"),
+    ("missing.obj", "file not found in the bundle"),
+    ("meshes", "not a regular file"),
+])
+def test_bad_file_references_are_rejected_with_file_line_and_attribute(tmp_path, reference, expected):
+    bundle = tmp_path / "bundle"
+    (bundle / "meshes").mkdir(parents=True)
+    (tmp_path / "x.obj").write_text("v 0 0 0\n")
+    xml_path = write_scene(bundle, obj_shape(reference))
+    with pytest.raises(SceneError) as error:
+        check_references(xml_path)
+    message = str(error.value)
+    assert expected in message
+    line = next(i for i, text in enumerate(xml_path.read_text().splitlines(), 1) if "filename" in text)
+    assert f"scene.xml line {line}" in message and repr(reference) in message
+
+
+def test_symlink_leaving_the_bundle_is_rejected_but_one_inside_is_fine(tmp_path):
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    shutil.copy(DATA / "meshes" / "block.obj", tmp_path / "outside.obj")
+    shutil.copy(DATA / "meshes" / "block.obj", bundle / "inside.obj")
+    (bundle / "escape.obj").symlink_to(tmp_path / "outside.obj")
+    (bundle / "alias.obj").symlink_to(bundle / "inside.obj")
+    (bundle / "linked_dir").symlink_to(tmp_path)
+    with pytest.raises(SceneError, match="'escape.obj'.*a symbolic link leads outside the bundle"):
+        check_references(write_scene(bundle, obj_shape("escape.obj")))
+    with pytest.raises(SceneError, match="symbolic link leads outside the bundle"):
+        check_references(write_scene(bundle, obj_shape("linked_dir/outside.obj")))
+    document = check_references(write_scene(bundle, obj_shape("alias.obj")))
+    assert document.files == [(bundle / "inside.obj").resolve()]
+
+
+def test_every_kind_of_file_reference_is_checked(tmp_path):
+    bundle = tmp_path / "bundle"
+    body = ('<bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
+            '<string name="filename" value="textures/wood.png"/></texture></bsdf>')
+    with pytest.raises(SceneError, match="'textures/wood.png'.*file not found"):
+        check_references(write_scene(bundle, body))
+    body = '<emitter type="envmap"><string name="filename" value="/tmp/sky.exr"/></emitter>'
+    with pytest.raises(SceneError, match="absolute paths"):
+        check_references(write_scene(bundle, body))
+    # A string parameter not called filename, but whose value names a file.
+    body = '<shape type="ply" id="p"><string name="source_file" value="../../secret.ply"/></shape>'
+    with pytest.raises(SceneError, match="'..' is not allowed"):
+        check_references(write_scene(bundle, body))
+    body = '<shape type="sphere"><bsdf type="conductor"><spectrum name="eta" filename="/etc/eta.spd"/></bsdf></shape>'
+    with pytest.raises(SceneError, match="<spectrum> filename='/etc/eta.spd': absolute paths"):
+        check_references(write_scene(bundle, body))
+
+
+def test_includes_are_followed_and_checked(tmp_path):
+    bundle = tmp_path / "bundle"
+    (bundle / "parts").mkdir(parents=True)
+    (tmp_path / "outside.xml").write_text('<scene version="3.0.0"/>')
+    with pytest.raises(SceneError, match="<include> filename='../outside.xml': '..' is not allowed"):
+        check_references(write_scene(bundle, '<include filename="../outside.xml"/>'))
+    (bundle / "parts" / "thing.xml").write_text('<scene version="3.0.0">\n'
+                                                '  <shape type="obj"><string name="filename" value="nope.obj"/></shape>\n'
+                                                '</scene>\n')
+    with pytest.raises(SceneError, match=r"parts/thing.xml line 2, <string> 'filename' value='nope.obj': file not found"):
+        check_references(write_scene(bundle, '<include filename="parts/thing.xml"/>'))
+    (bundle / "loop.xml").write_text('<scene version="3.0.0"><include filename="loop.xml"/></scene>')
+    with pytest.raises(SceneError, match="includes nest deeper than"):
+        check_references(write_scene(bundle, '<include filename="loop.xml"/>'))
+
+
+def test_malformed_xml_names_line_and_column(tmp_path):
+    path = tmp_path / "scene.xml"
+    path.write_text('<scene version="3.0.0">\n  <shape type="sphere">\n    <float name="radius" value="1">\n  </shape>\n</scene>\n')
+    with pytest.raises(SceneError, match=r"scene.xml is not well-formed XML: mismatched tag at line 4, column 5"):
+        check_references(path)
+    path.write_text("")
+    with pytest.raises(SceneError, match="not well-formed XML: no element found at line 1"):
+        check_references(path)
+    path.write_text('<shape type="sphere"/>')
+    with pytest.raises(SceneError, match="root element is <shape>, expected <scene>"):
+        check_references(path)
+
+
+def test_doctype_and_entities_are_refused(tmp_path):
+    path = tmp_path / "scene.xml"
+    path.write_text('<?xml version="1.0"?>\n<!DOCTYPE scene [<!ENTITY a "aaaaaaaaaa">]>\n<scene version="3.0.0">&a;</scene>')
+    with pytest.raises(SceneError, match="line 2: DOCTYPE/ENTITY declarations are not allowed"):
+        check_references(path)
+
+
+def test_unknown_plugins_elements_and_parameters_are_named(tmp_path):
+    with pytest.raises(SceneError) as error:
+        check_references(write_scene(tmp_path / "a", '<shape type="spherex" id="s"/>'))
+    assert "scene.xml line 6: unknown shape plugin type 'spherex'" in str(error.value)
+    with pytest.raises(SceneError, match="'diffuse' is a BSDF plugin, not a shape"):
+        check_references(write_scene(tmp_path / "b", '<shape type="diffuse"/>'))
+    with pytest.raises(SceneError, match="line 6: unknown element <shapes>"):
+        check_references(write_scene(tmp_path / "c", '<shapes type="sphere"/>'))
+    with pytest.raises(SceneError, match=r"uses \$radius, which no <default name='radius'> defines"):
+        check_references(write_scene(tmp_path / "d", '<shape type="sphere"><float name="radius" value="$radius"/></shape>'))
+
+
+def test_mitsuba_load_errors_are_trimmed_to_the_users_line(tmp_path):
+    body = '<shape type="sphere" id="ball">\n    <float name="radiusx" value="1"/>\n</shape>'
+    xml_path = write_scene(tmp_path, body)
+    with pytest.raises(SceneError) as error:
+        load_scene(xml_path)
+    message = str(error.value)
+    assert message.startswith("scene.xml line 6: ")
+    assert 'unreferenced property in shape plugin of type "sphere"' in message
+    assert "parser.cpp" not in message and "string (line" not in message
+    body = '<bsdf type="diffuse"><rgb name="reflectance" value="red"/></bsdf>'
+    with pytest.raises(SceneError, match=r'scene.xml line 6: could not parse RGB value "red"'):
+        load_scene(write_scene(tmp_path / "rgb", body))
+
+
+def test_scene_argument_forms(tmp_path):
+    assert resolve_scene("builtin:studio").builtin_name == "studio"
+    with pytest.raises(SceneError, match="unknown built-in scene 'builtin:nope'; built-ins: builtin:cornell-glass"):
+        resolve_scene("builtin:nope")
+    with pytest.raises(SceneError, match="does not exist"):
+        resolve_scene(tmp_path / "absent.xml")
+    (tmp_path / "scene.obj").write_text("v 0 0 0")
+    with pytest.raises(SceneError, match="neither an .xml file, a .zip bundle nor builtin:NAME"):
+        resolve_scene(tmp_path / "scene.obj")
+    source = resolve_scene(DATA / "scene.xml")
+    assert source.bundle_root == DATA and not source.is_builtin
+
+
+def test_a_scene_without_sensor_is_refused(tmp_path):
+    path = tmp_path / "scene.xml"
+    path.write_text('<scene version="3.0.0"><shape type="sphere"/></scene>')
+    with pytest.raises(SceneError, match="the scene has no <sensor>"):
+        load_scene(path)
+
+
+def test_valid_xml_bundle_renders(tmp_path):
+    from services.mitsuba_env import mitsuba
+
+    mi = mitsuba()
+    loaded = load_scene(DATA / "scene.xml", resolution=(16, 12))
+    image = np.array(mi.render(loaded.scene, spp=4, seed=1))
+    assert image.shape == (12, 16, 3)
+    assert np.isfinite(image).all() and image.mean() > 0.05
