@@ -43,8 +43,11 @@ VALUE_TAGS = {
 STRUCTURE_TAGS = {"scene", "include", "default", "ref", "alias", "path"}
 KNOWN_TAGS = set(PLUGIN_TAGS) | VALUE_TAGS | STRUCTURE_TAGS
 
-# A <string> whose value ends in one of these names a file, whatever its parameter name.
-FILE_SUFFIX = re.compile(r"\.[A-Za-z][A-Za-z0-9]{0,9}$")
+# A <string> whose value ends in one of these names a file, whatever its parameter name
+# (plugins call theirs filename, but not all do).
+FILE_SUFFIX = re.compile(
+    r"\.(obj|ply|serialized|stl|mtl|exr|hdr|rgbe|pfm|png|jpe?g|bmp|tga|ppm|pgm|tiff?|vol|spd|csv|npy|npz|bin|raw"
+    r"|xml|txt|gz|zip)$", re.IGNORECASE)
 SUBSTITUTION = re.compile(r"\$([A-Za-z_][A-Za-z0-9_]*)")
 
 
