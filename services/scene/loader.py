@@ -119,8 +119,13 @@ class LoadedScene:
         if animation is not None:
             self.check_animation(animation)
         animated = {track.target for track in animation.tracks} if animation is not None else set()
-        for target in sorted((animated | self._moved) - {SENSOR_TARGET}):
-            matrix = self.object_transform(animation, target, t)
+        # Evaluate everything first, so a bad frame leaves the scene as it was.
+        shapes = {target: self.object_transform(animation, target, t)
+                  for target in sorted((animated | self._moved) - {SENSOR_TARGET})}
+        camera = None
+        if SENSOR_TARGET in animated or SENSOR_TARGET in self._moved:
+            camera = self.sensor_to_world(animation, t)
+        for target, matrix in shapes.items():
             if target not in self._moved and _is_identity(matrix):
                 continue  # already as loaded
             self._place_shape(self._animatables[target], matrix)
@@ -128,10 +133,9 @@ class LoadedScene:
                 self._moved.discard(target)
             else:
                 self._moved.add(target)
-        if SENSOR_TARGET in animated or SENSOR_TARGET in self._moved:
-            to_world = self.sensor_to_world(animation, t)
-            self.params[self._sensor_key] = _as_transform(mi, self.params[self._sensor_key], to_world)
-            if np.array_equal(to_world, self._sensor_loaded):
+        if camera is not None:
+            self.params[self._sensor_key] = _as_transform(mi, self.params[self._sensor_key], camera)
+            if np.array_equal(camera, self._sensor_loaded):
                 self._moved.discard(SENSOR_TARGET)
             else:
                 self._moved.add(SENSOR_TARGET)

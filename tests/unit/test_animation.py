@@ -260,3 +260,18 @@ def test_frame_zero_with_identity_keys_is_the_scene_as_loaded():
     np.testing.assert_array_equal(vertices(loaded, "plastic_block"), before_vertices)
     np.testing.assert_array_equal(np.array(loaded.params["glass_ball.to_world"].matrix), before_ball)
     np.testing.assert_array_equal(np.array(mi.render(loaded.scene, spp=2, seed=3)), as_loaded)
+
+
+def test_a_frame_that_cannot_be_evaluated_leaves_the_scene_untouched():
+    loaded = load_scene("builtin:cornell-glass", resolution=(8, 6))
+    through_target = spec(
+        {"target": "sensor", "keys": [
+            {"frame": 0, "look_at": {"origin": [0, 0, 3], "target": [0, 0, 0]}},
+            {"frame": 2, "look_at": {"origin": [0, 0, -3], "target": [0, 0, 0]}}]},
+        {"target": "glass_ball", "keys": [{"frame": 0}, {"frame": 2, "translate": [0.5, 0, 0]}]})
+    ball_before = np.array(loaded.params["glass_ball.to_world"].matrix)
+    with pytest.raises(ValueError, match="look_at origin and target coincide at \\[0.0, 0.0, 0.0\\]"):
+        loaded.set_frame(through_target, 1)
+    np.testing.assert_array_equal(np.array(loaded.params["glass_ball.to_world"].matrix), ball_before)
+    loaded.set_frame(through_target, 2)
+    np.testing.assert_allclose(np.array(loaded.sensor.world_transform().matrix).reshape(4, 4)[:3, 3], [0, 0, -3], atol=1e-6)
