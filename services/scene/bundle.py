@@ -40,7 +40,7 @@ VALUE_TAGS = {
     "integer", "float", "boolean", "string", "vector", "point", "rgb", "spectrum",
     "transform", "translate", "rotate", "scale", "matrix", "lookat",
 }
-STRUCTURE_TAGS = {"scene", "include", "default", "ref", "alias", "path"}
+STRUCTURE_TAGS = {"scene", "include", "default", "ref", "alias"}
 KNOWN_TAGS = set(PLUGIN_TAGS) | VALUE_TAGS | STRUCTURE_TAGS
 
 # A <string> whose value ends in one of these names a file, whatever its parameter name
@@ -171,6 +171,10 @@ def extract_zip(zip_path: Path, dest: Path, *, max_total_bytes: int | None = Non
         except zipfile.BadZipFile as error:  # a CRC or header error found while reading
             shutil.rmtree(staging, ignore_errors=True)
             raise SceneError(f"{zip_path.name} is corrupt: {error}") from None
+        except OSError as error:  # e.g. an entry both a file and a folder
+            shutil.rmtree(staging, ignore_errors=True)
+            raise SceneError(f"{zip_path.name}: cannot unpack {error.filename and Path(error.filename).name!r}: "
+                             f"{error.strerror}") from None
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
@@ -265,6 +269,9 @@ class _Checker:
         raise SceneError(f"{where}: file not found in the bundle")
 
     def check_plugin(self, element: ET.Element) -> None:
+        if element.tag == "path":
+            raise SceneError(f"{self.where(element)}: <path> (an extra search folder) is not allowed; "
+                             f"files are found relative to the scene file and its bundle")
         if element.tag not in KNOWN_TAGS:
             raise SceneError(f"{self.where(element)}: unknown element <{element.tag}>")
         kind = PLUGIN_TAGS.get(element.tag)

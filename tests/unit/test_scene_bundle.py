@@ -60,6 +60,7 @@ def scene_xml_bytes() -> bytes:
     ({"a.xml": b"<scene/>", "b.xml": b"<scene/>"}, {}, "exactly one .xml at its root; found ['a.xml', 'b.xml']"),
     ({"mesh.obj": b"v 0 0 0"}, {}, "exactly one .xml at its root; found none"),
     ({"inner/scene.xml": b"<scene/>"}, {}, "subfolders: ['inner/scene.xml']"),
+    ({"scene.xml": b"<scene/>", "mesh": b"x", "mesh/a.obj": b"x"}, {}, "cannot unpack"),
 ])
 def test_bad_zip_entries_are_rejected_naming_the_entry(tmp_path, entries, symlinks, expected):
     archive = make_zip(tmp_path / "bundle.zip", entries, symlinks)
@@ -228,6 +229,8 @@ def test_unknown_plugins_elements_and_parameters_are_named(tmp_path):
         check_references(write_scene(tmp_path / "b", '<shape type="diffuse"/>'))
     with pytest.raises(SceneError, match="line 6: unknown element <shapes>"):
         check_references(write_scene(tmp_path / "c", '<shapes type="sphere"/>'))
+    with pytest.raises(SceneError, match=r"line 6: <path> \(an extra search folder\) is not allowed"):
+        check_references(write_scene(tmp_path / "e", '<path value="/etc"/>'))
     with pytest.raises(SceneError, match=r"uses \$radius, which no <default name='radius'> defines"):
         check_references(write_scene(tmp_path / "d", '<shape type="sphere"><float name="radius" value="$radius"/></shape>'))
 
