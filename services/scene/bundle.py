@@ -84,9 +84,6 @@ class SceneDocument:
         loader added."""
         return self._origins.get(id(element), "")
 
-    def elements_in_order(self) -> list[ET.Element]:
-        return list(self.root.iter())
-
 
 # --- zip bundles --------------------------------------------------------------------
 
@@ -228,9 +225,8 @@ def _parse_with_lines(path: Path, label: str, origins: dict[int, str]) -> ET.Ele
 
 
 class _Checker:
-    def __init__(self, xml_path: Path, bundle_root: Path):
+    def __init__(self, bundle_root: Path):
         self.bundle_root = Path(os.path.realpath(bundle_root))
-        self.xml_path = Path(xml_path)
         self.origins: dict[int, str] = {}
         self.files: list[Path] = []
         self._plugin_manager = None
@@ -367,7 +363,7 @@ def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDo
     bundle_root = Path(bundle_root) if bundle_root is not None else xml_path.parent
     if not bundle_root.is_dir():
         raise SceneError(f"scene bundle folder {bundle_root} does not exist")
-    checker = _Checker(xml_path, bundle_root)
+    checker = _Checker(bundle_root)
     real_xml = Path(os.path.realpath(xml_path))
     if checker.bundle_root not in real_xml.parents:
         raise SceneError(f"scene file {xml_path} is not inside its bundle {bundle_root}")

@@ -112,7 +112,6 @@ class LoadedScene:
     def set_frame(self, animation: AnimationSpec | None, t: float) -> None:
         """Move the loaded scene to frame t of `animation` in place (None: as loaded).
         Appends the wall time of the update to `frame_update_seconds`."""
-        mi = mitsuba()
         import drjit as dr
 
         started = time.perf_counter()
@@ -134,7 +133,7 @@ class LoadedScene:
             else:
                 self._moved.add(target)
         if camera is not None:
-            self.params[self._sensor_key] = _as_transform(mi, self.params[self._sensor_key], camera)
+            self.params[self._sensor_key] = _as_transform(self.params[self._sensor_key], camera)
             if np.array_equal(camera, self._sensor_loaded):
                 self._moved.discard(SENSOR_TARGET)
             else:
@@ -148,7 +147,7 @@ class LoadedScene:
         if shape.loaded is None:
             self._capture(shape)
         if shape.kind == "transform":
-            self.params[shape.key] = _as_transform(mi, self.params[shape.key], matrix @ shape.loaded)
+            self.params[shape.key] = _as_transform(self.params[shape.key], matrix @ shape.loaded)
             return
         linear, offset = matrix[:3, :3], matrix[:3, 3]
         positions = shape.loaded @ linear.T + offset
@@ -183,7 +182,7 @@ def _matrix_of(transform) -> np.ndarray:
     return np.array(transform.matrix, dtype=np.float64).reshape(4, 4)
 
 
-def _as_transform(mi, current, matrix: np.ndarray):
+def _as_transform(current, matrix: np.ndarray):
     """A transform of the parameter's own type, its entries opaque so a new value per
     frame does not become a new literal in (and a recompile of) the kernels."""
     import drjit as dr
@@ -426,10 +425,9 @@ def _canonicalize(loaded: LoadedScene) -> None:
     from `to_world` when it changes, which differs in the last bit from the values it
     was built with; without this, frame 0 would depend on which frames ran before.)
     Meshes need nothing: writing their vertices and normals back restores them exactly."""
-    mi = mitsuba()
     for shape in loaded._animatables.values():
         if shape.kind == "transform":
             loaded._capture(shape)
-            loaded.params[shape.key] = _as_transform(mi, loaded.params[shape.key], shape.loaded)
-    loaded.params[loaded._sensor_key] = _as_transform(mi, loaded.params[loaded._sensor_key], loaded._sensor_loaded)
+            loaded.params[shape.key] = _as_transform(loaded.params[shape.key], shape.loaded)
+    loaded.params[loaded._sensor_key] = _as_transform(loaded.params[loaded._sensor_key], loaded._sensor_loaded)
     loaded.params.update()
