@@ -5,8 +5,9 @@ or Redis says. Each finished or failed stage instance also leaves a small record
 (`state/<name>.json`: attempts, timings, worker, errors) so a job's timings and its
 failures survive the loss of every in-memory or Redis copy.
 
-Stage states are those of DESIGN.md (pending, running, done, failed) plus `queued`,
-which the API shows as pending: dispatched, waiting for a worker.
+Stage states are those of DESIGN.md (pending, running, done, failed) plus `ready`
+(its inputs landed, claimed for dispatch) and `queued` (dispatched, waiting for a
+worker), both of which the API shows as pending.
 """
 from __future__ import annotations
 
@@ -15,13 +16,13 @@ import time
 from collections.abc import Iterable, Mapping
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, field_validator
 
 from services.pipeline.graph import StageGraph, TaskKey, is_done
 from services.store.atomic import write_bytes_atomic
 from services.store.layout import JobLayout
 
-TaskStateName = Literal["pending", "queued", "running", "done", "failed"]
+TaskStateName = Literal["pending", "ready", "queued", "running", "done", "failed"]
 JobStateName = Literal["queued", "running", "done", "failed", "cancelled"]
 JOB_STATES: tuple[str, ...] = ("queued", "running", "done", "failed", "cancelled")
 TERMINAL_JOB_STATES = frozenset({"done", "failed", "cancelled"})
@@ -37,8 +38,15 @@ class TaskRecord(BaseModel):
     seconds: float | None = Field(None, description="wall time of the successful run")
     worker: str | None = None
     pid: int | None = None
+    task_id: str | None = Field(None, description="the Celery task id of the current start (farm only)")
     error: str | None = Field(None, description="the last error, when it failed")
     errors: list[str] = Field(default_factory=list, description="every failed attempt's error, oldest first")
+
+    @field_validator("errors", mode="before")
+    @classmethod
+    def _empty_lua_table(cls, value):
+        # Redis' cjson writes an empty array back as {}: the same nothing.
+        return [] if value == {} else value
 
 
 def save_record(layout: JobLayout, key: TaskKey, record: TaskRecord) -> None:
@@ -101,10 +109,10 @@ def job_state(graph: StageGraph, records: Mapping[TaskKey, TaskRecord], cancelle
     if "failed" in states:
         stuck = blocked(graph, records)
         progress_possible = any(
-            records[key].state in ("pending", "queued", "running") and key not in stuck for key in graph.tasks
+            records[key].state in ("pending", "ready", "queued", "running") and key not in stuck for key in graph.tasks
         )
         return "running" if progress_possible else "failed"
-    if all(state in ("pending", "queued") for state in states):
+    if all(state in ("pending", "ready", "queued") for state in states):
         return "queued"
     return "running"
 

@@ -1,0 +1,147 @@
+"""The farm's scheduler glue: put a job's stage graph into Redis and publish what is
+ready, publish dependents as inputs land, cancel, retry, rebuild after Redis lost its
+data, and read a job's status. Used by the API, `pathfarm run` (with a farm) and the
+tasks themselves."""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+from services.pipeline.graph import StageGraph, TaskKey
+from services.pipeline.jobs import Job, clear_cancelled, iter_jobs, mark_cancelled
+from services.pipeline.state import TERMINAL_JOB_STATES, job_state, load_record, now, rebuild_records, remaining_inputs
+from services.pipeline.status import summarize
+from workers.celery_app import TASK_NAMES, app, broker_priority, queue_for, redis_url
+from workers.ledger import Ledger, connect
+
+log = logging.getLogger("pathfarm.scheduler")
+RECONCILE_LOCK = "pathfarm:reconcile"
+
+_ledger: Ledger | None = None
+_ledger_lock = threading.Lock()
+
+
+def ledger() -> Ledger:
+    global _ledger
+    with _ledger_lock:
+        if _ledger is None:
+            _ledger = Ledger(connect(redis_url()))
+        return _ledger
+
+
+def publish(job_id: str, root: str, priority: int, gen: str, keys: tuple[TaskKey, ...] | list[TaskKey]) -> None:
+    """Send one message per stage instance, then record them as queued."""
+    for key in keys:
+        app.send_task(TASK_NAMES[key.stage], args=[job_id, root, key.t, gen],
+                      queue=queue_for(key.stage), priority=broker_priority(priority))
+    ledger().mark_sent(job_id, gen, list(keys))
+
+
+def submit(job: Job, *, keep_failures: bool = True) -> str:
+    """(Re)build the job's live state from its files and publish every stage whose
+    inputs are all there. A new generation: messages of an older one are ignored."""
+    graph = StageGraph.for_spec(job.spec)
+    records = rebuild_records(job.layout, graph, keep_failures=keep_failures)
+    remaining = remaining_inputs(graph, records)
+    ready = [key for key in graph.tasks if remaining.get(key) == 0 and records[key].state == "pending"]
+    landed = now()
+    for key in ready:
+        records[key].state, records[key].ready_at = "ready", landed
+    gen = uuid.uuid4().hex[:12]
+    root = str(job.layout.root.resolve())
+    ledger().init_job(job.id, gen, root, job.spec.priority, job.owner, records, remaining)
+    publish(job.id, root, job.spec.priority, gen, ready)
+    return gen
+
+
+def cancel(job: Job) -> None:
+    """Stop the job: the marker file (which outlives Redis), then the ledger, which
+    makes queued messages no-ops, then a revoke that kills its running stages."""
+    mark_cancelled(job)
+    running = ledger().cancel(job.id)
+    if running:
+        app.control.revoke(running, terminate=True, signal="SIGKILL")
+
+
+def retry(job: Job) -> None:
+    """Run the failed stages again (and whatever waited on them); done work stays."""
+    graph = StageGraph.for_spec(job.spec)
+    for key in graph.tasks:
+        record = load_record(job.layout, key)
+        if record is not None and record.state == "failed":
+            job.layout.task_record(key.filename).unlink(missing_ok=True)
+    clear_cancelled(job)
+    submit(job, keep_failures=False)
+
+
+def forget(job: Job) -> None:
+    cancel(job)
+    ledger().forget(job.id)
+
+
+def live_records(job: Job, graph: StageGraph):
+    """(records, cancelled, live): from Redis when it knows the job, else from files."""
+    live = ledger().read(job.id)
+    if live is None:
+        return rebuild_records(job.layout, graph), job.cancelled, False
+    meta, records = live
+    return records, meta.get("cancelled") == "1" or job.cancelled, True
+
+
+def status(job: Job) -> dict:
+    graph = StageGraph.for_spec(job.spec)
+    records, cancelled, live = live_records(job, graph)
+    summary = summarize(job, graph, records, cancelled)
+    summary["live"] = live
+    return summary
+
+
+def watch(job: Job, interval_s: float = 0.25) -> Iterator[dict]:
+    """Yield the status whenever it changes, until the job ends. Resubmits the job if
+    Redis forgot it (lost its data) while it was not finished."""
+    seen = None
+    while True:
+        version = ledger().version(job.id)
+        if version is None:
+            current = status(job)
+            if current["state"] in TERMINAL_JOB_STATES:
+                yield current
+                return
+            log.warning("Redis holds no state for job %s; rebuilding it from the store", job.id)
+            submit(job)
+            continue
+        if version != seen:
+            seen = version
+            current = status(job)
+            yield current
+            if current["state"] in TERMINAL_JOB_STATES:
+                return
+        time.sleep(interval_s)
+
+
+def reconcile_all(store: Path | None = None) -> list[str]:
+    """Resubmit every unfinished job of the store that Redis knows nothing of (Redis
+    lost its data, or the API died between creating a job and submitting it).
+    Returns the ids resubmitted. One process at a time, under a Redis lock."""
+    client = ledger().redis
+    if not client.set(RECONCILE_LOCK, "1", nx=True, ex=60):
+        return []
+    resubmitted = []
+    try:
+        known = ledger().job_ids()
+        for job in iter_jobs(store):
+            if job.id in known and ledger().read(job.id) is not None:
+                continue
+            graph = StageGraph.for_spec(job.spec)
+            if job_state(graph, rebuild_records(job.layout, graph), job.cancelled) in TERMINAL_JOB_STATES:
+                continue
+            log.warning("rebuilding job %s from the store", job.id)
+            submit(job)
+            resubmitted.append(job.id)
+    finally:
+        client.delete(RECONCILE_LOCK)
+    return resubmitted
