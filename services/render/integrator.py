@@ -174,11 +174,13 @@ class FSMIntegrator(mi.SamplingIntegrator):
             path_length += dr.select(si.is_valid(), si.t, 0)
             non_specular = dr.gather(mi.UInt32, lobe_has_diffuse, bsdf_rid, active & si.is_valid()) != 0
             record = active & ~feature_found & (non_specular | ~si.is_valid())
-            if dr.hint(want_primary_albedo, mode="scalar"):
-                first_hit = active & (depth == 0) & si.is_valid()
-                primary_albedo[first_hit] = bsdf.eval_diffuse_reflectance(si, first_hit)
             record_valid = record & si.is_valid()
-            f_albedo[record_valid] = bsdf.eval_diffuse_reflectance(si, record_valid)
+            # One albedo evaluation serves both the primary hit and the feature vertex
+            first_hit = active & (depth == 0) & si.is_valid()
+            albedo = bsdf.eval_diffuse_reflectance(si, record_valid | first_hit)
+            if dr.hint(want_primary_albedo, mode="scalar"):
+                primary_albedo[first_hit] = albedo
+            f_albedo[record_valid] = albedo
             f_normal[record_valid] = si.sh_frame.n
             f_position[record_valid] = si.p
             f_depth[record_valid] = path_length

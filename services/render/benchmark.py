@@ -1,0 +1,90 @@
+"""`pathfarm bench render`: what the decomposition costs over plain path tracing.
+
+Mitsuba's `path` and the FSM integrator render the same scene, spp, resolution and
+depth settings in one process, alternating, after both have compiled their kernels;
+the medians are compared. Beside that, the first frame of a job (load, analysis,
+kernel compilation) against its steady per-frame cost (in-place update + render).
+"""
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import drjit as dr
+
+from services.mitsuba_env import mitsuba
+from services.pipeline.spec import JobSpec
+from services.quality.tables import BenchmarkOutput, write_benchmark
+from services.render.stage import _cache, prepare_scene, render_aovs
+
+mi = mitsuba()
+
+
+def _timed(fn) -> float:
+    started = time.perf_counter()
+    fn()
+    dr.sync_thread()
+    return time.perf_counter() - started
+
+
+def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], repeats: int, out: Path,
+                         frames: int = 4) -> BenchmarkOutput:
+    spec = JobSpec(scene=scene if scene.startswith("builtin:") else None, spp=spp, resolution=resolution)
+    _cache.clear()  # the first frame must pay for loading and compiling
+    started = time.perf_counter()
+    prepared = prepare_scene(scene, spec)
+    animation = prepared.animation
+    n_frames = min(frames, animation.frames) if animation is not None else 1
+
+    prepared.loaded.set_frame(animation, 0)
+    render_aovs(prepared, spp, seed=0)
+    dr.sync_thread()
+    first_frame_s = time.perf_counter() - started
+    steady = [_timed(lambda t=t: (prepared.loaded.set_frame(animation, t), render_aovs(prepared, spp, seed=t)))
+              for t in range(1, max(n_frames, 2))]
+
+    path = mi.load_dict({"type": "path", **prepared.loaded.integrator_settings,
+                         **({"max_depth": spec.max_depth} if spec.max_depth else {})})
+    scene_obj = prepared.loaded.scene
+
+    def render_with(integrator, seed):
+        image = mi.render(scene_obj, integrator=integrator, spp=spp, seed=seed)
+        dr.eval(image)
+
+    render_with(path, 0)  # compile `path` too before timing
+    path_times, fsm_times = [], []
+    for i in range(repeats):
+        fsm_times.append(_timed(lambda: render_with(prepared.integrator, 1 + i)))
+        path_times.append(_timed(lambda: render_with(path, 1 + i)))
+    path_s, fsm_s = statistics.median(path_times), statistics.median(fsm_times)
+
+    result = {
+        "scene": scene,
+        "spp": spp,
+        "resolution": list(resolution),
+        "variant": mi.variant(),
+        "components": list(prepared.plan.components),
+        "aov_channels": len(prepared.integrator.aov_names()),
+        "repeats": repeats,
+        "path_s": path_s,
+        "fsm_s": fsm_s,
+        "ratio": fsm_s / path_s,
+        "path_times_s": path_times,
+        "fsm_times_s": fsm_times,
+        "first_frame_s": first_frame_s,
+        "steady_frame_s": statistics.median(steady),
+        "frame_update_s": statistics.median(prepared.loaded.frame_update_seconds),
+    }
+    rows = [
+        {"measure": "Mitsuba `path`, warm render (median)", "seconds": path_s},
+        {"measure": "FSM integrator, warm render (median)", "seconds": fsm_s},
+        {"measure": "ratio fsm / path", "seconds": result["ratio"]},
+        {"measure": "first frame of a job (load, analyse, compile, render)", "seconds": first_frame_s},
+        {"measure": "steady frame (in-place update + render)", "seconds": result["steady_frame_s"]},
+        {"measure": "in-place frame update alone", "seconds": result["frame_update_s"]},
+    ]
+    title = f"Render: {scene}, {resolution[0]}x{resolution[1]}, {spp} spp, {mi.variant()}"
+    notes = (f"Components: {', '.join(prepared.plan.components)} ({result['aov_channels']} AOV channels). "
+             f"Alternating warm renders, {repeats} each; ratio target <= 1.25.")
+    return write_benchmark(out, "render", result, rows, title, ["measure", "seconds"], notes)
