@@ -1,0 +1,108 @@
+"""render(t): the frame file a job writes, read back the way users and later stages
+read it (the OpenEXR package, and OpenImageIO's oiiotool)."""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from services.pipeline.jobs import create_job
+from services.pipeline.spec import JobSpec
+from services.render.stage import render_frame, variance_of_mean
+from services.store.exr import read_exr
+
+TINY = (40, 30)
+
+
+def make_job(tmp_path, scene: str, name: str = "job", **spec_fields):
+    spec = JobSpec(scene=scene, resolution=TINY, **spec_fields)
+    return create_job(spec, scene, root=tmp_path / name)
+
+
+@pytest.fixture(scope="module")
+def glass_frame(tmp_path_factory):
+    job = make_job(tmp_path_factory.mktemp("glass"), "builtin:cornell-glass", spp=8, frames="0:2")
+    path = render_frame(job.layout, job.spec, 1)
+    layers, attributes = read_exr(path)
+    return path, layers, attributes
+
+
+def test_frame_holds_designs_layers(glass_frame):
+    _, layers, attributes = glass_frame
+    components = attributes["components"].split(",")
+    assert components == ["diffuse_direct", "diffuse_indirect", "reflection", "transmission", "emission", "residual"]
+    for c in components:
+        assert layers[c].shape == (TINY[1], TINY[0], 3)
+        assert (layers[c + ".var"] >= 0).all()
+    for c in ("diffuse_direct", "diffuse_indirect"):
+        for suffix in (".albedo", ".irradiance", ".irradiance.var"):
+            assert c + suffix in layers
+    for feature, channels in (("albedo", 3), ("normal", 3), ("position", 3), ("depth", 1), ("visibility", 1)):
+        assert layers[feature].shape[2] == channels
+        assert feature + ".var" in layers
+    assert attributes["spp"] == "8" and attributes["frame"] == "1"
+    analysis = json.loads(attributes["analysis"])
+    assert set(analysis["reasons"]) == set(components)
+
+
+def test_components_sum_to_color_and_albedo_times_irradiance_is_the_component(glass_frame):
+    _, layers, attributes = glass_frame
+    components = attributes["components"].split(",")
+    np.testing.assert_allclose(sum(layers[c] for c in components), layers["color"], rtol=1e-5, atol=1e-6)
+    for c in attributes["diffuse_components"].split(","):
+        product = layers[c + ".albedo"] * layers[c + ".irradiance"]
+        np.testing.assert_allclose(product, layers[c], rtol=1e-6, atol=1e-7)
+        assert np.isfinite(layers[c + ".irradiance"]).all()
+
+
+def test_same_job_and_frame_give_the_same_bytes(tmp_path):
+    digests = set()
+    for folder in ("a", "b"):
+        job = make_job(tmp_path / folder, "builtin:cornell-glass", name="same-job", spp=4, frames="0:2")
+        digests.add(hashlib.sha256(render_frame(job.layout, job.spec, 1).read_bytes()).hexdigest())
+    assert len(digests) == 1
+    other = make_job(tmp_path, "builtin:cornell-glass", name="other-job", spp=4, frames="0:2")
+    assert hashlib.sha256(render_frame(other.layout, other.spec, 1).read_bytes()).hexdigest() not in digests
+
+
+def test_diffuse_scene_writes_no_specular_layers(tmp_path):
+    job = make_job(tmp_path, "builtin:diffuse-box", spp=2, frames="0:1")
+    layers, attributes = read_exr(render_frame(job.layout, job.spec, 0))
+    assert "reflection" not in layers and "transmission" not in layers
+    assert "residual" not in layers  # no path of this scene can end there
+    analysis = json.loads(attributes["analysis"])
+    assert "transmission" in analysis["dropped"] and "transmissive" in analysis["dropped"]["transmission"]
+    assert attributes["components"] == "diffuse_direct,diffuse_indirect,emission"
+
+
+def test_one_sample_per_pixel_still_has_a_finite_variance(tmp_path):
+    job = make_job(tmp_path, "builtin:studio", spp=1, frames="0:1")
+    layers, _ = read_exr(render_frame(job.layout, job.spec, 0))
+    for name, layer in layers.items():
+        assert np.isfinite(layer).all(), name
+    assert layers["diffuse_direct.var"].max() > 0
+
+
+def test_variance_of_the_mean_from_sample_moments():
+    rng = np.random.default_rng(1)
+    samples = rng.normal(2.0, 3.0, size=(64, 4, 4, 3)).astype(np.float32)
+    mean, second = samples.mean(0), (samples * samples).mean(0)
+    expected = samples.var(0, ddof=1) / 64
+    np.testing.assert_allclose(variance_of_mean(mean, second, 64), expected, rtol=1e-3)
+
+
+@pytest.mark.skipif(shutil.which("oiiotool") is None, reason="oiiotool (openimageio-tools) is installed by make setup")
+def test_openimageio_reads_the_frame(glass_frame):
+    path, _, _ = glass_frame
+    info = subprocess.run(["oiiotool", "--info", "-v", str(path)], capture_output=True, text=True, check=True).stdout
+    assert f"{TINY[0]} x   {TINY[1]}" in info or f"{TINY[0]} x {TINY[1]}" in info
+    for channel in ("color.R", "diffuse_direct.irradiance.G", "transmission.var.B", "normal.X", "depth.Z", "visibility.Y"):
+        assert channel in info, channel
+    stats = subprocess.run(["oiiotool", str(path), "--ch", "color.R,color.G,color.B", "--printstats"],
+                           capture_output=True, text=True, check=True).stdout
+    assert "NanCount: 0 0 0" in stats and "InfCount: 0 0 0" in stats
+    assert "FiniteCount: 1200 1200 1200" in stats
