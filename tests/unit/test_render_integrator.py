@@ -62,13 +62,11 @@ def test_same_seed_gives_mitsubas_path_image(case):
     assert differing < 0.03, f"{name}: {differing:.1%} of pixels differ from `path`"
 
 
-def test_statistically_equal_to_path_across_seeds(case):
+def assert_statistically_equal(name, scene, fsm, path, seeds=8, spp=16):
     """Independent seeds: per-pixel means agree within their standard errors and the
     noise levels match."""
-    name, scene, fsm, path = case
-    seeds = 8
-    ours = np.stack([render(scene, fsm, 16, seed=100 + i)[..., :3] for i in range(seeds)])
-    theirs = np.stack([render(scene, path, 16, seed=900 + i) for i in range(seeds)])
+    ours = np.stack([render(scene, fsm, spp, seed=100 + i)[..., :3] for i in range(seeds)])
+    theirs = np.stack([render(scene, path, spp, seed=900 + i) for i in range(seeds)])
     spread = np.sqrt(ours.var(0, ddof=1) / seeds + theirs.var(0, ddof=1) / seeds)
     noisy = spread > 1e-6
     z = (ours.mean(0) - theirs.mean(0))[noisy] / spread[noisy]
@@ -78,6 +76,26 @@ def test_statistically_equal_to_path_across_seeds(case):
     assert 0.85 < noise_ratio < 1.15, f"{name}: noise ratio {noise_ratio:.3f}"
     quiet = ~noisy
     assert np.allclose(ours.mean(0)[quiet], theirs.mean(0)[quiet], atol=1e-5)
+
+
+def test_statistically_equal_to_path_across_seeds(case):
+    assert_statistically_equal(*case)
+
+
+def test_hidden_emitters_as_in_path():
+    """hide_emitters: area lights and the environment vanish from camera rays but
+    still light the scene; seen through glass they stay."""
+    scene_dict = mi.cornell_box()
+    scene_dict["sensor"]["film"].update({"width": SIZE, "height": SIZE, "rfilter": {"type": "box"}})
+    scene_dict["environment"] = {"type": "constant", "radiance": {"type": "rgb", "value": 0.5}}
+    scene_dict["back"]["bsdf"] = {"type": "dielectric"}
+    scene = mi.load_dict(scene_dict)
+    fsm = mi.load_dict({"type": PLUGIN_NAME, "max_depth": 6, "hide_emitters": True})
+    fsm.configure(RenderPlan.for_scene(scene))
+    path = mi.load_dict({"type": "path", "max_depth": 6, "hide_emitters": True})
+    assert_statistically_equal("hide_emitters", scene, fsm, path)
+    aovs = split_aovs(render(scene, fsm, 4, seed=1), fsm.plan)
+    assert aovs["emission"].max() == 0.0  # nothing is seen directly
 
 
 def test_components_sum_to_color(case):
