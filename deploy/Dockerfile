@@ -1,0 +1,50 @@
+# One image for pathfarm's api, workers and redis; docker-compose.yml picks the command.
+#
+# BASE_IMAGE is any Debian bookworm with Python 3.11: the official python image where a
+# registry answers, or the image deploy/build-base-image.sh makes where none does
+# (it already holds the system libraries and the dependencies below, so every step
+# here then finds its work done and reaches no network).
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
+
+# Dr.Jit aborts inside Debian's LLVM 14/15, so libLLVM 19 (and libatomic) it is;
+# services/mitsuba_env.py points DRJIT_LIBLLVM_PATH at it. redis-server serves the
+# compose file's redis from this same image, as no other image can be pulled here.
+# Not root: the store and redis' AOF are the only places written; named volumes take
+# their owner from these folders the first time they are mounted.
+RUN missing=""; \
+    for p in libllvm19 libatomic1 redis-server; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done; \
+    if [ -n "$missing" ]; then \
+      apt-get update \
+      && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends $missing \
+      && rm -rf /var/lib/apt/lists/*; \
+    fi \
+ && useradd --system --user-group --home-dir /var/lib/pathfarm pathfarm \
+ && mkdir -p /var/lib/pathfarm/store /var/lib/pathfarm/redis \
+ && chown -R pathfarm:pathfarm /var/lib/pathfarm
+
+ENV VIRTUAL_ENV=/opt/venv \
+    PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
+    PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    HOME=/var/lib/pathfarm \
+    PATHFARM_STORE=/var/lib/pathfarm/store
+RUN [ -x /opt/venv/bin/python ] || python3 -m venv /opt/venv
+
+# Dependencies from pyproject.toml alone, before any source is copied, so that editing
+# the code reuses this (slow) layer.
+COPY pyproject.toml deploy/image-requirements.txt /src/
+RUN python -c "import tomllib; p = tomllib.load(open('/src/pyproject.toml', 'rb')); \
+print('\n'.join(p['project']['dependencies'] + p['build-system']['requires'] + ['wheel']))" \
+      > /tmp/requirements.txt \
+ && cat /src/image-requirements.txt >> /tmp/requirements.txt \
+ && pip install --no-cache-dir -r /tmp/requirements.txt
+COPY deploy/redis.conf /etc/pathfarm/redis.conf
+
+# The sources (.dockerignore lets only the packages through).
+COPY . /src
+RUN pip install --no-cache-dir --no-deps --no-build-isolation /src && rm -rf /src/build /src/*.egg-info
+USER pathfarm
+WORKDIR /var/lib/pathfarm
+EXPOSE 8000
+CMD ["pathfarm", "serve", "--host", "0.0.0.0", "--port", "8000"]

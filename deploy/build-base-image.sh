@@ -1,0 +1,105 @@
+#!/usr/bin/env bash
+# Build a base image for deploy/Dockerfile on a Docker host that cannot pull from any
+# registry. Prints the tag to use as BASE_IMAGE on the last line of stdout (progress
+# goes to stderr), so callers can write BASE_IMAGE=$(deploy/build-base-image.sh).
+#
+# Two images, each built only when missing:
+#   pathfarm/os:bookworm       Debian bookworm minbase made with debootstrap and
+#                              `docker import`: python3, libllvm19, libatomic1, redis.
+#                              Never rebuilt once it exists.
+#   pathfarm/base:deps-HASH    that plus /opt/venv holding the project's dependencies,
+#                              installed with --no-index from a wheelhouse. HASH covers
+#                              the dependency lists, so a new dependency makes a new
+#                              image and every other edit reuses the old one.
+# Containers built on it never reach a package registry.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+OS_IMAGE=pathfarm/os:bookworm
+MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
+# What the stages need at run time: Dr.Jit aborts inside LLVM 14/15 and needs
+# libatomic; redis-server serves the compose file's redis from this same image.
+OS_PACKAGES=python3,python3-venv,libatomic1,libllvm19,ca-certificates,redis-server
+WHEELHOUSE=deploy/wheelhouse
+HOST_PYTHON=${HOST_PYTHON:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || echo python3 )}
+
+log() { echo "build-base-image: $*" >&2; }
+
+# The runtime dependencies, the build backend that `pip install .` needs (the image
+# installs the project without an index) and what only the image needs (flower, for
+# the compose file's optional profile).
+requirements() {
+  "$HOST_PYTHON" -c '
+import tomllib
+project = tomllib.load(open("pyproject.toml", "rb"))
+image_only = [line.strip() for line in open("deploy/image-requirements.txt") if line.strip()]
+print("\n".join(sorted(project["project"]["dependencies"]) + sorted(project["build-system"]["requires"])
+                + ["wheel"] + image_only))'
+}
+
+deps_hash=$(requirements | sha1sum | cut -c1-12)
+BASE_IMAGE=pathfarm/base:deps-$deps_hash
+
+if docker image inspect "$BASE_IMAGE" >/dev/null 2>&1; then
+  echo "$BASE_IMAGE"
+  exit 0
+fi
+
+if ! docker image inspect "$OS_IMAGE" >/dev/null 2>&1; then
+  command -v debootstrap >/dev/null || { log "debootstrap is missing (make setup installs it)"; exit 1; }
+  root=$(mktemp -d /var/tmp/pathfarm-rootfs.XXXXXX)
+  trap 'rm -rf "$root"' EXIT
+  log "debootstrap bookworm into $root"
+  debootstrap --variant=minbase --include="$OS_PACKAGES" bookworm "$root" "$MIRROR" >&2
+  # An image needs no apt lists, package caches or docs.
+  rm -rf "$root"/var/lib/apt/lists/* "$root"/var/cache/apt/*.bin "$root"/var/cache/apt/archives/*.deb \
+         "$root"/usr/share/doc/* "$root"/usr/share/man/*
+  log "docker import $OS_IMAGE"
+  tar -C "$root" -c . | docker import \
+      --change 'ENV LANG=C.UTF-8' \
+      --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
+      --change 'CMD ["/bin/bash"]' \
+      - "$OS_IMAGE" >&2
+  rm -rf "$root"
+  trap - EXIT
+fi
+
+# Wheels resolved by the image's own interpreter, not the host's: environment markers
+# (python_full_version < "3.11.3", say) must be judged for bookworm's CPython 3.11.2,
+# which `pip download --python-version` does not do. That throwaway container uses the
+# host's network and the host's CA bundle (mounted, never copied into an image); the
+# versions are pinned to the host's tested venv where there is one. pip keeps the
+# files it already has, so a second run downloads only what changed.
+log "downloading wheels into $WHEELHOUSE"
+mkdir -p "$WHEELHOUSE"
+requirements > "$WHEELHOUSE/requirements.txt"
+if [ -x .venv/bin/pip ]; then
+  # pip, setuptools and wheel in a venv are whatever made it, not what was tested.
+  .venv/bin/pip list --format=freeze --exclude-editable | grep -v -i -E '^(pip|setuptools|wheel)==' \
+    > "$WHEELHOUSE/constraints.txt"
+else
+  : > "$WHEELHOUSE/constraints.txt"
+fi
+docker run --rm --network host \
+  -v "$PWD/$WHEELHOUSE:/wheelhouse" \
+  -v "${HOST_CA_BUNDLE:-/etc/ssl/certs/ca-certificates.crt}:/etc/ssl/certs/host-ca.crt:ro" \
+  -e PIP_CERT=/etc/ssl/certs/host-ca.crt -e PIP_DISABLE_PIP_VERSION_CHECK=1 \
+  "$OS_IMAGE" sh -c 'python3 -m venv /tmp/venv && /tmp/venv/bin/pip download -q --dest /wheelhouse \
+      --only-binary=:all: -r /wheelhouse/requirements.txt -c /wheelhouse/constraints.txt' >&2
+
+# Installed in a container with no network at all, which proves the image needs no
+# index; `docker commit` rather than a Dockerfile so the wheels never become a layer.
+log "installing the dependencies into $BASE_IMAGE"
+builder=pathfarm-base-build-$$
+trap 'docker rm -f "$builder" >/dev/null 2>&1 || true' EXIT
+docker run --name "$builder" --network none -v "$PWD/$WHEELHOUSE:/wheelhouse:ro" "$OS_IMAGE" \
+  sh -c 'python3 -m venv /opt/venv && /opt/venv/bin/pip install -q --no-cache-dir --no-index \
+      --find-links /wheelhouse -r /wheelhouse/requirements.txt -c /wheelhouse/constraints.txt' >&2
+docker commit \
+  --change 'ENV VIRTUAL_ENV=/opt/venv' \
+  --change 'ENV PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
+  --change 'CMD ["/bin/bash"]' \
+  "$builder" "$BASE_IMAGE" >&2
+docker rm "$builder" >/dev/null
+trap - EXIT
+echo "$BASE_IMAGE"

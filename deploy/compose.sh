@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# docker compose for pathfarm on any Docker host, with or without a registry:
+#
+#   deploy/compose.sh up --build -d --wait --scale worker=2
+#
+# 1. BASE_IMAGE (environment, else .env, else python:3.11-slim-bookworm) is used when it
+#    is present or can be pulled; otherwise deploy/build-base-image.sh builds a local one
+#    (debootstrap, no registry) and BASE_IMAGE names that.
+# 2. Runs `docker compose` where the plugin exists, else Debian's `docker-compose` (v1),
+#    for which `up --wait` is done here: v1 has no such flag, so this waits until every
+#    container of the project is healthy (or running, where it has no health check).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+env_value() { [ -f .env ] && sed -n "s/^$1=//p" .env | tail -n 1; }
+
+BASE_IMAGE=${BASE_IMAGE:-$(env_value BASE_IMAGE)}
+BASE_IMAGE=${BASE_IMAGE:-python:3.11-slim-bookworm}
+if ! docker image inspect "$BASE_IMAGE" >/dev/null 2>&1 && ! docker pull -q "$BASE_IMAGE" >/dev/null 2>&1; then
+  echo "compose.sh: $BASE_IMAGE is not here and cannot be pulled; using a local base image" >&2
+  BASE_IMAGE=$(deploy/build-base-image.sh | tail -n 1)
+fi
+export BASE_IMAGE
+
+if docker compose version >/dev/null 2>&1; then
+  exec docker compose "$@"
+fi
+
+compose=(docker-compose)
+args=()
+wait_healthy=false
+up=false
+for arg in "$@"; do
+  if $up && [ "$arg" = "--wait" ]; then
+    wait_healthy=true
+    continue
+  fi
+  [ "$arg" = "up" ] && up=true
+  args+=("$arg")
+done
+if ! $wait_healthy; then
+  exec "${compose[@]}" "${args[@]}"
+fi
+"${compose[@]}" "${args[@]}"
+
+# The options before `up` (-p NAME, -f FILE, ...) select the project whose containers
+# are waited for.
+project_options=()
+for arg in "${args[@]}"; do
+  [ "$arg" = "up" ] && break
+  project_options+=("$arg")
+done
+deadline=$(( $(date +%s) + ${COMPOSE_WAIT_TIMEOUT:-300} ))
+while :; do
+  pending=""
+  for id in $("${compose[@]}" "${project_options[@]}" ps -q); do
+    state=$(docker inspect -f '{{.Name}} {{.State.Status}} {{if .State.Health}}{{.State.Health.Status}}{{else}}none{{end}}' "$id")
+    read -r name status health <<<"$state"
+    if [ "$status" != running ]; then
+      echo "compose.sh: container ${name#/} is $status" >&2
+      exit 1
+    fi
+    [ "$health" = healthy ] || [ "$health" = none ] || pending="$pending ${name#/}"
+  done
+  [ -z "$pending" ] && exit 0
+  if [ "$(date +%s)" -ge "$deadline" ]; then
+    echo "compose.sh: not healthy in time:$pending" >&2
+    exit 1
+  fi
+  sleep 1
+done

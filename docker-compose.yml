@@ -1,0 +1,71 @@
+# pathfarm on docker compose: redis, the api (with the dashboard) and scalable workers.
+#
+#   deploy/compose.sh up --build -d --wait --scale worker=2
+#
+# deploy/compose.sh builds a local base image first where no registry answers, then runs
+# docker compose (or docker-compose). With a registry, plain `docker compose up --build`
+# works too. Configuration: .env (PATHFARM_* settings, API_PORT).
+
+x-image: &image
+  image: pathfarm/pathfarm:local
+  build:
+    context: .
+    dockerfile: deploy/Dockerfile
+    args:
+      BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim-bookworm}
+
+x-farm: &farm
+  env_file: .env
+  environment:
+    # Addresses inside the compose network, not settings a user picks.
+    PATHFARM_REDIS_URL: redis://redis:6379/0
+    PATHFARM_STORE: /var/lib/pathfarm/store
+  volumes:
+    - store:/var/lib/pathfarm/store
+  depends_on:
+    redis:
+      condition: service_healthy
+  restart: unless-stopped
+
+services:
+  redis:
+    <<: *image
+    command: ["redis-server", "/etc/pathfarm/redis.conf"]
+    volumes:
+      - redis-data:/var/lib/pathfarm/redis
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 2s
+      timeout: 3s
+      retries: 30
+    restart: unless-stopped
+
+  api:
+    <<: [*image, *farm]
+    command: ["pathfarm", "serve", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "${API_PORT:-8000}:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c",
+             "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3).status != 200)"]
+      interval: 3s
+      timeout: 5s
+      retries: 40
+
+  worker:
+    <<: [*image, *farm]
+    command: ["pathfarm", "worker"]
+    # A render in flight is redelivered to another worker if this one dies (acks late),
+    # so stopping need not wait for it.
+    stop_grace_period: 10s
+
+  flower:
+    <<: [*image, *farm]
+    profiles: ["flower"]
+    command: ["celery", "--broker=redis://redis:6379/0", "flower", "--port=5555"]
+    ports:
+      - "${FLOWER_PORT:-5555}:5555"
+
+volumes:
+  store:
+  redis-data:
