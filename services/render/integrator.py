@@ -194,7 +194,11 @@ class FSMIntegrator(mi.SamplingIntegrator):
             ds, em_weight = scene.sample_emitter_direction(si, sampler.next_2d(), True, active_em)
             active_em &= ds.pdf != 0.0
             wo = si.to_local(ds.d)
-            bsdf_value_em, bsdf_pdf_em = bsdf.eval_pdf(bsdf_ctx, si, wo, active_em)
+            # One BSDF call evaluates towards the light and samples the next
+            # direction, as `path` does.
+            sample_1, sample_2 = sampler.next_1d(), sampler.next_2d()
+            bsdf_value_em, bsdf_pdf_em, bsdf_sample, bsdf_weight = bsdf.eval_pdf_sample(
+                bsdf_ctx, si, wo, sample_1, sample_2, active_next)
             mis_em = dr.select(ds.delta, 1, _mis_weight(ds.pdf, bsdf_pdf_em))
             weight_em = β * mis_em * em_weight
             if dr.hint(split_nee_by_lobe, mode="scalar"):
@@ -204,16 +208,15 @@ class FSMIntegrator(mi.SamplingIntegrator):
                     lobe_ctx.component = k
                     lobe_value = bsdf.eval(lobe_ctx, si, wo, active_em)
                     lobe_sym = dr.gather(mi.UInt32, lobe_symbol, bsdf_rid * n_lobes + k, active_em)
-                    L_c = _route(L_c, weight_em * lobe_value,
+                    L_c = _route(L_c, dr.select(active_em, weight_em * lobe_value, 0),
                                  _nee_component(transition, emit, state, lobe_sym, active_em))
             else:
                 lobe_sym = dr.gather(mi.UInt32, smooth_symbol, bsdf_rid, active_em)
-                L_c = _route(L_c, weight_em * bsdf_value_em,
+                L_c = _route(L_c, dr.select(active_em, weight_em * bsdf_value_em, 0),
                              _nee_component(transition, emit, state, lobe_sym, active_em))
             f_visibility[record_valid] = dr.select(active_em & (dr.max(em_weight) > 0), 1.0, 0.0)
 
             # -------- 4. BSDF sampling: the sampled lobe's symbol moves the state --
-            bsdf_sample, bsdf_weight = bsdf.sample(bsdf_ctx, si, sampler.next_1d(), sampler.next_2d(), active_next)
             sampled_sym = dr.gather(mi.UInt32, lobe_symbol, bsdf_rid * n_lobes + bsdf_sample.sampled_component,
                                     active_next)
             moved = active_next & (sampled_sym != NULL)
