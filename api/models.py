@@ -45,7 +45,8 @@ class StageState(BaseModel):
     seconds: float | None = None
     started: float | None = None
     finished: float | None = None
-    worker: str | None = None
+    worker: str | None = Field(None, description="host of the worker process that ran it last")
+    pid: int | None = Field(None, description="that process' id")
     error: str | None = None
 
 

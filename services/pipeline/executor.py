@@ -9,6 +9,8 @@ again: re-running an interrupted job resumes it.
 """
 from __future__ import annotations
 
+import os
+import socket
 import threading
 import time
 from collections import deque
@@ -16,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from services.pipeline.graph import RENDER_STAGES, StageGraph, TaskKey
-from services.pipeline.runner import describe, execute, worker_name
+from services.pipeline.runner import describe, execute
 from services.pipeline.spec import JobSpec
 from services.pipeline.state import (
     JobStateName,
@@ -96,7 +98,8 @@ class _Run:
                     key = self.ready[name].popleft()
                     self.running += 1
                     record = self.records[key]
-                    record.state, record.started, record.worker = "running", now(), worker_name()
+                    record.state, record.started = "running", now()
+                    record.worker, record.pid = socket.gethostname(), os.getpid()
                 self._report(key, "running")
                 self._attempt_until_bounded(key, record)
         except BaseException as exc:  # a bug here must not leave the main thread waiting forever

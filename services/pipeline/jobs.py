@@ -178,7 +178,7 @@ def create_job(
         write_bytes_atomic(layout.meta, json.dumps(meta, indent=2).encode())
     except SceneError as error:
         _discard(layout, created_root)
-        raise JobError("bundle", str(error)) from None
+        raise JobError("spec.scene" if str(scene).startswith(BUILTIN_PREFIX) else "bundle", str(error)) from None
     except BaseException:
         _discard(layout, created_root)
         raise

@@ -22,6 +22,7 @@ def stage_view(record: TaskRecord) -> dict:
         "started": record.started,
         "finished": record.finished,
         "worker": record.worker,
+        "pid": record.pid,
         "error": record.error,
     }
 

@@ -1,0 +1,166 @@
+"""Faults on the real farm: a worker SIGKILLed mid-render, redis-server restarted
+mid-job, cancel mid-job, a forced failure then retry, and a poisoned frame that
+kills its worker process every time it runs."""
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from services.pipeline.graph import StageGraph, TaskKey
+from services.pipeline.spec import JobSpec
+from services.pipeline.state import load_record
+from services.store.exr import read_exr
+
+pytestmark = pytest.mark.integration
+
+# Renders long enough (a few hundred ms) to be caught running.
+SLOW = {"spp": 32, "resolution": [64, 48]}
+
+
+def _wait_for(predicate, timeout: float, what: str, interval: float = 0.01):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def _every_output_finite(farm, job_id: str, frames: range) -> None:
+    layout = farm.layout(job_id)
+    for t in frames:
+        for path in (layout.render(t), layout.filtered(t)):
+            layers, _ = read_exr(path)
+            assert all(np.isfinite(a).all() for a in layers.values()), path
+    assert layout.report.is_file() and layout.contact_sheet.is_file()
+
+
+def _runs_on_disk(farm, job_id: str, frames: str) -> dict[str, int]:
+    graph = StageGraph.for_spec(JobSpec(frames=frames))
+    layout = farm.layout(job_id)
+    return {str(key): load_record(layout, key).runs for key in graph.tasks}
+
+
+def test_sigkill_a_worker_mid_render_and_the_job_completes_with_each_frame_once(farm):
+    job_id = farm.submit(frames="0:6", **SLOW)
+    name, record = _wait_for(lambda: (farm.running(job_id) or [None])[0], 60, "a render to start")
+    victim = farm.workers.owner_of(record["pid"])
+    assert victim is not None
+    farm.workers.kill(victim)  # main process and pool child, no goodbye
+    final = farm.wait(job_id, "done", timeout=150)
+    records = farm.records(job_id)
+    killed = records[name]
+    assert killed["attempts"] == 2, killed
+    assert killed["errors"][0].startswith("worker lost during attempt 1"), killed
+    assert all(record["runs"] == 1 for record in records.values()), {n: r["runs"] for n, r in records.items()}
+    assert _runs_on_disk(farm, job_id, "0:6") == dict.fromkeys(records, 1)
+    assert final["errors"] == []
+    _every_output_finite(farm, job_id, range(6))
+
+
+def test_restart_redis_mid_job_and_the_job_completes(farm, api_server):
+    job_id = farm.submit(frames="0:6", **SLOW)
+    _wait_for(lambda: sum(r["state"] == "done" for r in farm.records(job_id).values()) >= 2, 60, "two stages done",
+              interval=0.05)
+    farm.redis_server.stop()
+    health = httpx.get(f"{api_server.url}/healthz", timeout=10)
+    assert health.status_code == 503 and health.json()["redis"].startswith("unreachable")
+    time.sleep(1.0)
+    farm.redis_server.start()  # same folder: its AOF brings the ledger and the queues back
+    final = farm.wait(job_id, "done", timeout=180)
+    assert final["errors"] == []
+    records = farm.records(job_id)
+    assert all(record["runs"] == 1 for record in records.values()), {n: r["runs"] for n, r in records.items()}
+    _every_output_finite(farm, job_id, range(6))
+
+
+def test_cancel_mid_job_stops_queued_and_running_work(farm, alice):
+    job_id = farm.submit(frames="0:8", **SLOW)
+    _wait_for(lambda: farm.running(job_id) and any(r["state"] == "done" for r in farm.records(job_id).values()),
+              60, "a render running after another finished")
+    response = alice.post(f"/jobs/{job_id}/cancel")
+    assert response.status_code == 200 and response.json()["state"] == "cancelled"
+    layout = farm.layout(job_id)
+    assert layout.cancelled_marker.is_file()
+    time.sleep(3.0)
+    rendered = sorted(p.name for p in layout.render(0).parent.glob("*.exr"))
+    assert len(rendered) < 8
+    finished_before = {n: r["finished"] for n, r in farm.records(job_id).items() if r["state"] == "done"}
+    assert not [n for n, r in farm.records(job_id).items() if r["state"] in ("running", "queued", "ready")]
+    time.sleep(3.0)
+    assert sorted(p.name for p in layout.render(0).parent.glob("*.exr")) == rendered, "work went on after cancel"
+    assert farm.status(job_id)["state"] == "cancelled"
+    assert alice.post(f"/jobs/{job_id}/cancel").status_code == 409
+    assert len(farm.workers.alive()) == 2, "killing a running stage must not take its worker down"
+    # retry resumes a cancelled job with what it already has
+    assert alice.post(f"/jobs/{job_id}/retry").status_code == 202
+    farm.wait(job_id, "done", timeout=180)
+    after = farm.records(job_id)
+    assert finished_before and all(after[n]["finished"] == finished for n, finished in finished_before.items())
+    _every_output_finite(farm, job_id, range(8))
+
+
+def test_retry_after_a_forced_failure_requeues_only_the_failed_frame(farm, alice):
+    job_id = farm.submit(frames="0:4")
+    layout = farm.layout(job_id)
+    # A folder where the filter's output belongs: every attempt to rename onto it fails.
+    layout.filtered(2).mkdir(parents=True)
+    failed = farm.wait(job_id, "failed", timeout=120)
+    filter_2 = failed["frames"][2]["filter"]
+    assert filter_2["state"] == "failed" and filter_2["attempts"] == 3
+    assert "IsADirectoryError" in filter_2["error"] or "Is a directory" in filter_2["error"]
+    assert [e["task"] for e in failed["errors"]] == ["filter:2"]
+    assert all(f["filter"]["state"] == "done" for f in failed["frames"] if f["t"] != 2)
+    assert failed["finalize"]["state"] == "pending"
+    log = alice.get(f"/jobs/{job_id}/logs/filter-0002").text
+    assert log.count("=== filter:2 attempt") == 3 and "Traceback" in log
+    before = farm.records(job_id)
+
+    layout.filtered(2).rmdir()
+    assert alice.post(f"/jobs/{job_id}/retry").status_code == 202
+    done = farm.wait(job_id, "done", timeout=120)
+    after = farm.records(job_id)
+    assert after["filter:2"]["attempts"] == 1 and after["filter:2"]["runs"] == 1
+    for name, record in before.items():
+        if name not in ("filter:2", "finalize"):
+            assert after[name]["finished"] == record["finished"], f"{name} ran again"
+    assert done["errors"] == []
+    _every_output_finite(farm, job_id, range(4))
+
+
+def test_a_poisoned_frame_fails_alone_after_its_bounded_attempts(farm):
+    job_id = farm.submit(frames="0:4", **SLOW)
+    killed: list[int] = []
+
+    def poison():
+        record = farm.records(job_id).get("render:2", {})
+        if record.get("state") == "failed":
+            return True
+        if record.get("state") == "running" and record["pid"] not in killed:
+            os.kill(record["pid"], signal.SIGKILL)  # the pool process rendering frame 2 dies, every time
+            killed.append(record["pid"])
+        return False
+
+    _wait_for(poison, 120, "render:2 to fail")
+    final = farm.wait(job_id, "failed", timeout=120)
+    record = farm.records(job_id)["render:2"]
+    assert len(killed) == 3 and record["attempts"] == 3
+    assert record["error"].startswith("worker lost during attempt 3")
+    frames = {f["t"]: f for f in final["frames"]}
+    for t in (0, 1, 3):
+        assert frames[t]["render"]["state"] == "done"
+    # what does not need frame 2 still ran; what does waits, blocked
+    assert frames[0]["flow"]["state"] == "done" and frames[0]["filter"]["state"] == "done"
+    assert [frames[t]["filter"]["state"] for t in (1, 2, 3)] == ["pending"] * 3
+    assert final["finalize"]["state"] == "pending"
+    assert [e["task"] for e in final["errors"]] == ["render:2"]
+    assert load_record(farm.layout(job_id), TaskKey("render", 2)).state == "failed"
+    time.sleep(4.0)  # no looping: nothing runs it again
+    assert farm.records(job_id)["render:2"]["attempts"] == 3
+    assert len(farm.workers.alive()) == 2
