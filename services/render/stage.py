@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ from services.store.exr import write_exr
 from services.store.layout import JobLayout
 
 mi = mitsuba()
+log = logging.getLogger(__name__)
 
 # Where the true albedo is below this, the albedo layer holds 1 instead, so the
 # irradiance stays finite and albedo × irradiance is still the component.
@@ -167,8 +169,13 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
     loaded, analysis = prepared.loaded, prepared.analysis
     seed = frame_seed(layout.root.name, t)
 
+    started = time.perf_counter()
     loaded.set_frame(prepared.animation, t)
     aovs = render_aovs(prepared, spec.spp, seed)
+    height, width = aovs[prepared.plan.components[0]].shape[:2]
+    log.info("frame %d: %dx%d at %d spp in %.3f s (scene update %.4f s); components %s", t, width, height,
+             spec.spp, time.perf_counter() - started, loaded.frame_update_seconds[-1],
+             ", ".join(prepared.plan.components))
 
     skip_zero = set() if analysis.residual_nonzero else {"residual"}
     layers, written = frame_layers(aovs, prepared.plan, spec.spp, skip_zero)
