@@ -11,8 +11,11 @@ Long CPU tasks on Redis, done the careful way:
 - the broker's visibility timeout (after which an unacknowledged message of a worker
   that vanished is delivered again) is longer than the longest stage, from settings;
 - renders go to the `render` queue, flow/filter/finalize to `post`, so post-processing
-  is never starved behind a long render backlog; job priority maps onto Redis'
-  priority lists (kombu: 0 is served first, so priority 9 -> list 0).
+  is never starved behind a long render backlog: queues are read in the order given
+  (`queue_order_strategy=priority`), post before render, so a worker that just
+  finished a render takes the flow it unblocked before the next render. Job priority
+  maps onto Redis' priority lists and comes first (kombu: 0 is served first, so
+  priority 9 -> list 0): an urgent job's render beats a routine job's filter.
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from services.settings import get_settings
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
 RENDER_QUEUE = "render"
 POST_QUEUE = "post"
-QUEUES = (RENDER_QUEUE, POST_QUEUE)
+QUEUES = (POST_QUEUE, RENDER_QUEUE)  # a worker of both serves post first, at each priority
 TASK_NAMES = {"render": "pathfarm.render", "flow": "pathfarm.flow", "filter": "pathfarm.filter",
               "finalize": "pathfarm.finalize"}
 MAX_PRIORITY = 9

@@ -20,6 +20,7 @@ from workers.ledger import Ledger, connect
 
 log = logging.getLogger("pathfarm.scheduler")
 RECONCILE_LOCK = "pathfarm:reconcile"
+STALE_READY_S = 30.0  # publishing takes milliseconds; a claim this old lost its publisher
 
 _ledger: Ledger | None = None
 _ledger_lock = threading.Lock()
@@ -124,24 +125,33 @@ def watch(job: Job, interval_s: float = 0.25) -> Iterator[dict]:
 
 
 def reconcile_all(store: Path | None = None) -> list[str]:
-    """Resubmit every unfinished job of the store that Redis knows nothing of (Redis
-    lost its data, or the API died between creating a job and submitting it).
-    Returns the ids resubmitted. One process at a time, under a Redis lock."""
+    """Repair what a dead process left undone, under a Redis lock (one at a time):
+    resubmit every unfinished job of the store that Redis knows nothing of (Redis
+    lost its data, or the API died between creating and submitting a job), and
+    publish stages claimed `ready` long ago whose publisher died before sending them.
+    Returns the ids of the jobs it touched."""
     client = ledger().redis
     if not client.set(RECONCILE_LOCK, "1", nx=True, ex=60):
         return []
-    resubmitted = []
+    touched = []
     try:
-        known = ledger().job_ids()
         for job in iter_jobs(store):
-            if job.id in known and ledger().read(job.id) is not None:
+            live = ledger().read(job.id)
+            if live is not None:
+                meta, records = live
+                stale = [key for key, record in records.items()
+                         if record.state == "ready" and record.ready_at is not None and now() - record.ready_at > STALE_READY_S]
+                if stale and meta.get("cancelled") != "1":
+                    log.warning("publishing %s of job %s, claimed but never sent", ", ".join(map(str, stale)), job.id)
+                    publish(job.id, meta["root"], job.spec.priority, meta["gen"], stale)
+                    touched.append(job.id)
                 continue
             graph = StageGraph.for_spec(job.spec)
             if job_state(graph, rebuild_records(job.layout, graph), job.cancelled) in TERMINAL_JOB_STATES:
                 continue
             log.warning("rebuilding job %s from the store", job.id)
             submit(job)
-            resubmitted.append(job.id)
+            touched.append(job.id)
     finally:
         client.delete(RECONCILE_LOCK)
-    return resubmitted
+    return touched

@@ -230,7 +230,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command()
     def worker(
-        queues: str = typer.Option("render,post", "--queues", help="comma-separated: render, post (flow/filter/finalize)"),
+        queues: str = typer.Option("post,render", "--queues",
+                                   help="comma-separated, read in this order: post (flow/filter/finalize), render"),
         concurrency: int = typer.Option(1, "--concurrency", min=1,
                                         help="stage processes; a render already uses every core"),
         name: Optional[str] = typer.Option(None, "--name", help="Celery node name (default pathfarm-PID@host)"),
@@ -270,3 +271,25 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             raise fail("give --token (or set PATHFARM_TOKEN)")
         spec = job_spec_from_options(scene, animation, frames, spp, width, height, filter_method)
         _submit_over_http(scene, spec.model_copy(update={"priority": priority}), api, token, wait)
+
+    @bench.command("farm")
+    def bench_farm(
+        out: Path = typer.Option(Path("out/bench"), "--out"),
+        scene: str = typer.Option("builtin:cornell-glass", "--scene"),
+        frames: str = typer.Option("0:6", "--frames"),
+        spp: int = typer.Option(4, "--spp", min=1),
+        width: int = typer.Option(64, "--width", min=1),
+        height: int = typer.Option(48, "--height", min=1),
+        workers: int = typer.Option(2, "--workers", min=1),
+        repeats: int = typer.Option(2, "--repeats", min=1),
+        pollers: int = typer.Option(50, "--pollers", min=1),
+        poll_interval: float = typer.Option(0.2, "--poll-interval", min=0.0, help="seconds between one poller's GETs"),
+    ):
+        """The same job on Celery + Redis vs in-process, dispatch latency, GET /jobs/{id} under pollers."""
+        from workers.bench import FarmBenchConfig, run_farm_bench
+
+        config = FarmBenchConfig(scene=scene, frames=frames, spp=spp, resolution=(width, height), workers=workers,
+                                 repeats=repeats, pollers=pollers, poll_interval_s=poll_interval)
+        output = run_farm_bench(config, out, log=typer.echo)
+        typer.echo(output.markdown)
+        typer.echo(f"wrote {output.json_path} and {output.markdown_path}")

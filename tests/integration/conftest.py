@@ -86,7 +86,7 @@ class Workers:
         self.processes: dict[str, subprocess.Popen] = {}
         self._count = 0
 
-    def start(self, queues: str = "render,post") -> str:
+    def start(self, queues: str = "post,render") -> str:
         self._count += 1
         name = f"w{self._count}@pathfarm-test"
         log = open(self.folder / f"worker-{self._count}.log", "ab")

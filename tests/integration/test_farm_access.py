@@ -80,6 +80,9 @@ def test_tokens_and_owners(farm, alice, bob, anonymous, api_server):
         response = bob.request(method, f"/jobs/{job_id}{path}")
         assert response.status_code == 404, (method, path, response.text)
     assert alice.get("/jobs/0123456789ab").status_code == 404
+    bad_frame = alice.get(f"/jobs/{job_id}/frames/zero/render.exr")
+    assert bad_frame.status_code == 422 and bad_frame.json()["errors"][0]["field"] == "t"
+    assert alice.get(f"/jobs/{job_id}/frames/0/secret.txt").status_code == 422
     assert alice.get("/jobs/..%2F..%2Fetc").status_code == 404
     farm.wait(job_id, "done")
     assert alice.get(f"/jobs/{job_id}/logs/render-0000").text.count("=== render:0 attempt 1") == 1

@@ -164,3 +164,18 @@ def test_a_poisoned_frame_fails_alone_after_its_bounded_attempts(farm):
     time.sleep(4.0)  # no looping: nothing runs it again
     assert farm.records(job_id)["render:2"]["attempts"] == 3
     assert len(farm.workers.alive()) == 2
+
+
+def test_redis_losing_its_data_loses_no_finished_work(farm):
+    job_id = farm.submit(frames="0:6", **SLOW)
+    layout = farm.layout(job_id)
+    _wait_for(lambda: len(list(layout.render(0).parent.glob("0*.exr"))) >= 3, 60, "three renders on disk",
+              interval=0.05)
+    finished = {path: path.stat().st_mtime_ns for path in layout.render(0).parent.glob("0*.exr")}
+    farm.redis_server.client().flushall()  # the ledger, the queues, everything
+    assert farm.status(job_id)["live"] is False  # the API answers from the store meanwhile
+    # the API rebuilds the job from its files within its reconcile period and the job ends
+    farm.wait(job_id, "done", timeout=180)
+    for path, mtime in finished.items():
+        assert path.stat().st_mtime_ns == mtime, f"{path.name} was rendered again"
+    _every_output_finite(farm, job_id, range(6))
