@@ -20,6 +20,9 @@ x-farm: &farm
     # Addresses inside the compose network, not settings a user picks.
     PATHFARM_REDIS_URL: redis://redis:6379/0
     PATHFARM_STORE: /var/lib/pathfarm/store
+    # How long a task of a vanished worker waits before another worker gets it; longer
+    # than the longest stage (a big render), shorter than anyone's patience.
+    PATHFARM_VISIBILITY_TIMEOUT_S: ${PATHFARM_VISIBILITY_TIMEOUT_S:-1800}
   volumes:
     - store:/var/lib/pathfarm/store
   depends_on:
