@@ -1,0 +1,686 @@
+"""Motion vectors of the rendered components (seed-notes §2, DESIGN.md's `<c>.motion`).
+
+Raster convention: x right, y down, in pixels of the film's crop window; a point seen
+at pixel p in frame t is seen at p + motion in frame t+1 (`motion`) or t-1
+(`motion_prev`). Every layer is averaged over a few jittered samples per pixel, like
+any other layer: the motion is the mean over the samples whose motion is valid, and
+`motion_valid` is the fraction of the pixel's samples that are valid (1: all).
+
+Primary-hit motion (diffuse components, emission). The primary hit x of each sample
+at frame t moves with its object, x' = M_s(t+1) M_s(t)^-1 x, M_s being the transform
+the animation applies to shape s as loaded (rigid or affine: exact), and is projected
+through the camera of frame t+1 (`PinholeCamera`, the sensor's own projection). A
+sample that sees no surface sees the environment: its direction is projected from the
+new camera. The shape of each hit comes from the Dr.Jit instance id its `ShapePtr`
+holds, mapped to the order of `scene.shapes()` through a small table, and selects the
+shape's delta transform by a gather: no per-pixel Python.
+
+Path-space motion (reflection R, transmission T). At frame t each sample follows the
+lobe of its kind (always reflect for R, always refract for T) from the eye through
+the specular vertices x_1 ... x_{k-1} to the first non-specular vertex x_k: a vertex
+whose BSDF has a D lobe (services/render/lobes.py, the integrator's classification),
+except the first, which only needs a lobe of the kind (a coated surface reflects
+first). A chain that escapes, meets a surface without a lobe of its kind, is totally
+internally reflected or is longer than `MAX_SPECULAR_VERTICES` has no motion.
+
+At frame t+1 the walk looks for the chain through the same sequence of shapes that
+connects the new camera to the moved end vertex x_k' (moved with its object; the
+specular surfaces are where the scene at t+1 puts them). A specular chain is a
+function of the image position u of its first vertex: tracing from the camera
+through u and obeying the law of reflection (half-vector = shading normal) or Snell's
+law at every specular vertex gives the end point y(u) on the end shape. The manifold
+walk solves
+
+    C(u) = P' (y(u) - x_k') = 0,
+
+P' projecting onto the tangent plane of x_k' (two equations, two unknowns), by Newton
+steps u <- u - J^-1 C(u), with J = dC/du from forward differences of the re-traced
+chain (steps of `JACOBIAN_STEP_PX`). This is manifold exploration (Jakob & Marschner
+2012) in the parameterisation by the first vertex: every iterate is a path that
+satisfies all specular constraints exactly, so Newton moves along the specular
+manifold only, and the constraint Jacobian of Mitsuba 0.5's `SpecularManifold` (the
+block-tridiagonal system on the vertices' positions and normal derivatives) is what
+the chain rule through the re-trace computes. Chains of any length (a glass ball: two
+refractions) and curved surfaces (spheres, meshes with interpolated normals) are
+therefore one case. The walk starts from the chain of frame t transported to t+1: the
+first vertex moved with its object and projected through the new camera. A step whose
+re-traced chain changes its shape sequence is halved back toward the last good iterate.
+
+A sample's motion is valid only if, at the last iteration, the chain (and both of its
+difference neighbours) still meets the same shapes and ends on the end shape, and the
+Newton step is below `CONVERGED_PX` pixels (J^-1 C is the remaining error in the
+image): no solution (the object left the mirror), a changed chain or an occluded end
+vertex give valid 0, not a wrong vector. Only the samples with a chain of the kind
+take part (lanes compressed with `dr.compress`), a fixed number of iterations, masks
+per lane.
+
+Scene state: the walk re-traces the scene at t+1 and t-1, so `motion_layers` sets the
+scene to those frames and, before it returns, back to frame t. Primary-hit motion
+alone needs no scene update (only transforms and cameras).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import cached_property
+
+import drjit as dr
+import numpy as np
+
+from services.mitsuba_env import mitsuba
+from services.render.lobes import classify_bsdf
+from services.settings import get_settings
+
+mi = mitsuba()
+
+MAX_SPECULAR_VERTICES = 6
+NEWTON_ITERATIONS = 10
+MIN_SCALE = 1.0 / 64
+VISIBLE_FOOTPRINTS = 2.0
+MIN_PLANE_COSINE = 0.05
+JACOBIAN_STEP_PX = 0.05
+CONVERGED_PX = 0.05
+KINDS = ("R", "T")
+# The walk needs positions and shading normals, not texture coordinates or their partials.
+RETRACE_FLAGS = mi.RayFlags.Minimal | mi.RayFlags.ShadingFrame
+MOTION_SUFFIXES = (".motion", ".motion_valid", ".motion_prev", ".motion_prev_valid")
+
+
+def _opaque(value: float) -> mi.Float:
+    """A scalar the kernel reads from memory, so a new frame's camera or transform
+    reuses the compiled kernel instead of baking in a new literal."""
+    return dr.opaque(mi.Float, float(value))
+
+
+def _norm(v):
+    return dr.sqrt(dr.squared_norm(v))
+
+
+# ---------------------------------------------------------------------------- camera
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """The sensor's projection at one frame: world -> film position (the position
+    sample `Sensor.sample_ray` takes: [0,1]^2 over the crop window, x right, y down)
+    and film position -> ray through the pinhole.
+
+    `world_to_sample` is the sensor's camera_to_sample (Mitsuba's
+    `perspective_projection` of its film and x_fov) after world_to_camera; the
+    principal point offset shifts the sample as the perspective sensor does. A thin
+    lens projects like its pinhole, through the centre of the lens."""
+
+    world_to_sample: np.ndarray  # 4x4 float64
+    origin: np.ndarray  # (3,) the pinhole in world space
+    principal_offset: np.ndarray  # (2,)
+    crop_size: np.ndarray  # (2,) width, height in pixels
+    near_clip: float
+
+    @classmethod
+    def from_sensor(cls, sensor, to_world: np.ndarray | None = None) -> "PinholeCamera":
+        params = mi.traverse(sensor)
+        if "x_fov" not in params:
+            raise ValueError(
+                "motion vectors need a perspective or thinlens sensor; the scene's sensor has no "
+                f"field of view (its parameters: {', '.join(params.keys())})"
+            )
+        film = sensor.film()
+        camera_to_sample = mi.perspective_projection(
+            film.size(), film.crop_size(), film.crop_offset(), float(params["x_fov"][0]), sensor.near_clip(), sensor.far_clip()
+        )
+        camera_to_sample = np.array(camera_to_sample.matrix, dtype=np.float64).reshape(4, 4)
+        if to_world is None:
+            to_world = np.array(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
+        to_world = np.asarray(to_world, dtype=np.float64)
+        offset = np.array([float(params["principal_point_offset_x"][0]), float(params["principal_point_offset_y"][0])])
+        return cls(
+            world_to_sample=camera_to_sample @ np.linalg.inv(to_world),
+            origin=to_world[:3, 3].copy(),
+            principal_offset=offset,
+            crop_size=np.array(film.crop_size(), dtype=np.float64),
+            near_clip=float(sensor.near_clip()),
+        )
+
+    @cached_property
+    def _kernel_constants(self):
+        """The matrices and offsets as opaque Dr.Jit scalars, made once per camera."""
+        return (
+            [[_opaque(v) for v in row] for row in self.world_to_sample],
+            [[_opaque(v) for v in row] for row in np.linalg.inv(self.world_to_sample)],
+            [_opaque(v) for v in self.principal_offset],
+            mi.Point3f(*[_opaque(v) for v in self.origin]),
+        )
+
+    @property
+    def pinhole(self) -> mi.Point3f:
+        return self._kernel_constants[3]
+
+    def project(self, points: mi.Point3f) -> tuple[mi.Point2f, mi.Bool]:
+        """Film position of world points, and whether they lie in front of the camera."""
+        m, _, offset, _ = self._kernel_constants
+        h = [m[r][0] * points.x + m[r][1] * points.y + m[r][2] * points.z + m[r][3] for r in range(4)]
+        in_front = h[3] > self.near_clip
+        w = dr.select(in_front, h[3], 1.0)
+        return mi.Point2f(h[0] / w - offset[0], h[1] / w - offset[1]), in_front
+
+    def ray(self, sample: mi.Point2f) -> mi.Ray3f:
+        """The ray through film position `sample` (the pinhole's primary ray)."""
+        _, m, offset, origin = self._kernel_constants
+        s = (sample.x + offset[0], sample.y + offset[1])
+        h = [m[r][0] * s[0] + m[r][1] * s[1] + m[r][3] for r in range(4)]  # on the near plane (z = 0)
+        near_point = mi.Point3f(h[0] / h[3], h[1] / h[3], h[2] / h[3])
+        return mi.Ray3f(origin, dr.normalize(near_point - origin))
+
+    def to_pixels(self, sample: mi.Point2f) -> mi.Point2f:
+        return mi.Point2f(sample.x * float(self.crop_size[0]), sample.y * float(self.crop_size[1]))
+
+
+# ---------------------------------------------------------------------------- shapes
+
+
+@dataclass(frozen=True)
+class ShapeTable:
+    """Per-shape lookups for vectorised gathers. A shape's slot is 1 + its index in
+    `scene.shapes()`; slot 0 stands for "no shape" (a miss).
+
+    slot_of_registry_id[rid]  the slot of the shape whose Dr.Jit instance id is rid
+    lobe_of_kind[2 slot + i]  1 if the shape's BSDF has a lobe of KINDS[i] (R, T)
+    diffuse                   1 if it has a D lobe (a non-specular vertex)
+    eta                       relative index of refraction (interior / exterior) of
+                              its T lobe, 1 where it has none
+    """
+
+    count: int
+    slot_of_registry_id: mi.UInt32
+    lobe_of_kind: mi.Bool
+    diffuse: mi.Bool
+    eta: mi.Float
+
+    @classmethod
+    def build(cls, scene, threshold: float | None = None) -> "ShapeTable":
+        threshold = get_settings().glossy_threshold if threshold is None else threshold
+        shapes = list(scene.shapes())
+        rids = [int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(s))[0]) for s in shapes]
+        lut = np.zeros(max(rids, default=0) + 1, dtype=np.uint32)
+        lobe_of_kind, diffuse, eta = [0, 0], [0], [1.0]
+        for slot, (shape, rid) in enumerate(zip(shapes, rids), start=1):
+            lut[rid] = slot
+            bsdf = shape.bsdf()
+            symbols = classify_bsdf(bsdf, threshold) if bsdf is not None else ()
+            lobe_of_kind += [kind in symbols for kind in KINDS]
+            diffuse.append("D" in symbols)
+            params = mi.traverse(bsdf) if bsdf is not None else {}
+            eta.append(float(np.asarray(params["eta"]).ravel()[0]) if "T" in symbols and "eta" in params else 1.0)
+        return cls(
+            count=len(shapes),
+            slot_of_registry_id=mi.UInt32(lut),
+            lobe_of_kind=mi.Bool(np.array(lobe_of_kind, dtype=bool)),
+            diffuse=mi.Bool(np.array(diffuse, dtype=bool)),
+            eta=mi.Float(np.array(eta, dtype=np.float32)),
+        )
+
+    def slot(self, si: mi.SurfaceInteraction3f, active=True) -> mi.UInt32:
+        rid = dr.reinterpret_array(mi.UInt32, si.shape)
+        return dr.select(si.is_valid(), dr.gather(mi.UInt32, self.slot_of_registry_id, rid, si.is_valid() & active), 0)
+
+    def has_kind(self, kind: str, slot: mi.UInt32, active=True) -> mi.Bool:
+        return dr.gather(mi.Bool, self.lobe_of_kind, slot * 2 + KINDS.index(kind), active)
+
+
+class ShapeMotion:
+    """Each shape's delta transform from frame t to a neighbour, as one flat table
+    gathered by slot: 12 floats of the affine map x' = A x + b, then 9 of A^-T for the
+    normals. Slot 0 (no shape) is the identity."""
+
+    STRIDE = 21
+
+    def __init__(self, deltas: np.ndarray):
+        deltas = np.asarray(deltas, dtype=np.float64).reshape(-1, 4, 4)
+        rows = [np.concatenate([np.eye(4)[:3].ravel(), np.eye(3).ravel()])]
+        for delta in deltas:
+            if not np.allclose(delta[3], [0, 0, 0, 1]):
+                raise ValueError(f"object transforms must be affine; got a projective last row {delta[3]}")
+            rows.append(np.concatenate([delta[:3].ravel(), np.linalg.inv(delta[:3, :3]).T.ravel()]))
+        self.table = mi.Float(np.concatenate(rows).astype(np.float32))
+
+    def _row(self, slot, start, count, active):
+        return [dr.gather(mi.Float, self.table, slot * self.STRIDE + start + k, active) for k in range(count)]
+
+    def move_points(self, slot: mi.UInt32, p: mi.Point3f, active=True) -> mi.Point3f:
+        a = self._row(slot, 0, 12, active)
+        return mi.Point3f(*[a[4 * r] * p.x + a[4 * r + 1] * p.y + a[4 * r + 2] * p.z + a[4 * r + 3] for r in range(3)])
+
+    def move_directions(self, slot: mi.UInt32, v: mi.Vector3f, active=True) -> mi.Vector3f:
+        a = self._row(slot, 0, 12, active)
+        return dr.normalize(mi.Vector3f(*[a[4 * r] * v.x + a[4 * r + 1] * v.y + a[4 * r + 2] * v.z for r in range(3)]))
+
+    def move_normals(self, slot: mi.UInt32, n: mi.Normal3f, active=True) -> mi.Normal3f:
+        a = self._row(slot, 12, 9, active)
+        return dr.normalize(mi.Normal3f(*[a[3 * r] * n.x + a[3 * r + 1] * n.y + a[3 * r + 2] * n.z for r in range(3)]))
+
+
+def shape_deltas(loaded, animation, t_from: int, t_to: int) -> np.ndarray:
+    """(S, 4, 4): M_s(t_to) M_s(t_from)^-1 for every shape, in `scene.shapes()` order."""
+    deltas = []
+    for shape_id in loaded.shape_ids:
+        m_from = np.asarray(loaded.object_transform(animation, shape_id, t_from), dtype=np.float64)
+        m_to = np.asarray(loaded.object_transform(animation, shape_id, t_to), dtype=np.float64)
+        deltas.append(m_to @ np.linalg.inv(m_from))
+    return np.array(deltas).reshape(-1, 4, 4)
+
+
+# ---------------------------------------------------------------------------- frame t
+
+
+@dataclass
+class PrimarySamples:
+    """The jittered primary samples of frame t and what they hit (scene at t)."""
+
+    width: int
+    height: int
+    spp: int
+    sample: mi.Point2f  # film position of each lane
+    pixel: mi.UInt32  # pixel index (row-major) of each lane
+    ray: mi.Ray3f
+    si: mi.SurfaceInteraction3f
+    slot: mi.UInt32
+
+    @classmethod
+    def trace(cls, scene, shapes: ShapeTable, spp: int, seed: int) -> "PrimarySamples":
+        if spp < 1:
+            raise ValueError(f"motion vectors need at least one sample per pixel; got spp={spp}")
+        sensor = scene.sensors()[0]
+        width, height = (int(v) for v in sensor.film().crop_size())
+        lanes = width * height * spp
+        sampler = mi.load_dict({"type": "independent"})
+        sampler.seed(seed, lanes)
+        pixel = dr.arange(mi.UInt32, lanes) // spp
+        jitter = sampler.next_2d()
+        sample = mi.Point2f((mi.Float(pixel % width) + jitter.x) / width, (mi.Float(pixel // width) + jitter.y) / height)
+        ray, _ = sensor.sample_ray(0.0, 0.5, sample, sampler.next_2d())
+        si = scene.ray_intersect(ray)
+        slot = shapes.slot(si)
+        dr.eval(sample, ray, si, slot)
+        return cls(width, height, spp, sample, pixel, ray, si, slot)
+
+    def per_pixel(self, value: mi.Point2f, valid: mi.Bool, pixel: mi.UInt32 | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Mean of `value` over each pixel's valid samples, (H,W,2), and the valid
+        fraction, (H,W,1). `pixel` names the lanes' pixels when they are a subset."""
+        pixels = self.width * self.height
+        pixel = self.pixel if pixel is None else pixel
+        weight = dr.select(valid, 1.0, 0.0)
+        sums = [dr.zeros(mi.Float, pixels) for _ in range(3)]
+        for buffer, v in zip(sums, (value.x * weight, value.y * weight, weight)):
+            dr.scatter_reduce(dr.ReduceOp.Add, buffer, v, pixel)
+        sx, sy, count = (b.numpy() for b in sums)
+        mean = np.where(count[:, None] > 0, np.stack([sx, sy], -1) / np.maximum(count, 1)[:, None], 0.0)
+        shape = (self.height, self.width)
+        return mean.reshape(*shape, 2).astype(np.float32), (count / self.spp).reshape(*shape, 1).astype(np.float32)
+
+
+def primary_motion(samples: PrimarySamples, motion: ShapeMotion, camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
+    """Motion of each sample's primary hit to the neighbour frame (camera `camera`)."""
+    hit = samples.si.is_valid()
+    moved = motion.move_points(samples.slot, samples.si.p, hit)
+    # A miss sees the environment at infinity: the direction, seen from the new pinhole.
+    far = camera.pinhole + samples.ray.d
+    projected, in_front = camera.project(dr.select(hit, moved, far))
+    return samples.per_pixel(camera.to_pixels(projected - samples.sample), in_front)
+
+
+# ---------------------------------------------------------------------------- specular chains
+
+
+def _scatter(reflection: mi.Bool, d: mi.Vector3f, n: mi.Vector3f, eta: mi.Float) -> tuple[mi.Vector3f, mi.Bool]:
+    """Direction after a specular vertex: the mirror reflection about the shading
+    normal where `reflection`, else Snell refraction with relative index eta (1:
+    straight through). False where refraction is totally internally reflected."""
+    cos_d = dr.dot(d, n)
+    reflected = d - 2 * cos_d * n
+    entering = cos_d < 0
+    ratio = dr.select(entering, dr.rcp(eta), eta)  # eta_incident / eta_transmitted
+    facing = dr.select(entering, n, -n)
+    cos_i = dr.abs(cos_d)
+    k = 1 - dr.square(ratio) * (1 - dr.square(cos_i))
+    refracted = ratio * d + (ratio * cos_i - dr.safe_sqrt(k)) * facing
+    return dr.select(reflection, reflected, refracted), reflection | (k >= 0)
+
+
+@dataclass
+class SpecularChains:
+    """The specular chains of frame t, one lane per (sample, kind) that has one.
+
+    lane            index of the primary sample
+    reflection      True for an R chain, False for a T chain
+    count           number of specular vertices, k-1 >= 1
+    shapes[d]       slot of the d-th specular vertex's shape (0 beyond count)
+    end_slot, end_point               the first non-specular vertex x_k
+    end_direction                     the direction of the chain's last segment, into x_k
+    first_slot, first_point           the first specular vertex x_1
+    """
+
+    lane: mi.UInt32
+    reflection: mi.Bool
+    count: mi.UInt32
+    shapes: list
+    end_slot: mi.UInt32
+    end_point: mi.Point3f
+    end_direction: mi.Vector3f
+    first_slot: mi.UInt32
+    first_point: mi.Point3f
+
+    @property
+    def size(self) -> int:
+        return dr.width(self.lane)
+
+    def subset(self, index: mi.UInt32) -> "SpecularChains":
+        take = lambda v: dr.gather(type(v), v, index)  # noqa: E731
+        return SpecularChains(
+            take(self.lane), take(self.reflection), take(self.count), [take(c) for c in self.shapes],
+            take(self.end_slot), take(self.end_point), take(self.end_direction), take(self.first_slot), take(self.first_point),
+        )
+
+    @classmethod
+    def record(cls, scene, shapes: ShapeTable, samples: PrimarySamples, kinds) -> "SpecularChains":
+        kinds = sorted(set(kinds))
+        for kind in kinds:
+            if kind not in KINDS:
+                raise ValueError(f"specular kind must be one of {KINDS}; got {kind!r}")
+        # Only the samples whose primary hit has a lobe of the kind start a chain of it.
+        hit = samples.si.is_valid()
+        starts = {kind: dr.compress(hit & shapes.has_kind(kind, samples.slot)).numpy() for kind in kinds}
+        lane = mi.UInt32(np.concatenate([starts[k] for k in kinds]).astype(np.uint32))
+        reflection = mi.Bool(np.concatenate([np.full(starts[k].size, k == "R") for k in kinds]))
+        size = dr.width(lane)
+        si = dr.gather(mi.SurfaceInteraction3f, samples.si, lane)
+        slot = dr.gather(mi.UInt32, samples.slot, lane)
+        first_slot, first_point = mi.UInt32(slot), mi.Point3f(si.p)
+        d = dr.gather(mi.Vector3f, samples.ray.d, lane)
+        kind_lobe = dr.select(reflection, 0, 1)  # has_kind(): R, else T
+        alive = dr.full(mi.Bool, True, size)
+        finished = dr.zeros(mi.Bool, size)
+        count, end_slot = dr.zeros(mi.UInt32, size), dr.zeros(mi.UInt32, size)
+        end_point, end_direction = dr.zeros(mi.Point3f, size), dr.zeros(mi.Vector3f, size)
+        chain = []
+        for depth in range(MAX_SPECULAR_VERTICES):
+            if size == 0 or not dr.any(alive)[0]:
+                break
+            chain.append(dr.select(alive, slot, 0))
+            eta = dr.gather(mi.Float, shapes.eta, slot, alive)
+            d, ok = _scatter(reflection, d, si.sh_frame.n, eta)
+            alive &= ok
+            si = scene.ray_intersect(si.spawn_ray(d), alive)
+            slot = shapes.slot(si, alive)
+            hit = alive & si.is_valid()
+            non_specular = hit & dr.gather(mi.Bool, shapes.diffuse, slot, hit)
+            end_slot = dr.select(non_specular, slot, end_slot)
+            end_point = dr.select(non_specular, si.p, end_point)
+            end_direction = dr.select(non_specular, d, end_direction)
+            count = dr.select(non_specular, depth + 1, count)
+            finished |= non_specular
+            specular_next = dr.gather(mi.Bool, shapes.lobe_of_kind, slot * 2 + kind_lobe, hit)
+            alive = hit & ~non_specular & specular_next
+            dr.eval(d, si, slot, alive, finished, end_slot, end_point, end_direction, count, chain[-1])
+        depth_used = int(dr.max(dr.select(finished, count, 0))[0]) if size else 0
+        recorded = cls(lane, reflection, count, chain[:depth_used], end_slot, end_point, end_direction, first_slot,
+                       first_point)
+        return recorded.subset(dr.compress(finished))
+
+
+def _retrace(scene, shapes: ShapeTable, camera: PinholeCamera, chains: SpecularChains, sample: mi.Point2f,
+             target: mi.Point3f, plane_normal: mi.Vector3f):
+    """Trace each chain's kind from the camera through `sample` along the chain's
+    specular vertices. Returns where the last segment crosses the plane through
+    `target` normal to `plane_normal`, whether the specular vertices met the same
+    shapes in the same order (the chain is intact), and the first surface point the
+    last segment hits if that is on the end shape (else NaN)."""
+    count = chains.count
+    ray = camera.ray(sample)
+    si, d = scene.ray_intersect(ray, RETRACE_FLAGS, False), ray.d
+    origin = mi.Point3f(ray.o)
+    intact = mi.Bool(True)
+    crossing = dr.zeros(mi.Point3f, chains.size)
+    end_hit = dr.full(mi.Point3f, dr.nan, chains.size)
+    for depth in range(len(chains.shapes) + 1):
+        at_end = count == depth
+        # The last segment: its crossing of the target plane, and what it hits.
+        along = dr.dot(target - origin, plane_normal) / dr.dot(d, plane_normal)
+        facing = dr.dot(d, plane_normal) > MIN_PLANE_COSINE
+        crossing = dr.select(at_end, origin + along * d, crossing)
+        intact &= ~at_end | facing
+        on_end = si.is_valid() & (shapes.slot(si, at_end & intact) == chains.end_slot)
+        end_hit = dr.select(at_end & on_end, si.p, end_hit)
+        if depth == len(chains.shapes):
+            break
+        walking = intact & (depth < count)
+        slot = shapes.slot(si, walking)
+        intact &= ~walking | (si.is_valid() & (slot == chains.shapes[depth]))
+        walking &= intact
+        eta = dr.gather(mi.Float, shapes.eta, slot, walking)
+        d, refracted = _scatter(chains.reflection, d, si.sh_frame.n, eta)
+        intact &= ~walking | refracted
+        next_ray = si.spawn_ray(d)
+        origin = dr.select(walking, next_ray.o, origin)
+        si = scene.ray_intersect(next_ray, RETRACE_FLAGS, False, walking & refracted)
+    return crossing, intact, end_hit
+
+
+def _solve_2x2(j00, j01, j10, j11, c: mi.Point2f) -> tuple[mi.Point2f, mi.Bool]:
+    """J^-1 c by Cramer's rule, and whether J is invertible."""
+    det = j00 * j11 - j01 * j10
+    ok = (det != 0) & dr.isfinite(det)
+    inv_det = dr.select(ok, dr.rcp(det), 0)
+    return mi.Point2f((j11 * c.x - j01 * c.y) * inv_det, (j00 * c.y - j10 * c.x) * inv_det), ok
+
+
+class _Walk:
+    """The manifold walk of a set of chains, one state entry per chain.
+
+    `anchor` is the last accepted iterate (a film position whose chain is intact),
+    with its constraint `c` and Jacobian `jacobian` = dC/du (row-major), and the
+    Newton step there, `step` = J^-1 C. `scale` is the damping of the next step
+    (the fraction of the Newton step to try); `result` the converged position."""
+
+    def __init__(self, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera, sample_t: mi.Point2f):
+        size = chains.size
+        self.chains, self.camera, self.sample_t = chains, camera, sample_t
+        self.target = motion.move_points(chains.end_slot, chains.end_point)
+        # The constraint lives in the plane through x_k' normal to the chain's last
+        # segment (transported): the segment crosses it near perpendicularly, so C is
+        # defined (and smooth) even where the segment hits another surface first.
+        self.plane_normal = motion.move_directions(chains.end_slot, chains.end_direction)
+        self.tangent_u, self.tangent_v = mi.coordinate_system(self.plane_normal)
+        # Start from the chain of frame t transported: its first vertex, moved with its
+        # object, seen from the new camera; failing that, from where it was seen at t.
+        start, in_front = camera.project(motion.move_points(chains.first_slot, chains.first_point))
+        self.candidate = dr.select(in_front, start, sample_t)
+        self.anchor = mi.Point2f(self.candidate)
+        self.anchored = dr.zeros(mi.Bool, size)
+        self.c_norm = dr.full(mi.Float, dr.inf, size)
+        self.step = dr.zeros(mi.Point2f, size)
+        self.scale = dr.ones(mi.Float, size)
+        self.result = mi.Point2f(sample_t)
+        self.converged = dr.zeros(mi.Bool, size)
+        self.given_up = dr.zeros(mi.Bool, size)
+        self.h = (float(JACOBIAN_STEP_PX / camera.crop_size[0]), float(JACOBIAN_STEP_PX / camera.crop_size[1]))
+        dr.eval(self.target, self.plane_normal, self.tangent_u, self.tangent_v, self.candidate)
+
+    def evaluate(self, scene, shapes, walking: mi.UInt32):
+        """C and J (forward differences) at the walking chains' candidates, in one
+        trace of three lanes per chain, [u | u + h_x | u + h_y]; whether the three
+        chains are intact; the candidate's end-shape hit."""
+        n = dr.width(walking)
+        lanes = dr.arange(mi.UInt32, 3 * n)
+        which, chain = lanes // n, dr.gather(mi.UInt32, walking, lanes % n)
+        at = dr.gather(mi.Point2f, self.candidate, chain) + mi.Point2f(dr.select(which == 1, self.h[0], 0.0),
+                                                                       dr.select(which == 2, self.h[1], 0.0))
+        target = dr.gather(mi.Point3f, self.target, chain)
+        crossing, intact, end_hit = _retrace(scene, shapes, self.camera, self.chains.subset(chain), at, target,
+                                             dr.gather(mi.Vector3f, self.plane_normal, chain))
+        offset = crossing - target
+        c_all = mi.Point2f(dr.dot(offset, dr.gather(mi.Vector3f, self.tangent_u, chain)),
+                           dr.dot(offset, dr.gather(mi.Vector3f, self.tangent_v, chain)))
+        dr.eval(c_all, intact, end_hit)
+        part = [dr.arange(mi.UInt32, n) + k * n for k in range(3)]
+        c, c_x, c_y = (dr.gather(mi.Point2f, c_all, i) for i in part)
+        intact = dr.gather(mi.Bool, intact, part[0]) & dr.gather(mi.Bool, intact, part[1]) & \
+            dr.gather(mi.Bool, intact, part[2])
+        h = self.h
+        jacobian = ((c_x.x - c.x) / h[0], (c_y.x - c.x) / h[1], (c_x.y - c.y) / h[0], (c_y.y - c.y) / h[1])
+        return c, jacobian, intact, dr.gather(mi.Point3f, end_hit, part[0])
+
+    def advance(self, walking: mi.UInt32, c: mi.Point2f, jacobian, intact: mi.Bool, end_hit: mi.Point3f,
+                first: bool) -> None:
+        """Accept a candidate whose chain is intact and whose |C| decreased: it becomes
+        the anchor, and the damping relaxes (x2, up to a full step). Otherwise the
+        damping tightens (/4) from the same anchor. A chain whose Newton step at an
+        accepted anchor is below CONVERGED_PX converges (the step applied); one damped
+        below MIN_SCALE gives up, as does one with neither start intact."""
+        take = lambda array: dr.gather(type(array), array, walking)  # noqa: E731
+        step, invertible = _solve_2x2(*jacobian, c)
+        c_norm = dr.norm(c)
+        accept = intact & invertible & (c_norm < take(self.c_norm))
+        candidate = take(self.candidate)
+        anchor = dr.select(accept, candidate, take(self.anchor))
+        anchor_step = dr.select(accept, step, take(self.step))
+        # Backtracking (Dennis & Schnabel's quadratic model of f = |C|^2 / 2 along the
+        # Newton direction, f'(0) = -2 f(0)): the minimiser of the parabola through
+        # f(0), f'(0) and f(scale), kept within [scale / 10, scale / 2]; a quarter of
+        # the step where the chain broke and f(scale) is unknown.
+        tried, f0, f1 = take(self.scale), 0.5 * dr.square(take(self.c_norm)), 0.5 * dr.square(c_norm)
+        parabola = f0 * dr.square(tried) / dr.maximum(f1 - f0 + 2 * f0 * tried, 1e-30)
+        shrunk = dr.select(intact & dr.isfinite(f0), dr.clip(parabola, 0.1 * tried, 0.5 * tried), 0.25 * tried)
+        scale = dr.select(accept, dr.minimum(2 * tried, 1.0), shrunk)
+        converged = accept & (_norm(self.camera.to_pixels(step)) < CONVERGED_PX)
+        # Converged onto x_k': the end point is valid only if the last segment really
+        # reaches it (nothing in front): its hit on the end shape lies within a pixel's
+        # footprint of x_k' (J's columns are world units per film unit).
+        j00, j01, j10, j11 = jacobian
+        footprint = dr.maximum(dr.sqrt(dr.square(j00) + dr.square(j10)) / float(self.camera.crop_size[0]),
+                               dr.sqrt(dr.square(j01) + dr.square(j11)) / float(self.camera.crop_size[1]))
+        visible = dr.norm(end_hit - take(self.target)) < VISIBLE_FOOTPRINTS * footprint
+        anchored = take(self.anchored) | accept
+        # Where the start itself is broken, try the position the chain had at t.
+        next_candidate = dr.select(anchored, anchor - scale * anchor_step, take(self.sample_t))
+        given_up = dr.select(anchored, scale < MIN_SCALE, not first) | (converged & ~visible)
+        result = dr.select(converged, candidate - step, take(self.result))
+        updates = ((self.anchor, anchor), (self.step, anchor_step), (self.scale, scale), (self.anchored, anchored),
+                   (self.c_norm, dr.select(accept, c_norm, take(self.c_norm))), (self.candidate, next_candidate),
+                   (self.converged, converged & visible), (self.given_up, given_up), (self.result, result))
+        dr.eval(*[value for _, value in updates])
+        for array, value in updates:
+            dr.scatter(array, value, walking)
+
+
+def specular_motion(
+    scene, shapes: ShapeTable, samples: PrimarySamples, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Path-space motion of every chain to the neighbour frame (the manifold walk of
+    the module docstring), per kind: {"R": (motion, valid), "T": ...}. The scene
+    must be set to the neighbour frame.
+
+    Each iteration traces, for every chain still walking, its candidate and the two
+    forward-difference neighbours that give J (one trace, three lanes per chain),
+    then accepts or damps the step (`_Walk.advance`). Converged and abandoned chains
+    leave the walk, so later iterations trace only the few lanes still walking."""
+    pixel = dr.gather(mi.UInt32, samples.pixel, chains.lane)
+    sample_t = dr.gather(mi.Point2f, samples.sample, chains.lane)
+    if chains.size == 0:
+        empty = samples.per_pixel(sample_t, mi.Bool(False), pixel)
+        return {"R": empty, "T": empty}
+    walk = _Walk(chains, motion, camera, sample_t)
+    walking = dr.arange(mi.UInt32, chains.size)
+    for iteration in range(NEWTON_ITERATIONS):
+        walk.advance(walking, *walk.evaluate(scene, shapes, walking), first=iteration == 0)
+        still = ~dr.gather(mi.Bool, walk.converged | walk.given_up, walking)
+        walking = dr.gather(mi.UInt32, walking, dr.compress(still))
+        if dr.width(walking) == 0:
+            break
+    motion_px = camera.to_pixels(walk.result - sample_t)
+    return {
+        "R": samples.per_pixel(motion_px, walk.converged & chains.reflection, pixel),
+        "T": samples.per_pixel(motion_px, walk.converged & ~chains.reflection, pixel),
+    }
+
+
+# ---------------------------------------------------------------------------- the layers
+
+
+def _frame_range(frames: int | range) -> range:
+    frames = range(frames) if isinstance(frames, int) else frames
+    if not isinstance(frames, range) or frames.step != 1 or len(frames) == 0:
+        raise ValueError(f"frames must be a frame count or a non-empty range with step 1; got {frames!r}")
+    return frames
+
+
+def motion_layers(
+    loaded,
+    animation,
+    t: int,
+    frames: int | range,
+    components: list[str],
+    specular_components: dict[str, str],
+    *,
+    spp: int = 4,
+    seed: int = 0,
+    timings: dict[str, float] | None = None,
+) -> dict[str, np.ndarray]:
+    """The motion layers of frame t: for each name in `components` (primary-hit
+    motion) and in `specular_components` (name -> "R" or "T": path-space motion of
+    that kind's chains), `<c>.motion`, `<c>.motion_prev` (H,W,2) and
+    `<c>.motion_valid`, `<c>.motion_prev_valid` (H,W,1), float32.
+
+    `frames` is the job's frame range (or its count, frames 0..n-1): the neighbours
+    outside it have zero motion and valid 0; a single-frame job has no motion layers.
+    The scene is left set to frame t. `timings`, if given, receives seconds per part:
+    `primary_s`, `specular_s` (the walk, including its scene updates), `total_s`."""
+    started = time.perf_counter()
+    frames = _frame_range(frames)
+    if t not in frames:
+        raise ValueError(f"frame {t} is outside the job's frames {frames.start}:{frames.stop}")
+    for name, kind in specular_components.items():
+        if kind not in KINDS:
+            raise ValueError(f"specular component {name!r}: kind must be one of {KINDS}, got {kind!r}")
+    primary_names = [c for c in components if c not in specular_components]
+    if len(frames) == 1 or not (primary_names or specular_components):
+        return {}
+
+    loaded.set_frame(animation, t)
+    scene = loaded.scene
+    sensor = scene.sensors()[0]
+    shapes = ShapeTable.build(scene)
+    samples = PrimarySamples.trace(scene, shapes, spp, seed)
+    chains = SpecularChains.record(scene, shapes, samples, specular_components.values()) if specular_components else None
+    layers: dict[str, np.ndarray] = {}
+    zero_motion = np.zeros((samples.height, samples.width, 2), np.float32)
+    zero_valid = np.zeros((samples.height, samples.width, 1), np.float32)
+    spent = {"primary_s": 0.0, "specular_s": 0.0}
+    scene_moved = False
+    for neighbour, motion_name, valid_name in ((t + 1, ".motion", ".motion_valid"), (t - 1, ".motion_prev", ".motion_prev_valid")):
+        if neighbour not in frames:
+            for name in [*primary_names, *specular_components]:
+                layers[name + motion_name], layers[name + valid_name] = zero_motion, zero_valid
+            continue
+        clock = time.perf_counter()
+        motion = ShapeMotion(shape_deltas(loaded, animation, t, neighbour))
+        camera = PinholeCamera.from_sensor(sensor, loaded.sensor_to_world(animation, neighbour))
+        if primary_names:
+            vectors, valid = primary_motion(samples, motion, camera)
+            for name in primary_names:
+                layers[name + motion_name], layers[name + valid_name] = vectors, valid
+        spent["primary_s"] += time.perf_counter() - clock
+        if specular_components:
+            clock = time.perf_counter()
+            loaded.set_frame(animation, neighbour)
+            scene_moved = True
+            by_kind = specular_motion(scene, shapes, samples, chains, motion, camera)
+            for name, kind in specular_components.items():
+                layers[name + motion_name], layers[name + valid_name] = by_kind[kind]
+            spent["specular_s"] += time.perf_counter() - clock
+    if scene_moved:
+        clock = time.perf_counter()
+        loaded.set_frame(animation, t)
+        spent["specular_s"] += time.perf_counter() - clock
+    if timings is not None:
+        timings.update(spent, total_s=time.perf_counter() - started)
+    return layers
