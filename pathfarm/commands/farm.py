@@ -21,9 +21,9 @@ from pathfarm.commands.options import (
 )
 
 DEMO_SCENE = "builtin:cornell-glass"
-DEMO_FRAMES = "0:8"
-DEMO_SPP = 8
-DEMO_RESOLUTION = (160, 120)
+DEMO_FRAMES = "0:12"
+DEMO_SPP = 16
+DEMO_RESOLUTION = (240, 180)
 
 
 def _progress_bar() -> Progress:

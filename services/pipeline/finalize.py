@@ -102,11 +102,19 @@ def finalize(layout: JobLayout, spec: JobSpec) -> dict:
     meta = json.loads(layout.meta.read_text()) if layout.meta.exists() else {}
     finished = [r.finished for r in records.values() if r.finished is not None]
     started = [r.started for r in records.values() if r.started is not None]
+    render = modelled_components(layout, frames)
+    analysis = render["attributes"].get("analysis", {})
+    analysis = analysis if isinstance(analysis, dict) else {}
     report = {
         "job": meta.get("id"),
         "spec": spec.model_dump(mode="json"),
         "frames": [frames.start, frames.stop],
-        "render": modelled_components(layout, frames),
+        # what the scene required, per component: its light-path expression and why
+        "components": {name: {"expression": analysis.get("expressions", {}).get(name),
+                              "why": analysis.get("reasons", {}).get(name)}
+                       for name in analysis.get("components", [])},
+        "dropped": analysis.get("dropped", {}),
+        "render": render,
         "timings": stage_timings(records),
         "wall_s": (max(finished) - min(started)) if finished and started else None,
         "errors": errors(records),

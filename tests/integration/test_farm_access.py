@@ -71,7 +71,9 @@ def test_tokens_and_owners(farm, alice, bob, anonymous, api_server):
     forged = anonymous.get("/jobs", headers={"Authorization": "Bearer not-a-token"})
     assert forged.status_code == 401 and forged.headers["www-authenticate"] == "Bearer"
     # the dashboard's cookie works like the header
-    assert anonymous.get(f"/jobs/{job_id}", cookies={"pathfarm_token": "alice-token"}).status_code == 200
+    anonymous.cookies.set("pathfarm_token", "alice-token")
+    assert anonymous.get(f"/jobs/{job_id}").status_code == 200
+    anonymous.cookies.clear()
 
     assert job_id in [job["id"] for job in alice.get("/jobs").json()["jobs"]]
     assert job_id not in [job["id"] for job in bob.get("/jobs").json()["jobs"]]
