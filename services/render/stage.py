@@ -25,6 +25,7 @@ from services.pipeline.spec import JobSpec
 from services.render.integrator import FEATURES, PLUGIN_NAME, PRIMARY_ALBEDO, SECOND_MOMENT, RenderPlan
 from services.render.lobes import LobeTable
 from services.render.lpe import compile_components
+from services.render.motion import motion_layers
 from services.scene.analysis import SceneAnalysis, analyze_scene
 from services.scene.animation import AnimationSpec
 from services.scene.bundle import SceneError, resolve_scene
@@ -40,6 +41,8 @@ log = logging.getLogger(__name__)
 # irradiance stays finite and albedo × irradiance is still the component.
 ALBEDO_FLOOR = 1e-3
 SCENE_CACHE_SIZE = 2
+# Motion is averaged over a few jittered samples per pixel, like any other layer.
+MOTION_SPP = 4
 
 
 @dataclass
@@ -158,6 +161,32 @@ def render_aovs(prepared: PreparedScene, spp: int, seed: int) -> dict[str, np.nd
     return split_aovs(np.array(image), prepared.plan)
 
 
+def motion_requests(analysis: SceneAnalysis, written: list[str]) -> tuple[list[str], dict[str, str]]:
+    """Which components get primary-hit motion and which path-space motion (name ->
+    "R" or "T"). Residual has none: the flow stage estimates its motion from images.
+    A component whose paths start with both R and T has no single chain kind to
+    follow, so it gets no motion either and the filter falls back to flow."""
+    primary = [c for c in written if c in analysis.diffuse_components or c in analysis.emission_components]
+    specular = {}
+    if analysis.needs_path_space_motion:
+        for c in analysis.specular_components:
+            kinds = analysis.first_vertex[c]
+            if c in written and len(kinds) == 1:
+                specular[c] = kinds[0]
+    return primary, specular
+
+
+def frame_motion(prepared: PreparedScene, spec: JobSpec, t: int, written: list[str], seed: int) -> dict[str, np.ndarray]:
+    """Motion layers to t-1 and t+1; none for a single-frame job. A static scene gets
+    primary-hit motion (zero, valid) but no path-space walk, which could only confirm
+    that nothing moved."""
+    if len(spec.frame_range) < 2:
+        return {}
+    primary, specular = motion_requests(prepared.analysis, written)
+    return motion_layers(prepared.loaded, prepared.animation, t, spec.frame_range, primary, specular,
+                         spp=MOTION_SPP, seed=seed)
+
+
 def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
     """Render frame t of the job into `render/TTTT.exr` and return its path.
 
@@ -179,6 +208,7 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
 
     skip_zero = set() if analysis.residual_nonzero else {"residual"}
     layers, written = frame_layers(aovs, prepared.plan, spec.spp, skip_zero)
+    layers.update(frame_motion(prepared, spec, t, written, frame_seed(layout.root.name, t, "motion")))
     attributes = {
         "frame": t,
         "spp": spec.spp,
