@@ -106,3 +106,15 @@ def test_openimageio_reads_the_frame(glass_frame):
                            capture_output=True, text=True, check=True).stdout
     assert "NanCount: 0 0 0" in stats and "InfCount: 0 0 0" in stats
     assert "FiniteCount: 1200 1200 1200" in stats
+
+
+def test_motion_layers_follow_the_job_frames(glass_frame, tmp_path):
+    _, layers, attributes = glass_frame  # frame 1 of frames 0:2: no frame 2 to move to
+    for c in ("diffuse_direct", "diffuse_indirect", "emission", "reflection", "transmission"):
+        assert layers[c + ".motion"].shape[2] == 2 and layers[c + ".motion_prev"].shape[2] == 2
+        assert layers[c + ".motion_valid"].max() == 0.0
+    assert layers["diffuse_direct.motion_prev_valid"].mean() > 0.9
+    assert "residual.motion" not in layers  # the flow stage estimates it from images
+    single = make_job(tmp_path, "builtin:cornell-glass", spp=2, frames="0:1")
+    single_layers, _ = read_exr(render_frame(single.layout, single.spec, 0))
+    assert not any("motion" in name for name in single_layers)
