@@ -1,0 +1,50 @@
+"""The features of the joint filter (seed-notes §4): albedo, normal, depth and
+visibility of the first non-specular vertex. They are assumed noise-free, so each is
+first denoised by NL-means on its own (r = 1, f = 3, k_c = 0.45); the variance left
+after that, Σ w² Var / (Σ w)², is what the feature distance subtracts.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from services.filter.nlmeans import NLMeansParams, WindowFrame, joint_nlmeans
+
+# Position is left out: depth carries the same geometric edges in one channel.
+FEATURE_NAMES = ("albedo", "normal", "depth", "visibility")
+
+
+def available_features(layers: dict[str, np.ndarray]) -> list[str]:
+    return [name for name in FEATURE_NAMES if name in layers and f"{name}.var" in layers]
+
+
+def depth_scale(layers: dict[str, np.ndarray]) -> float:
+    """Depth divided by the largest depth of frame t, so that its differences are on
+    the same footing as the other features and τ means the same in every scene."""
+    depth = layers.get("depth")
+    if depth is None:
+        return 1.0
+    finite = depth[np.isfinite(depth) & (depth > 0)]
+    return float(finite.max()) if finite.size else 1.0
+
+
+def prefiltered_features(layers: dict[str, np.ndarray], names: list[str], params: NLMeansParams,
+                         scale_of_depth: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Each feature NL-means filtered on its own frame; returns (features, variances).
+    A feature that is constant over the frame passes through unchanged (the filter
+    would return it exactly)."""
+    features, variances = {}, {}
+    for name in names:
+        value = np.asarray(layers[name], np.float32)
+        variance = np.maximum(np.asarray(layers[f"{name}.var"], np.float32), 0.0)
+        if name == "depth":
+            value = value / scale_of_depth
+            variance = variance / (scale_of_depth * scale_of_depth)
+        if np.ptp(value) == 0:
+            features[name], variances[name] = value, variance
+            continue
+        frame = WindowFrame(value, variance, np.ones(value.shape[:2], np.float32), {}, {})
+        filtered, filtered_variance = joint_nlmeans([frame], params.feature_radius, params.feature_patch,
+                                                    params.feature_k_c, params.k_f, params.tau, params.epsilon,
+                                                    want_variance=True)
+        features[name], variances[name] = filtered, filtered_variance
+    return features, variances

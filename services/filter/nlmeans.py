@@ -1,0 +1,346 @@
+"""Joint NL-means of Rousselle, Manzi and Zwicker 2013, over a spatio-temporal window
+(seed-notes §4). For a pixel p and a candidate q in frame s of the window:
+
+    û(p) = Σ_q w(p,q) u(q) / Σ_q w(p,q),        w = min(w_c, w_f)
+
+    Δ_i²(p,q) = [(u_i(p) − u_i(q))² − (Var_i[p] + Var_i[q,p])] / [ε + k_c² (Var_i[p] + Var_i[q])]
+    Var_i[q,p] = min(Var_i[q], Var_i[p])
+    d_c²(P(p),P(q)) = 1 / (C (2f+1)²) · Σ_i Σ_{n∈P(0)} Δ_i²(p+n, q+n),   w_c = exp(−max(0, d_c²))
+
+    Φ_j²(p,q) = Σ_k [(f_jk(p) − f_jk(q))² − (Var_jk[p] + min(Var_jk[p], Var_jk[q]))]
+                / (k_f² · max(τ, ‖∇f_j[p]‖²)),                     w_f = exp(−max_j Φ_j²)
+
+Since exp is decreasing, min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²)): one exp.
+
+The patch distance is a box filter of the per-pixel distance Δ² for one offset
+(q − p fixed), computed for a strip of rows at a time so the strip stays in cache.
+The sums are direct (2f+1 taps each way), not running sums: a running sum of values
+as different as a 1e6 firefly's and a dark pixel's loses the dark ones for the rest
+of the row.
+
+Layout: every image is channel-planar (frame, channel, row, column) and padded by
+r + f pixels on each side (edge replicated) so that no index is ever clamped inside
+the loops; a `valid` plane per frame is 0 in the pad and wherever the frame's
+motion is unknown or occluded, so such q contribute nothing.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+# Δ² and Φ² above this are "no resemblance at all"; the cap keeps inf and NaN (from
+# absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
+_DISTANCE_CAP = np.float32(1e4)
+# Tiles small enough that one offset's inputs for a tile stay in L2: streaming whole
+# rows of 18 planes per offset from L3 made the filter memory bound.
+_TILE_ROWS = 32
+_TILE_COLUMNS = 1280
+
+
+@dataclass(frozen=True)
+class NLMeansParams:
+    """The paper's parameters (seed-notes §4)."""
+
+    radius: int = 5  # r with the temporal window
+    spatial_radius: int = 10  # r when only one frame is available
+    patch: int = 3  # f: patches of side 2f+1
+    k_c: float = 0.45
+    k_f: float = 0.6
+    tau: float = 0.001
+    epsilon: float = 1e-10  # ε in Δ², keeps 0/0 out where the variance is zero
+    feature_radius: int = 1  # the features' own NL-means prefilter
+    feature_patch: int = 3
+    feature_k_c: float = 0.45
+
+    def __post_init__(self):
+        for name in ("radius", "spatial_radius", "patch", "feature_radius", "feature_patch"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0 or value > 64:
+                raise ValueError(f"NL-means {name} must be an integer in 0..64, got {value!r}")
+        for name in ("k_c", "k_f", "tau", "epsilon", "feature_k_c"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"NL-means {name} must be positive and finite, got {value!r}")
+
+
+_LN2_HI = np.float32(0.693145751953125)  # ln 2 split in two (Cody and Waite) so that
+_LN2_LO = np.float32(1.428606765330187e-06)  # d − k ln 2 is exact in float32
+_INV_LN2 = np.float32(1.4426950408889634)
+_EXP_LIMIT = np.float32(87.0)  # exp(−87) ≈ 1.6e-38, the smallest normal float32
+
+
+@njit(fastmath=False, cache=True, error_model="numpy")
+def exp_neg_row(distance, out, exponent_bits):
+    """out[x] = exp(−distance[x]) for distance ≥ 0, to float32 precision (~2e-7
+    relative), in loops LLVM vectorises: Numba has no vector exp without SVML, and a
+    scalar exp per pixel and offset was most of the filter's time. Range reduction
+    d = k ln 2 + r, r in [0, ln 2); exp(−r) by its Taylor series to r⁸ (error < 1.5e-7);
+    2^−k written straight into the float's exponent bits."""
+    scale = exponent_bits.view(np.float32)
+    for x in range(distance.shape[0]):
+        d = min(max(distance[x], np.float32(0.0)), _EXP_LIMIT)
+        k = np.floor(d * _INV_LN2)
+        r = (d - k * _LN2_HI) - k * _LN2_LO
+        r = -r
+        p = np.float32(1.0 / 40320.0)
+        p = p * r + np.float32(1.0 / 5040.0)
+        p = p * r + np.float32(1.0 / 720.0)
+        p = p * r + np.float32(1.0 / 120.0)
+        p = p * r + np.float32(1.0 / 24.0)
+        p = p * r + np.float32(1.0 / 6.0)
+        p = p * r + np.float32(0.5)
+        p = p * r + np.float32(1.0)
+        p = p * r + np.float32(1.0)
+        out[x] = p
+        exponent_bits[x] = (np.int32(127) - np.int32(k)) << np.int32(23)
+    for x in range(distance.shape[0]):
+        out[x] = out[x] * scale[x] if distance[x] < _EXP_LIMIT else np.float32(0.0)
+
+
+@njit(inline="always", fastmath=False, cache=True, error_model="numpy")
+def _delta2(u_p, u_q, var_p, var_q, k_c2, eps):
+    """Δ_i²(p,q) of one channel, capped both ways (NaN fails the tests and goes to the
+    cap: no resemblance)."""
+    var_qp = min(var_q, var_p)
+    diff = u_p - u_q
+    d = (diff * diff - (var_p + var_qp)) / (eps + k_c2 * (var_p + var_q))
+    return max(-_DISTANCE_CAP, d) if d < _DISTANCE_CAP else _DISTANCE_CAP
+
+
+# error_model="numpy": Python's error model checks every division for zero, which
+# stops LLVM from vectorising the inner loops (4x slower); here a zero denominator
+# cannot occur (ε > 0, the centre weight is 1).
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _joint_nlmeans(values, variances, valid, features, feature_variances, group_start, inv_feature_norm,
+                   height, width, pad, r, f, k_c, epsilon, want_variance):
+    frames, channels = values.shape[0], values.shape[1]
+    groups = group_start.shape[0] - 1
+    k_c2 = np.float32(k_c * k_c)
+    eps = np.float32(epsilon)
+    patch_norm = np.float32(1.0 / (channels * (2 * f + 1) ** 2))
+    cap = _DISTANCE_CAP
+    out = np.zeros((channels, height, width), np.float32)
+    out_variance = np.zeros((channels, height, width) if want_variance else (channels, 1, 1), np.float32)
+    tiles_y = (height + _TILE_ROWS - 1) // _TILE_ROWS
+    tiles_x = (width + _TILE_COLUMNS - 1) // _TILE_COLUMNS
+    for tile in prange(tiles_y * tiles_x):
+        y_begin = (tile // tiles_x) * _TILE_ROWS
+        x_begin = (tile % tiles_x) * _TILE_COLUMNS
+        rows = min(_TILE_ROWS, height - y_begin)
+        cols = min(_TILE_COLUMNS, width - x_begin)
+        span = cols + 2 * f  # columns of Δ² the tile's patches touch
+        px0 = pad  # local column of the tile's first pixel
+        delta2 = np.empty((rows + 2 * f, span), np.float32)  # Σ_i Δ_i²(p, q) per pixel
+        vertical = np.empty((rows, span), np.float32)
+        numerator = np.zeros((channels, rows, cols), np.float32)
+        numerator_var = np.zeros((channels, rows, cols) if want_variance else (channels, 1, 1), np.float32)
+        denominator = np.zeros((rows, cols), np.float32)
+        phi2 = np.empty(cols, np.float32)
+        feature_distance = np.empty(cols, np.float32)
+        distance = np.empty(cols, np.float32)
+        w = np.empty(cols, np.float32)
+        exponent_bits = np.empty(cols, np.int32)
+        # The tile and its halo copied out once per frame: rows of the full image are
+        # pages apart, and an offset's reads over 18 planes of 30-odd rows each missed
+        # the TLB; the copies are contiguous and stay in L2 for all (2r+1)² offsets.
+        y_end = y_begin + rows + 2 * pad
+        x_end = x_begin + cols + 2 * pad
+        p_values = values[0, :, y_begin:y_end, x_begin:x_end].copy()
+        p_variances = variances[0, :, y_begin:y_end, x_begin:x_end].copy()
+        p_features = features[0, :, y_begin:y_end, x_begin:x_end].copy()
+        p_feature_variances = feature_variances[0, :, y_begin:y_end, x_begin:x_end].copy()
+        for s in range(frames):
+            q_values = values[s, :, y_begin:y_end, x_begin:x_end].copy()
+            q_variances = variances[s, :, y_begin:y_end, x_begin:x_end].copy()
+            q_features = features[s, :, y_begin:y_end, x_begin:x_end].copy()
+            q_feature_variances = feature_variances[s, :, y_begin:y_end, x_begin:x_end].copy()
+            q_valid = valid[s, y_begin:y_end, x_begin:x_end].copy()
+            for dy in range(-r, r + 1):
+                for dx in range(-r, r + 1):
+                    # Δ² for every pixel pair (p + n, q + n) the tile's patches touch.
+                    for ly in range(rows + 2 * f):
+                        py = pad - f + ly
+                        qy = py + dy
+                        row = delta2[ly]
+                        row[:] = 0.0
+                        for i in range(channels):
+                            u_p = p_values[i, py, px0 - f:px0 - f + span]
+                            u_q = q_values[i, qy, px0 - f + dx:px0 - f + dx + span]
+                            var_p = p_variances[i, py, px0 - f:px0 - f + span]
+                            var_q = q_variances[i, qy, px0 - f + dx:px0 - f + dx + span]
+                            for lx in range(span):
+                                row[lx] += _delta2(u_p[lx], u_q[lx], var_p[lx], var_q[lx], k_c2, eps)
+                    # Vertical box sums, running down the tile: safe because every Δ² is
+                    # capped, so no huge value can swamp the small ones it passes.
+                    row = vertical[0]
+                    row[:] = delta2[0]
+                    for k in range(1, 2 * f + 1):
+                        below = delta2[k]
+                        for lx in range(span):
+                            row[lx] += below[lx]
+                    for ly in range(1, rows):
+                        row = vertical[ly]
+                        above = vertical[ly - 1]
+                        leaving = delta2[ly - 1]
+                        entering = delta2[ly + 2 * f]
+                        for lx in range(span):
+                            row[lx] = above[lx] + (entering[lx] - leaving[lx])
+                    for ly in range(rows):
+                        y = y_begin + ly
+                        py = pad + ly
+                        qy = py + dy
+                        # Φ² = max_j Φ_j²  (x innermost in every loop here, so it vectorises)
+                        phi2[:] = -cap
+                        for j in range(groups):
+                            # ‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q])), with Var_j
+                            # the variance summed over the feature's channels: the expected
+                            # noise in a squared vector difference.
+                            fv_p = p_feature_variances[j, py, px0:px0 + cols]
+                            fv_q = q_feature_variances[j, qy, px0 + dx:px0 + dx + cols]
+                            norm = inv_feature_norm[j, y, x_begin:x_begin + cols]
+                            first = group_start[j]
+                            if group_start[j + 1] - first == 3:  # colour and vector features, fused
+                                a_p = p_features[first, py, px0:px0 + cols]
+                                a_q = q_features[first, qy, px0 + dx:px0 + dx + cols]
+                                b_p = p_features[first + 1, py, px0:px0 + cols]
+                                b_q = q_features[first + 1, qy, px0 + dx:px0 + dx + cols]
+                                c_p = p_features[first + 2, py, px0:px0 + cols]
+                                c_q = q_features[first + 2, qy, px0 + dx:px0 + dx + cols]
+                                for x in range(cols):
+                                    da = a_p[x] - a_q[x]
+                                    db = b_p[x] - b_q[x]
+                                    dc = c_p[x] - c_q[x]
+                                    phi2_j = (da * da + db * db + dc * dc - (fv_p[x] + min(fv_p[x], fv_q[x]))) * norm[x]
+                                    phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
+                            else:
+                                for x in range(cols):
+                                    feature_distance[x] = -(fv_p[x] + min(fv_p[x], fv_q[x]))
+                                for k in range(first, group_start[j + 1]):
+                                    f_p = p_features[k, py, px0:px0 + cols]
+                                    f_q = q_features[k, qy, px0 + dx:px0 + dx + cols]
+                                    for x in range(cols):
+                                        diff = f_p[x] - f_q[x]
+                                        feature_distance[x] += diff * diff
+                                for x in range(cols):
+                                    phi2_j = feature_distance[x] * norm[x]
+                                    phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
+                        # d_c² by the horizontal box sum; min(w_c, w_f) = exp(−max(max(0, d_c²), Φ²))
+                        box = vertical[ly]
+                        distance[:] = 0.0
+                        for k in range(2 * f):
+                            for x in range(cols):
+                                distance[x] += box[x + k]
+                        last = box[2 * f:2 * f + cols]  # the last tap, added in the loop below
+                        for x in range(cols):
+                            d_c2 = max(np.float32(0.0), (distance[x] + last[x]) * patch_norm)
+                            distance[x] = max(d_c2, phi2[x])
+                        exp_neg_row(distance, w, exponent_bits)
+                        contributes = q_valid[qy, px0 + dx:px0 + dx + cols]
+                        den = denominator[ly]
+                        if channels == 3 and not want_variance:  # the common case, fused
+                            u_0 = q_values[0, qy, px0 + dx:px0 + dx + cols]
+                            u_1 = q_values[1, qy, px0 + dx:px0 + dx + cols]
+                            u_2 = q_values[2, qy, px0 + dx:px0 + dx + cols]
+                            acc_0, acc_1, acc_2 = numerator[0, ly], numerator[1, ly], numerator[2, ly]
+                            for x in range(cols):
+                                w_x = w[x] * contributes[x]
+                                den[x] += w_x
+                                acc_0[x] += w_x * u_0[x]
+                                acc_1[x] += w_x * u_1[x]
+                                acc_2[x] += w_x * u_2[x]
+                            continue
+                        for x in range(cols):
+                            w[x] *= contributes[x]
+                            den[x] += w[x]
+                        for i in range(channels):
+                            u_q = q_values[i, qy, px0 + dx:px0 + dx + cols]
+                            acc = numerator[i, ly]
+                            for x in range(cols):
+                                acc[x] += w[x] * u_q[x]
+                            if want_variance:
+                                var_q = q_variances[i, qy, px0 + dx:px0 + dx + cols]
+                                acc_var = numerator_var[i, ly]
+                                for x in range(cols):
+                                    acc_var[x] += w[x] * w[x] * var_q[x]
+        for ly in range(rows):
+            for x in range(cols):
+                # The centre pixel has weight 1 (d_c² ≤ 0, Φ² ≤ 0), so this is ≥ 1.
+                norm_x = denominator[ly, x]
+                for i in range(channels):
+                    out[i, y_begin + ly, x_begin + x] = numerator[i, ly, x] / norm_x
+                    if want_variance:
+                        out_variance[i, y_begin + ly, x_begin + x] = numerator_var[i, ly, x] / (norm_x * norm_x)
+    return out, out_variance
+
+
+@dataclass
+class WindowFrame:
+    """One frame of the window as seen from frame t (already warped to t): the
+    signal u and its variance (H, W, C), the features and their variances
+    (H, W, F, each a dict name -> (H, W, c)), and where it may contribute (H, W)."""
+
+    value: np.ndarray
+    variance: np.ndarray
+    valid: np.ndarray
+    features: dict[str, np.ndarray]
+    feature_variances: dict[str, np.ndarray]
+
+
+def _planar_padded(arrays: list[np.ndarray], pad: int) -> np.ndarray:
+    """(H, W, C) per frame -> (S, C, H + 2 pad, W + 2 pad), edges replicated."""
+    stacked = np.stack([np.moveaxis(np.asarray(a, np.float32), -1, 0) for a in arrays])
+    return np.ascontiguousarray(np.pad(stacked, ((0, 0), (0, 0), (pad, pad), (pad, pad)), mode="edge"))
+
+
+def feature_gradient_norm(feature: np.ndarray) -> np.ndarray:
+    """‖∇f[p]‖², central differences summed over the feature's channels, (H, W)."""
+    feature = np.asarray(feature, np.float32)
+    total = np.zeros(feature.shape[:2], np.float32)
+    for axis in (0, 1):
+        if feature.shape[axis] > 1:
+            total += np.sum(np.gradient(feature, axis=axis) ** 2, axis=-1)
+    return total
+
+
+def joint_nlmeans(window: list[WindowFrame], radius: int, patch: int, k_c: float, k_f: float,
+                  tau: float, epsilon: float, feature_names: list[str] | None = None,
+                  want_variance: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Filter window[0] (frame t) with candidates from every frame of the window.
+    Returns (filtered (H, W, C), its variance Σ w² Var / (Σ w)² or None)."""
+    centre = window[0]
+    height, width, channels = centre.value.shape
+    pad = radius + patch
+    values = _planar_padded([frame.value for frame in window], pad)
+    variances = _planar_padded([np.maximum(frame.variance, 0) for frame in window], pad)
+    valid = np.zeros((len(window), height + 2 * pad, width + 2 * pad), np.float32)
+    for s, frame in enumerate(window):
+        valid[s, pad:pad + height, pad:pad + width] = frame.valid > 0  # 1 or 0: w is multiplied by it
+    # A feature with one value over the whole window has Φ_j² ≤ 0 everywhere, which
+    # never raises max(max(0, d_c²), Φ²): leaving it out changes no weight.
+    feature_names = [n for n in (feature_names or [])
+                     if not all(np.ptp(frame.features[n]) == 0 and np.array_equal(frame.features[n].flat[:1],
+                                                                                  centre.features[n].flat[:1])
+                                for frame in window)]
+    if feature_names:
+        features = _planar_padded([np.concatenate([frame.features[n] for n in feature_names], axis=-1)
+                                   for frame in window], pad)
+        feature_variances = _planar_padded(
+            [np.stack([np.maximum(frame.feature_variances[n], 0).sum(axis=-1) for n in feature_names], axis=-1)
+             for frame in window], pad)
+        sizes = [centre.features[n].shape[-1] for n in feature_names]
+        group_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        # 1 / (k_f² max(τ, ‖∇f_j[p]‖²)), at the pixels p of frame t.
+        inv_feature_norm = np.stack([1.0 / (k_f * k_f * np.maximum(tau, feature_gradient_norm(centre.features[n])))
+                                     for n in feature_names]).astype(np.float32)
+    else:
+        features = np.zeros((len(window), 0) + values.shape[2:], np.float32)
+        feature_variances = features
+        group_start = np.zeros(1, np.int64)
+        inv_feature_norm = np.zeros((0, 1, 1), np.float32)
+    out, out_variance = _joint_nlmeans(values, variances, valid, features, feature_variances, group_start,
+                                       inv_feature_norm, height, width, pad, radius, patch,
+                                       np.float32(k_c), np.float32(epsilon), want_variance)
+    filtered = np.ascontiguousarray(np.moveaxis(out, 0, -1))
+    return filtered, (np.ascontiguousarray(np.moveaxis(out_variance, 0, -1)) if want_variance else None)

@@ -1,0 +1,140 @@
+"""filter(t): each component filtered on its own by spatio-temporal joint NL-means,
+then summed (DESIGN.md, "Stages and their data"; seed-notes §1, §4).
+
+Diffuse components are filtered on their irradiance (smooth lighting, where the
+patch distance can average a lot) and multiplied by the albedo of frame t
+afterwards, so texture detail is never blurred. Writes `filtered/TTTT.exr` (`color`
+and each filtered component under its own name), `preview/TTTT.png` and the noisy
+input's `preview/TTTT-noisy.png`. Statistics (non-finite inputs replaced, the
+window and the timings) go into the EXR attributes under `filter.`.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.flow.inputs import RenderFrame
+from services.filter.features import available_features, depth_scale, prefiltered_features
+from services.filter.nlmeans import NLMeansParams, joint_nlmeans
+from services.filter.window import PreparedFrame, centre_frame, motion_to_neighbour, warped_frame
+from services.pipeline.spec import JobSpec
+from services.store.exr import read_exr, sanitize, write_exr
+from services.store.layout import JobLayout
+from services.store.png import write_png
+
+
+def _sanitized(layers: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
+    """NaN/Inf replaced by 0 in every layer, and how many there were: one bad sample
+    must not spread through the filter's window."""
+    clean, replaced = {}, 0
+    for name, array in layers.items():
+        clean[name], count = sanitize(np.asarray(array, np.float32))
+        replaced += count
+    return clean, replaced
+
+
+def _read_render(path: Path) -> tuple[RenderFrame, int]:
+    if not path.exists():
+        raise FileNotFoundError(f"filter input {path} does not exist (its render stage has not run)")
+    layers, attributes = read_exr(path)
+    layers, replaced = _sanitized(layers)
+    return RenderFrame.from_layers(layers, attributes, path), replaced
+
+
+def _read_flow(path: Path) -> tuple[dict[str, np.ndarray], int]:
+    if not path.exists():
+        raise FileNotFoundError(f"filter input {path} does not exist (its flow stage has not run)")
+    layers, _ = read_exr(path)
+    return _sanitized(layers)
+
+
+def window_frames(spec: JobSpec, t: int) -> list[int]:
+    """Frame t, then the neighbours that exist in the job (clamped at its ends)."""
+    if not (spec.filter.method == "nlmeans" and spec.filter.temporal):
+        return [t]
+    return [t] + [s for s in (t - 1, t + 1) if s in spec.frame_range]
+
+
+def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
+                     flows: dict[str, dict[str, np.ndarray] | None], feature_names: list[str],
+                     params: NLMeansParams) -> tuple[np.ndarray, list[str], int]:
+    """One component of frame t, filtered; returns (component, window description, r)."""
+    centre = frames[t]
+    window = [centre_frame(component, centre, feature_names)]
+    described = [f"{t}"]
+    for direction, s in (("prev", t - 1), ("next", t + 1)):
+        if s not in frames:
+            continue
+        motion = motion_to_neighbour(component, centre.render, direction, flows[direction])
+        if motion is None:
+            described.append(f"{s}:no motion")
+            continue
+        window.append(warped_frame(component, frames[s], motion, feature_names))
+        described.append(f"{s}:{motion.source}")
+    value = window[0].value
+    radius = params.radius if len(window) > 1 else params.spatial_radius
+    if not any(np.any(frame.value) for frame in window):
+        filtered = np.zeros_like(value)  # the weighted mean of zeros, exactly
+    else:
+        filtered, _ = joint_nlmeans(window, radius, params.patch, params.k_c, params.k_f, params.tau,
+                                    params.epsilon, feature_names)
+    if centre.render.is_diffuse(component):
+        filtered = filtered * centre.render.layers[f"{component}.albedo"]
+    return filtered.astype(np.float32), described, radius
+
+
+def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams = NLMeansParams()) -> Path:
+    """Filter frame t of the job; returns the path of `filtered/TTTT.exr`."""
+    if t not in spec.frame_range:
+        raise ValueError(f"frame {t} is outside the job's frames {spec.frame_range.start}:{spec.frame_range.stop}")
+    started = time.perf_counter()
+    renders, nonfinite = {}, 0
+    for s in window_frames(spec, t):
+        renders[s], replaced = _read_render(layout.render(s))
+        nonfinite += replaced
+    centre = renders[t]
+    for s, frame in renders.items():
+        if frame.shape != centre.shape or frame.components != centre.components:
+            raise ValueError(f"{frame.path} does not match {centre.path}: size {frame.shape} vs {centre.shape}, "
+                             f"components {frame.components} vs {centre.components}")
+    flows: dict[str, dict[str, np.ndarray] | None] = {"prev": None, "next": None}
+    for direction, s, flow_t in (("prev", t - 1, t - 1), ("next", t + 1, t)):
+        if s in renders:
+            flows[direction], replaced = _read_flow(layout.flow(flow_t))
+            nonfinite += replaced
+
+    attributes = {"frame": str(t), "spp": centre.attributes.get("spp", ""),
+                  "components": ",".join(centre.components),
+                  "filter.method": spec.filter.method, "filter.temporal": str(spec.filter.temporal).lower()}
+    layers: dict[str, np.ndarray] = {}
+    if spec.filter.method == "none":
+        for c in centre.components:
+            layers[c] = centre.layers[c]
+        layers["color"] = centre.layers["color"]
+    else:
+        feature_names = available_features(centre.layers)
+        scale = depth_scale(centre.layers)
+        prefilter_started = time.perf_counter()
+        frames = {s: PreparedFrame(s, render, *prefiltered_features(render.layers, feature_names, params, scale))
+                  for s, render in renders.items()}
+        attributes["filter.prefilter_seconds"] = f"{time.perf_counter() - prefilter_started:.4f}"
+        attributes["filter.features"] = ",".join(feature_names)
+        total = np.zeros(centre.shape + (3,), np.float64)
+        for c in centre.components:
+            component_started = time.perf_counter()
+            layers[c], described, radius = filter_component(c, frames, t, flows, feature_names, params)
+            total += layers[c]
+            attributes[f"filter.{c}.window"] = ",".join(described)
+            attributes[f"filter.{c}.radius"] = str(radius)
+            attributes[f"filter.{c}.seconds"] = f"{time.perf_counter() - component_started:.4f}"
+        layers["color"] = total.astype(np.float32)
+    attributes["filter.nonfinite_inputs"] = str(nonfinite)
+    attributes["filter.seconds"] = f"{time.perf_counter() - started:.4f}"
+    out = layout.filtered(t)
+    color = layers.pop("color")
+    write_exr(out, {"color": color, **layers}, attributes)
+    write_png(layout.preview(t), color)
+    write_png(layout.noisy_preview(t), centre.layers["color"])
+    return out

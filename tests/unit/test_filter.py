@@ -1,0 +1,256 @@
+"""Joint NL-means: the kernel against a direct transcription of the equations, its
+building blocks, and the filter stage on synthetic frames with a known reference."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.filter import NLMeansParams, WindowFrame, filter_frame, joint_nlmeans
+from services.filter.nlmeans import exp_neg_row, feature_gradient_norm
+from services.flow import flow_pair
+from services.flow.warp import warp, warp_with_variance
+from services.pipeline.spec import FilterSpec, JobSpec
+from services.quality.synthetic import SyntheticScene
+from services.store.exr import read_exr, write_exr
+from services.store.layout import JobLayout
+from services.store.png import read_png
+
+CAP = 1e4
+
+
+def reference_nlmeans(window, r, f, k_c, k_f, tau, eps, names):
+    """seed-notes §4 pixel by pixel, in float64, with the kernel's edge replication."""
+    centre = window[0]
+    height, width, channels = centre.value.shape
+    clamp = lambda v, n: min(max(v, 0), n - 1)
+
+    def delta2(s, p, q):
+        total = 0.0
+        for i in range(channels):
+            u_p, u_q = centre.value[p + (i,)], window[s].value[q + (i,)]
+            v_p, v_q = centre.variance[p + (i,)], window[s].variance[q + (i,)]
+            d = ((u_p - u_q) ** 2 - (v_p + min(v_q, v_p))) / (eps + k_c ** 2 * (v_p + v_q))
+            total += min(max(d, -CAP), CAP)
+        return total
+
+    gradients = {n: feature_gradient_norm(centre.features[n]) for n in names}
+    out = np.zeros_like(centre.value, dtype=np.float64)
+    for y in range(height):
+        for x in range(width):
+            weights, values = [], []
+            for s, frame in enumerate(window):
+                for dy in range(-r, r + 1):
+                    for dx in range(-r, r + 1):
+                        qy, qx = y + dy, x + dx
+                        if not (0 <= qy < height and 0 <= qx < width) or not frame.valid[qy, qx]:
+                            continue
+                        patch = 0.0
+                        for ny in range(-f, f + 1):
+                            for nx in range(-f, f + 1):
+                                p = (clamp(y + ny, height), clamp(x + nx, width))
+                                q = (clamp(qy + ny, height), clamp(qx + nx, width))
+                                patch += delta2(s, p, q)
+                        d_c2 = patch / (channels * (2 * f + 1) ** 2)
+                        w_c = np.exp(-max(0.0, d_c2))
+                        phi2 = [((np.sum((centre.features[n][y, x] - frame.features[n][qy, qx]) ** 2)
+                                  - (centre.feature_variances[n][y, x].sum()
+                                     + min(centre.feature_variances[n][y, x].sum(),
+                                           frame.feature_variances[n][qy, qx].sum())))
+                                 / (k_f ** 2 * max(tau, gradients[n][y, x]))) for n in names]
+                        w_f = np.exp(-max(phi2)) if phi2 else np.inf
+                        weights.append(min(w_c, w_f))
+                        values.append(frame.value[qy, qx])
+            weights = np.array(weights)
+            out[y, x] = (weights[:, None] * np.array(values)).sum(0) / weights.sum()
+    return out
+
+
+def random_window(rng, height, width, frames, channels=3, invalid_fraction=0.3):
+    window = []
+    base = rng.uniform(0.2, 1.0, (height, width, channels))
+    albedo = rng.uniform(0, 1, (height, width, 3))
+    for s in range(frames):
+        value = base + rng.normal(0, 0.1, base.shape)
+        variance = rng.uniform(0.001, 0.02, base.shape)
+        valid = np.ones((height, width)) if s == 0 else (rng.uniform(size=(height, width)) > invalid_fraction)
+        features = {"albedo": albedo + rng.normal(0, 0.05, albedo.shape),
+                    "depth": rng.uniform(1, 1.2, (height, width, 1))}
+        feature_variances = {"albedo": rng.uniform(0, 1e-3, albedo.shape), "depth": rng.uniform(0, 1e-4, (height, width, 1))}
+        window.append(WindowFrame(*(np.asarray(a, np.float32) for a in (value, variance, valid)),
+                                  {k: v.astype(np.float32) for k, v in features.items()},
+                                  {k: v.astype(np.float32) for k, v in feature_variances.items()}))
+    return window
+
+
+@pytest.mark.parametrize("r,f,frames,names", [(2, 1, 3, ["albedo", "depth"]), (1, 2, 1, []), (0, 0, 2, ["depth"]),
+                                              (3, 3, 2, ["albedo"])])
+def test_kernel_matches_the_equations(r, f, frames, names):
+    rng = np.random.default_rng(r * 10 + f)
+    window = random_window(rng, 9, 11, frames)
+    k_c, k_f, tau, eps = 0.45, 0.6, 0.001, 1e-10
+    filtered, _ = joint_nlmeans(window, r, f, k_c, k_f, tau, eps, names)
+    expected = reference_nlmeans(window, r, f, k_c, k_f, tau, eps, names)
+    assert filtered.shape == (9, 11, 3)
+    np.testing.assert_allclose(filtered, expected, rtol=2e-4, atol=2e-5)
+
+
+def test_output_variance_is_that_of_a_weighted_mean():
+    rng = np.random.default_rng(1)
+    window = random_window(rng, 24, 24, 1)
+    flat = WindowFrame(np.full((24, 24, 1), 0.5, np.float32), np.full((24, 24, 1), 0.04, np.float32),
+                       np.ones((24, 24), np.float32), {}, {})
+    _, variance = joint_nlmeans([flat], 1, 1, 0.45, 0.6, 0.001, 1e-10, want_variance=True)
+    # A flat image: all 9 weights are 1 inside, so Var = 0.04 / 9 there.
+    np.testing.assert_allclose(variance[5:-5, 5:-5], 0.04 / 9, rtol=1e-5)
+    assert window  # the helper stays exercised
+
+
+def test_negative_exponential_is_exact_to_float32():
+    distance = np.linspace(0, 100, 200001).astype(np.float32)
+    out, bits = np.empty_like(distance), np.empty(distance.shape, np.int32)
+    exp_neg_row(distance, out, bits)
+    reference = np.exp(-distance.astype(np.float64))
+    normal = distance < 87
+    assert np.max(np.abs(out[normal] - reference[normal]) / reference[normal]) < 1e-6
+    assert np.all(out[~normal] == 0)
+    assert out[0] == 1.0
+
+
+def test_warp_by_whole_and_half_pixels():
+    image = np.arange(30, dtype=np.float32).reshape(5, 6, 1)
+    motion = np.zeros((5, 6, 2), np.float32)
+    motion[..., 0] = 1.0
+    shifted, inside = warp(image, motion)
+    np.testing.assert_array_equal(shifted[:, :-1, 0], image[:, 1:, 0])
+    assert not inside[:, -1].any() and inside[:, :-1].all()
+    motion[..., 0] = 0.5
+    value, variance, _ = warp_with_variance(image, np.ones_like(image), motion)
+    np.testing.assert_allclose(value[:, :-1, 0], image[:, :-1, 0] + 0.5)
+    # Two independent pixels averaged with weights 1/2: variance 1/4 + 1/4.
+    np.testing.assert_allclose(variance[:, :-1, 0], 0.5)
+
+
+def test_invalid_neighbours_contribute_nothing():
+    rng = np.random.default_rng(3)
+    window = random_window(rng, 12, 12, 2)
+    window[1].valid[:] = 0
+    spatial, _ = joint_nlmeans(window[:1], 2, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    with_dead_neighbour, _ = joint_nlmeans(window, 2, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    np.testing.assert_array_equal(spatial, with_dead_neighbour)
+
+
+def test_features_keep_an_edge_that_colour_alone_blurs():
+    height, width = 32, 32
+    rng = np.random.default_rng(4)
+    # A faint edge under strong noise: the patches alone cannot tell its sides apart.
+    clean = np.where(np.arange(width) < 16, 0.4, 0.6).astype(np.float32)[None, :, None].repeat(height, 0).repeat(3, 2)
+    variance = np.full_like(clean, 0.05)
+    noisy = clean + rng.normal(0, np.sqrt(0.05), clean.shape).astype(np.float32)
+    edge_feature = {"albedo": clean.copy()}
+    zero_var = {"albedo": np.zeros_like(clean)}
+    frame = WindowFrame(noisy, variance, np.ones((height, width), np.float32), edge_feature, zero_var)
+    joint, _ = joint_nlmeans([frame], 5, 3, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    colour_only, _ = joint_nlmeans([frame], 5, 3, 0.45, 0.6, 0.001, 1e-10, [])
+    edge = slice(13, 19)
+    error = lambda x: float(np.mean((x[:, edge] - clean[:, edge]) ** 2))
+    assert error(joint) < 0.5 * error(colour_only)
+    assert error(joint) < 0.1 * error(noisy)
+
+
+def test_parameters_are_validated():
+    with pytest.raises(ValueError, match="k_c"):
+        NLMeansParams(k_c=0)
+    with pytest.raises(ValueError, match="radius"):
+        NLMeansParams(radius=-1)
+
+
+def _job(tmp_path, scene: SyntheticScene, frames: int, spp: int, filter_spec: FilterSpec | None = None):
+    layout = JobLayout(tmp_path)
+    for t in range(frames):
+        layers, attributes = scene.noisy(t, spp)
+        write_exr(layout.render(t), layers, attributes)
+    spec = JobSpec(frames=f"0:{frames}", spp=spp, filter=filter_spec or FilterSpec())
+    if spec.filter.temporal and spec.filter.method == "nlmeans":
+        for t in range(frames - 1):
+            flow_pair(layout, t)
+    return layout, spec
+
+
+def rel_mse(x, reference):
+    return float(np.mean((x - reference) ** 2 / (reference ** 2 + 1e-2)))
+
+
+def test_filter_frame_writes_outputs_and_cuts_the_error(tmp_path):
+    scene = SyntheticScene(48, 64)
+    layout, spec = _job(tmp_path, scene, 3, spp=16)
+    path = filter_frame(layout, spec, 1)
+    assert path == layout.filtered(1)
+    layers, attributes = read_exr(path)
+    assert set(layers) == {"color", *scene.components}
+    summed = np.sum([layers[c] for c in scene.components], axis=0)
+    np.testing.assert_allclose(layers["color"], summed, rtol=1e-5, atol=1e-6)
+    noisy, _ = read_exr(layout.render(1))
+    reference = scene.clean(1)
+    assert rel_mse(layers["color"], reference["color"]) < rel_mse(noisy["color"], reference["color"]) / 8
+    for c in scene.components:
+        assert rel_mse(layers[c], reference[c]) < rel_mse(noisy[c], reference[c]) / 4, c
+        assert attributes[f"filter.{c}.window"] == "1,0:flow,2:flow"
+        assert attributes[f"filter.{c}.radius"] == "5"
+    assert attributes["filter.nonfinite_inputs"] == "0"
+    assert float(attributes["filter.seconds"]) > 0
+    assert read_png(layout.preview(1)).shape == (48, 64, 3)
+    assert read_png(layout.noisy_preview(1)).shape == (48, 64, 3)
+
+
+def test_ends_clamp_and_spatial_only_uses_the_wider_window(tmp_path):
+    scene = SyntheticScene(24, 32)
+    layout, spec = _job(tmp_path / "temporal", scene, 2, spp=8)
+    _, first = read_exr(filter_frame(layout, spec, 0))
+    assert first["filter.residual.window"] == "0,1:flow"
+    layout, spec = _job(tmp_path / "spatial", scene, 2, spp=8, filter_spec=FilterSpec(temporal=False))
+    _, spatial = read_exr(filter_frame(layout, spec, 1))
+    assert spatial["filter.residual.window"] == "1" and spatial["filter.residual.radius"] == "10"
+    assert not layout.flow(0).exists()
+
+
+def test_render_motion_is_used_for_specular_components(tmp_path):
+    scene = SyntheticScene(24, 32, with_motion=True)
+    layout, spec = _job(tmp_path, scene, 3, spp=8)
+    _, attributes = read_exr(filter_frame(layout, spec, 1))
+    assert attributes["filter.reflection.window"] == "1,0:render,2:render"
+    assert attributes["filter.diffuse_direct.window"] == "1,0:flow,2:flow"
+
+
+def test_method_none_copies_the_input(tmp_path):
+    scene = SyntheticScene(16, 16)
+    layout, spec = _job(tmp_path, scene, 2, spp=4, filter_spec=FilterSpec(method="none"))
+    layers, attributes = read_exr(filter_frame(layout, spec, 1))
+    noisy, _ = read_exr(layout.render(1))
+    np.testing.assert_array_equal(layers["color"], noisy["color"])
+    np.testing.assert_array_equal(layers["reflection"], noisy["reflection"])
+    assert attributes["filter.method"] == "none"
+    assert layout.preview(1).exists() and layout.noisy_preview(1).exists()
+
+
+def test_albedo_texture_is_multiplied_back_untouched(tmp_path):
+    """Noise-free irradiance: the filtered diffuse component is albedo × irradiance
+    exactly as rendered, however textured the albedo."""
+    scene = SyntheticScene(20, 20, components=("diffuse_direct", "residual"), diffuse=("diffuse_direct",))
+    layout, spec = _job(tmp_path, scene, 1, spp=1)
+    layers, attributes = read_exr(layout.render(0))
+    layers["diffuse_direct.irradiance"] = np.full_like(layers["diffuse_direct.irradiance"], 0.7)
+    layers["diffuse_direct.irradiance.var"] = np.zeros_like(layers["diffuse_direct.irradiance.var"])
+    layers["diffuse_direct"] = layers["diffuse_direct.albedo"] * 0.7
+    write_exr(layout.render(0), layers, attributes)
+    filtered, _ = read_exr(filter_frame(layout, spec, 0))
+    np.testing.assert_allclose(filtered["diffuse_direct"], layers["diffuse_direct.albedo"] * 0.7, rtol=1e-5)
+
+
+def test_missing_inputs_are_named(tmp_path):
+    scene = SyntheticScene(16, 16)
+    layout, spec = _job(tmp_path, scene, 2, spp=4)
+    layout.flow(0).unlink()
+    with pytest.raises(FileNotFoundError, match="flow/0000.exr"):
+        filter_frame(layout, spec, 1)
+    with pytest.raises(ValueError, match="outside"):
+        filter_frame(layout, spec, 5)
