@@ -1,0 +1,221 @@
+"""The dashboard as a person uses it, in real headless Chromium against a real farm
+(redis-server, a `pathfarm worker`, uvicorn): sign in, submit a small job with the form,
+watch its frames × stages grid turn done over SSE without a reload, see the previews
+(noisy vs filtered), the animation, the report, a stage's log and the worker; cancel and
+retry from the buttons; no other owner's job in sight. Screenshots at 1280x800 and at
+400 px wide go to test-artifacts/browser/."""
+from __future__ import annotations
+
+import httpx
+import pytest
+
+from services.store.layout import JobLayout
+from tests.integration.conftest import TOKENS
+
+pytestmark = [pytest.mark.browser, pytest.mark.integration, pytest.mark.timeout(900)]
+
+JOB_TIMEOUT_MS = 600_000
+WIDE = {"width": 1280, "height": 800}
+NARROW = {"width": 400, "height": 860}
+
+# Installed before the job page's own script runs: remembers every state a grid cell
+# was repainted to, so the test can tell the grid changed in place (no reload would
+# keep this list, and a reload would lose the marker).
+WATCH_GRID = """
+window.__sameDocument = true;
+window.__repaints = [];
+document.addEventListener('DOMContentLoaded', () => {
+  new MutationObserver(changes => {
+    for (const change of changes) {
+      const cell = change.target;
+      if (cell.dataset && cell.dataset.task) window.__repaints.push(cell.dataset.task + '=' + cell.className);
+    }
+  }).observe(document.getElementById('grid'), {subtree: true, attributes: true, attributeFilter: ['class']});
+});
+"""
+
+ALL_CELLS_DONE = """() => {
+  const cells = [...document.querySelectorAll('#grid [data-task]')];
+  return cells.length > 0 && cells.every(cell => cell.classList.contains('state-done'));
+}"""
+
+PREVIEWS_LOADED = """(count) => {
+  const images = [...document.querySelectorAll('#previews img')];
+  return images.length === count && images.every(image => image.complete && image.naturalWidth > 0);
+}"""
+
+
+def sign_in(page, token: str) -> None:
+    page.goto("/")
+    page.fill("#token", token)
+    page.click("button[type=submit]")
+    page.wait_for_selector("[data-owner]")
+
+
+@pytest.fixture
+def wide_page(chromium, dashboard_farm):
+    context = chromium.new_context(viewport=WIDE, base_url=dashboard_farm.api.url)
+    page = context.new_page()
+    yield page
+    context.close()
+
+
+def test_an_unknown_token_is_refused(wide_page, artifacts):
+    response = wide_page.goto("/")
+    assert response.status == 200
+    assert wide_page.locator("h1").inner_text() == "Sign in"
+    wide_page.screenshot(path=str(artifacts / "signin-1280.png"))
+    wide_page.fill("#token", "not-a-token")
+    with wide_page.expect_response(lambda r: r.url.endswith("/signin")) as answer:
+        wide_page.click("button[type=submit]")
+    assert answer.value.status == 401
+    assert "does not know that token" in wide_page.locator("[role=alert]").inner_text()
+    assert wide_page.context.cookies() == []
+
+
+def test_submit_watch_done_live_and_look_at_everything(wide_page, dashboard_farm, artifacts):
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    cookie = next(c for c in page.context.cookies() if c["name"] == "pathfarm_token")
+    assert cookie["httpOnly"] and cookie["sameSite"] == "Strict"
+    assert "pathfarm_token" not in page.evaluate("document.cookie")  # no script can read it
+
+    page.add_init_script(WATCH_GRID)
+    page.select_option("#scene", "builtin:cornell-glass")
+    page.fill("#frames", "0:4")
+    page.fill("#spp", "2")
+    page.fill("#width", "32")
+    page.fill("#height", "24")
+    page.click("#new-job button[type=submit]")
+    page.wait_for_url("**/jobs/*")
+    job_id = page.url.rsplit("/", 1)[1]
+    page.wait_for_selector("#grid")
+    cells = page.locator("#grid [data-task]")
+    assert cells.count() == 4 + 3 + 4 + 1  # render ×4, flow ×3 (none out of the last frame), filter ×4, finalize
+    initially_done = page.locator("#grid [data-task].state-done").count()
+    assert initially_done < cells.count()
+    page.screenshot(path=str(artifacts / "job-running-1280.png"), full_page=True)
+
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+    assert page.evaluate("window.__sameDocument") is True  # the page was never reloaded
+    repaints = page.evaluate("window.__repaints")
+    assert any(entry.endswith("state-done") for entry in repaints), repaints
+    assert page.locator("[data-field=state]").inner_text() == "done"
+    assert page.locator("[data-field=progress]").inner_text() == "12 / 12 stages"
+
+    # noisy input and filtered output of every frame, at the render's own size
+    page.wait_for_function(PREVIEWS_LOADED, arg=8, timeout=60_000)
+    widths = page.eval_on_selector_all("#previews img", "images => images.map(image => image.naturalWidth)")
+    assert widths == [32] * 8
+    assert page.locator("#previews img[alt$='noisy input']").count() == 4
+    assert page.locator("#previews img[alt$='filtered']").count() == 4
+    page.wait_for_function("() => { const i = document.querySelector('#animation img.contact');"
+                           " return i && i.complete && i.naturalWidth > 0; }", timeout=30_000)
+    assert page.locator("#animation video").count() == 1  # the host worker has ffmpeg
+
+    report = page.locator("#report")
+    assert "Components modelled" in report.inner_text()
+    assert report.locator("code", has_text="diffuse_direct").count() >= 1
+    timing_stages = report.locator("table.numbers tbody tr td:first-child").all_inner_texts()
+    assert timing_stages[:4] == ["render", "flow", "filter", "finalize"]
+
+    # a stage's details and log
+    page.click("[data-task='render:2']")
+    detail = page.locator("#stage-detail")
+    assert detail.locator("[data-detail=state]").inner_text() == "done"
+    assert detail.locator("[data-detail=attempts]").inner_text() == "1"
+    page.click("[data-action=log]")
+    page.wait_for_function("() => document.querySelector('[data-detail=log]').textContent.includes('render:2')")
+
+    # the worker that ran it, seen in the last minute
+    worker_name = dashboard_farm.workers.alive()[0]
+    page.wait_for_selector(f"#workers code:text('{worker_name}')", timeout=20_000)
+
+    page.screenshot(path=str(artifacts / "job-done-1280.png"), full_page=True)
+    page.goto("/")
+    page.wait_for_selector(f"#jobs tr[data-job='{job_id}'] .badge.state-done")
+    page.wait_for_selector(f"#workers code:text('{worker_name}')", timeout=20_000)
+    page.screenshot(path=str(artifacts / "jobs-1280.png"), full_page=True)
+
+    # narrow screen: everything fits the width (the grid scrolls inside its own box)
+    page.set_viewport_size(NARROW)
+    page.goto("/")
+    page.wait_for_selector(f"#jobs tr[data-job='{job_id}']")
+    assert page.evaluate("document.documentElement.scrollWidth") <= NARROW["width"]
+    page.screenshot(path=str(artifacts / "jobs-400.png"), full_page=True)
+    page.goto(f"/jobs/{job_id}")
+    page.wait_for_function(PREVIEWS_LOADED, arg=8, timeout=60_000)
+    assert page.evaluate("document.documentElement.scrollWidth") <= NARROW["width"]
+    page.screenshot(path=str(artifacts / "job-done-400.png"), full_page=True)
+
+
+def test_cancel_and_retry_buttons(wide_page, dashboard_farm, artifacts):
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    created = page.request.post("/api/v1/jobs", data={"scene": "builtin:cornell-glass", "frames": "0:3", "spp": 2,
+                                                      "resolution": [32, 24]})
+    assert created.status == 201, created.text()
+    job_id = created.json()["id"]
+    page.goto(f"/jobs/{job_id}")
+    page.click("[data-action=cancel]")
+    page.wait_for_selector("[data-field=state]:text('cancelled')")
+    assert page.locator("[data-action=cancel]").is_disabled()
+    assert page.locator("[data-action=retry]").is_enabled()
+    page.click("[data-action=retry]")
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+    assert page.locator("[data-field=state]").inner_text() == "done"
+    assert page.locator("[data-action=retry]").is_disabled()
+
+
+def test_a_failed_frame_shows_its_error_and_log_then_retry_finishes_it(wide_page, dashboard_farm, artifacts):
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    created = page.request.post("/api/v1/jobs", data={"scene": "builtin:cornell-glass", "frames": "0:3", "spp": 2,
+                                                      "resolution": [32, 24]})
+    assert created.status == 201, created.text()
+    job_id = created.json()["id"]
+    # A folder where frame 1's filtered EXR belongs: every attempt to rename onto it fails.
+    blocker = JobLayout(dashboard_farm.store / job_id).filtered(1)
+    blocker.mkdir(parents=True)
+    page.goto(f"/jobs/{job_id}")
+    page.wait_for_selector("[data-field=state]:text('failed')", timeout=JOB_TIMEOUT_MS)
+    assert page.locator("[data-task='filter:1'].state-failed").count() == 1
+    assert page.locator("[data-task='finalize'].state-pending").count() == 1
+    errors = page.locator("#errors")
+    errors.wait_for()
+    assert "filter of frame 1" in errors.inner_text() and "failed after 3 attempts" in errors.inner_text()
+    assert "Is a directory" in errors.locator(".error-text").inner_text()
+    page.click("[data-task='filter:1']")
+    assert "Is a directory" in page.locator("[data-detail=error]").inner_text()
+    page.click("[data-action=log]")
+    page.wait_for_function("() => (document.querySelector('[data-detail=log]').textContent.match(/=== filter:1 attempt/g)"
+                           " || []).length === 3")
+    page.screenshot(path=str(artifacts / "job-failed-1280.png"), full_page=True)
+
+    blocker.rmdir()
+    page.click("[data-action=retry]")
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+    assert page.locator("[data-field=state]").inner_text() == "done"
+    page.wait_for_selector("#errors", state="detached")
+
+
+def test_another_owners_job_stays_out_of_sight(wide_page, dashboard_farm):
+    bob = httpx.Client(base_url=f"{dashboard_farm.api.url}/api/v1", headers={"Authorization": f"Bearer {TOKENS['bob']}"}, timeout=30)
+    created = bob.post("/jobs", json={"scene": "builtin:cornell-glass", "frames": "0:2", "spp": 1, "resolution": [16, 12]})
+    assert created.status_code == 201, created.text
+    bobs_job = created.json()["id"]
+    bob.post(f"/jobs/{bobs_job}/cancel")  # nothing of it needs to run
+
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    page.wait_for_selector("#jobs")
+    assert page.locator(f"#jobs tr[data-job='{bobs_job}']").count() == 0
+    response = page.goto(f"/jobs/{bobs_job}")
+    assert response.status == 404
+    assert page.locator("h1").inner_text() == "No such job"
+    assert page.request.get(f"/api/v1/jobs/{bobs_job}").status == 404
+    assert page.request.get(f"/dashboard/jobs/{bobs_job}/panels").status == 404
+    # bob sees his own job on his dashboard
+    page.context.clear_cookies()
+    sign_in(page, TOKENS["bob"])
+    page.wait_for_selector(f"#jobs tr[data-job='{bobs_job}']")
