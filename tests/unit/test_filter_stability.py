@@ -1,0 +1,218 @@
+"""The filter and flow at the extremes: 1 spp, 1x1 and 3x2 images, one frame, black
+frames, fireflies, NaN/Inf in the inputs, zero variance, zero albedo, parameters at
+their bounds. Every output finite and of the right size; black stays exactly black;
+non-finite inputs are replaced and counted, never propagated."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+import pytest
+
+from services.filter import NLMeansParams, filter_frame
+from services.flow import flow_pair
+from services.pipeline.spec import FilterSpec, JobSpec
+from services.quality.synthetic import SyntheticScene
+from services.store.exr import channel_letters, read_exr, write_exr
+from services.store.layout import JobLayout
+
+COMPONENTS = ("diffuse_direct", "reflection", "residual")
+DIFFUSE = ("diffuse_direct",)
+
+
+def contract_frame(height, width, value=0.5, variance=0.01, albedo=0.6, seed=0, t=0):
+    """A frame with every layer the contract names, noisy around `value`."""
+    rng = np.random.default_rng([seed, t])
+    shape = (height, width, 3)
+    noisy = lambda: (value + np.sqrt(variance) * rng.standard_normal(shape)).astype(np.float32)
+    layers = {}
+    for c in COMPONENTS:
+        if c in DIFFUSE:
+            layers[f"{c}.albedo"] = np.full(shape, albedo, np.float32)
+            layers[f"{c}.irradiance"] = noisy()
+            layers[f"{c}.irradiance.var"] = np.full(shape, variance, np.float32)
+            layers[c] = layers[f"{c}.albedo"] * layers[f"{c}.irradiance"]
+            layers[f"{c}.var"] = layers[f"{c}.albedo"] ** 2 * variance
+        else:
+            layers[c] = noisy()
+            layers[f"{c}.var"] = np.full(shape, variance, np.float32)
+    layers["color"] = np.sum([layers[c] for c in COMPONENTS], axis=0).astype(np.float32)
+    layers["albedo"] = np.full(shape, albedo, np.float32)
+    layers["normal"] = np.broadcast_to(np.array([0, 0, 1], np.float32), shape).copy()
+    layers["depth"] = np.full((height, width, 1), 3.0, np.float32)
+    layers["visibility"] = np.ones((height, width, 1), np.float32)
+    for feature in ("albedo", "normal", "depth", "visibility"):
+        layers[f"{feature}.var"] = np.zeros_like(layers[feature])
+    attributes = {"components": ",".join(COMPONENTS), "diffuse_components": ",".join(DIFFUSE),
+                  "spp": "1", "frame": str(t)}
+    return layers, attributes
+
+
+def write_raw_exr(path: Path, layers, attributes):
+    """An EXR as another tool might write it: NaN and Inf kept (write_exr replaces them)."""
+    channels = {}
+    for name, array in layers.items():
+        array = array if array.ndim == 3 else array[..., None]
+        for i, letter in enumerate(channel_letters(name, array.shape[2])):
+            channels[f"{name}.{letter}"] = np.ascontiguousarray(array[..., i], np.float32)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+              **{f"pathfarm.{k}": v for k, v in attributes.items()}}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with OpenEXR.File(header, channels) as exr:
+        exr.write(str(path))
+
+
+def run_job(root: Path, frames: list[tuple[dict, dict]], temporal: bool = True,
+            params: NLMeansParams = NLMeansParams(), writer=write_exr):
+    layout = JobLayout(root)
+    for t, (layers, attributes) in enumerate(frames):
+        writer(layout.render(t), layers, attributes)
+    spec = JobSpec(frames=f"0:{len(frames)}", spp=1, filter=FilterSpec(temporal=temporal))
+    if temporal:
+        for t in range(len(frames) - 1):
+            flow_pair(layout, t)
+    results = [read_exr(filter_frame(layout, spec, t, params)) for t in range(len(frames))]
+    return layout, results
+
+
+def assert_sound(results, height, width):
+    for layers, _ in results:
+        assert set(layers) == {"color", *COMPONENTS}
+        for name, array in layers.items():
+            assert array.shape == (height, width, 3), name
+            assert np.isfinite(array).all(), name
+
+
+def test_one_sample_per_pixel(tmp_path):
+    scene = SyntheticScene(24, 32, relative_std=1.5)
+    frames = [scene.noisy(t, spp=1) for t in range(3)]
+    _, results = run_job(tmp_path, frames)
+    for (layers, _), t in zip(results, range(3)):
+        assert np.isfinite(layers["color"]).all() and layers["color"].shape == (24, 32, 3)
+        reference = scene.clean(t)["color"]
+        error = lambda x: float(np.mean((x - reference) ** 2 / (reference ** 2 + 1e-2)))
+        assert error(layers["color"]) < error(frames[t][0]["color"]) / 4
+
+
+@pytest.mark.parametrize("height,width", [(1, 1), (3, 2), (2, 3)])
+@pytest.mark.parametrize("temporal", [True, False])
+def test_tiny_images(tmp_path, height, width, temporal):
+    frames = [contract_frame(height, width, t=t) for t in range(3)]
+    _, results = run_job(tmp_path, frames, temporal=temporal)
+    assert_sound(results, height, width)
+
+
+def test_single_frame_job_is_spatial_with_the_wide_window(tmp_path):
+    layout, results = run_job(tmp_path, [contract_frame(16, 20)])
+    assert_sound(results, 16, 20)
+    attributes = results[0][1]
+    assert attributes["filter.residual.window"] == "0" and attributes["filter.residual.radius"] == "10"
+    assert not layout.flow(0).exists()
+
+
+def test_black_stays_exactly_black(tmp_path):
+    frames = []
+    for t in range(3):
+        layers, attributes = contract_frame(12, 14, value=0.0, variance=0.0, albedo=0.0, t=t)
+        layers = {k: np.zeros_like(v) for k, v in layers.items()}
+        # The contract's albedo layer is 1 where the true albedo is ~0.
+        layers["diffuse_direct.albedo"] = np.ones_like(layers["diffuse_direct.albedo"])
+        frames.append((layers, attributes))
+    layout, results = run_job(tmp_path, frames)
+    assert_sound(results, 12, 14)
+    for layers, _ in results:
+        for name, array in layers.items():
+            assert np.all(array == 0.0), name
+    assert not np.any(read_exr(layout.flow(0))[0]["residual.flow_fwd"])
+
+
+def test_fireflies_stay_finite_and_keep_their_energy(tmp_path):
+    """A 1e6 sample whose variance says it is one sample among few is statistically
+    compatible with its neighbours, so the variance-normalised distance lets it be
+    shared among them: the energy stays (the estimate stays unbiased), nothing
+    overflows, and no value exceeds the firefly."""
+    frames = []
+    rng = np.random.default_rng(7)
+    for t in range(3):
+        layers, attributes = contract_frame(32, 32, value=0.2, variance=0.005, t=t)
+        hot = rng.integers(0, 32, (6, 2))
+        for y, x in hot:
+            layers["reflection"][y, x] = 1e6
+            layers["reflection.var"][y, x] = 1e12
+        layers["color"] = np.sum([layers[c] for c in COMPONENTS], axis=0)
+        frames.append((layers, attributes))
+    _, results = run_job(tmp_path, frames)
+    assert_sound(results, 32, 32)
+    for t, (layers, _) in enumerate(results):
+        filtered, noisy = layers["reflection"], frames[t][0]["reflection"]
+        assert 0.5 < filtered.mean() / noisy.mean() < 2.0
+        assert filtered.max() <= 1e6
+        assert np.isfinite(layers["color"]).all()
+
+
+def test_nonfinite_inputs_are_replaced_and_counted(tmp_path):
+    frames = []
+    injected = 0
+    for t in range(3):
+        layers, attributes = contract_frame(10, 12, t=t)
+        layers["reflection"][2, 3, 0] = np.nan
+        layers["diffuse_direct.irradiance.var"][4, 4, 1] = np.inf
+        layers["normal"][5, 6, 2] = -np.inf
+        layers["residual"][0, 0] = np.nan  # three channels
+        injected = 6
+        frames.append((layers, attributes))
+    layout, results = run_job(tmp_path, frames, writer=write_raw_exr)
+    raw, _ = read_exr(layout.render(1))
+    assert np.isnan(raw["reflection"][2, 3, 0])  # the input really held them
+    assert_sound(results, 10, 12)
+    for layers, attributes in results:
+        # Frame 1 reads three renders; the ends read two; flows carry none.
+        assert int(attributes["filter.nonfinite_inputs"]) in (2 * injected, 3 * injected)
+    assert int(results[1][1]["filter.nonfinite_inputs"]) == 3 * injected
+
+
+def test_zero_variance_everywhere(tmp_path):
+    frames = []
+    for t in range(2):
+        layers, attributes = contract_frame(16, 16, variance=0.0, t=t)
+        for name in list(layers):
+            if name.endswith(".var"):
+                layers[name] = np.zeros_like(layers[name])
+        frames.append((layers, attributes))
+    _, results = run_job(tmp_path, frames)
+    assert_sound(results, 16, 16)
+    # Noise-free constant input: the filter returns it unchanged.
+    np.testing.assert_allclose(results[0][0]["residual"], frames[0][0]["residual"], rtol=1e-6)
+
+
+def test_zero_albedo(tmp_path):
+    frames = []
+    for t in range(2):
+        layers, attributes = contract_frame(12, 12, albedo=0.0, t=t)
+        layers["diffuse_direct"] = np.zeros_like(layers["diffuse_direct"])
+        frames.append((layers, attributes))
+    _, results = run_job(tmp_path, frames)
+    assert_sound(results, 12, 12)
+    assert np.all(results[0][0]["diffuse_direct"] == 0.0)
+
+
+@pytest.mark.parametrize("params", [NLMeansParams(k_c=1e-12), NLMeansParams(radius=0, spatial_radius=0),
+                                    NLMeansParams(patch=0, feature_patch=0), NLMeansParams(k_f=1e-9, tau=1e-12),
+                                    NLMeansParams(radius=12, spatial_radius=20, patch=6)])
+def test_parameters_at_their_bounds(tmp_path, params):
+    frames = [contract_frame(7, 9, t=t) for t in range(3)]
+    _, results = run_job(tmp_path, frames, params=params)
+    assert_sound(results, 7, 9)
+
+
+def test_tiny_k_c_and_no_variance_keep_the_input():
+    """With k_c → 0 and no noise, only identical patches would get weight: the input
+    comes back unchanged."""
+    from services.filter.nlmeans import WindowFrame, joint_nlmeans
+
+    rng = np.random.default_rng(2)
+    value = rng.uniform(0, 1, (9, 9, 3)).astype(np.float32)
+    frame = WindowFrame(value, np.zeros_like(value), np.ones((9, 9), np.float32), {}, {})
+    filtered, _ = joint_nlmeans([frame], 3, 1, 1e-6, 0.6, 0.001, 1e-10)
+    np.testing.assert_array_equal(filtered, value)
