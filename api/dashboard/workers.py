@@ -6,7 +6,8 @@ what": each live worker replies with the tasks it runs. Each answer is remembere
 Redis (`pathfarm:dashboard:workers`, one field per worker) so that a worker that stops
 answering, killed say, stays listed as last seen N s ago for a minute, whichever API
 process served the page. Asking costs INSPECT_TIMEOUT_S, so answers are reused for
-ASK_EVERY_S. Start times come from the ledger (epoch seconds, the same clock for all);
+ASK_EVERY_S; a task the ledger no longer has running is not shown, however fresh the
+answer. Start times come from the ledger (epoch seconds, the same clock for all);
 another owner's job is shown as busy, not named.
 """
 from __future__ import annotations
@@ -26,6 +27,8 @@ from workers.celery_app import TASK_NAMES, app
 SEEN_WINDOW_S = 60.0
 INSPECT_TIMEOUT_S = 0.5
 ASK_EVERY_S = 2.0
+# A busy worker may miss one answer; one that missed a few in a row is not answering.
+ANSWERING_WITHIN_S = 3 * ASK_EVERY_S
 SEEN_KEY = "pathfarm:dashboard:workers"
 STAGE_OF_TASK = {name: stage for stage, name in TASK_NAMES.items()}
 
@@ -75,7 +78,6 @@ class WorkerWatch:
     def __init__(self):
         self._lock = threading.Lock()
         self._asked_at = 0.0
-        self._answered: set[str] = set()
 
     def _client(self) -> redis.Redis:
         return scheduler.ledger().redis
@@ -90,7 +92,6 @@ class WorkerWatch:
             if merged:
                 pipe.hset(SEEN_KEY, mapping={name: json.dumps(seen) for name, seen in merged.items()})
             pipe.execute()
-        self._answered = set(replies)
 
     def seen(self, owner: str) -> list[WorkerSeen]:
         """Workers seen within SEEN_WINDOW_S, busiest and most recently seen first."""
@@ -99,26 +100,28 @@ class WorkerWatch:
             if now - self._asked_at >= ASK_EVERY_S:
                 self._ask(now)
                 self._asked_at = now
-            answered = set(self._answered)
         remembered = {name: json.loads(value) for name, value in self._client().hgetall(SEEN_KEY).items()}
         workers = []
         for name, seen in remembered.items():
             if now - seen["seen"] > SEEN_WINDOW_S:
                 continue
-            activities = tuple(_activity(task, owner) for task in seen["tasks"])
-            workers.append(WorkerSeen(name, seen["seen"], name in answered, activities))
+            activities = tuple(a for a in (_activity(task, owner) for task in seen["tasks"]) if a is not None)
+            workers.append(WorkerSeen(name, seen["seen"], now - seen["seen"] <= ANSWERING_WITHIN_S, activities))
         return sorted(workers, key=lambda w: (not w.activities, not w.answering, -w.seen, w.name))
 
 
-def _activity(task: dict, owner: str) -> Activity:
+def _activity(task: dict, owner: str) -> Activity | None:
+    """The task as the viewer may see it; None when the ledger says it is no longer
+    running (the answer it came from is up to ASK_EVERY_S old) or its job is gone."""
     job = find_job(str(task["job"]))
-    started = None
-    if job is not None:
-        live = scheduler.ledger().read(job.id)
-        record = live[1].get(TaskKey(task["stage"], task["t"])) if live else None
-        started = record.started if record is not None else None
-    mine = job is not None and job.owner == owner
-    return Activity(task["stage"], task["t"], job.id if mine else None, started)
+    if job is None:
+        return None
+    live = scheduler.ledger().read(job.id)
+    record = live[1].get(TaskKey(task["stage"], task["t"])) if live else None
+    if record is not None and record.state != "running":
+        return None
+    mine = job.owner == owner
+    return Activity(task["stage"], task["t"], job.id if mine else None, record.started if record else None)
 
 
 watch = WorkerWatch()

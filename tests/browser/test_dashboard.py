@@ -219,3 +219,21 @@ def test_another_owners_job_stays_out_of_sight(wide_page, dashboard_farm):
     page.context.clear_cookies()
     sign_in(page, TOKENS["bob"])
     page.wait_for_selector(f"#jobs tr[data-job='{bobs_job}']")
+
+
+def test_workers_panel_shows_a_new_worker_then_that_it_stopped_answering(wide_page, dashboard_farm):
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    name = dashboard_farm.workers.start()
+    entry = page.locator("#workers li.worker", has=page.locator(f"code:text-is('{name}')"))
+    entry.wait_for(timeout=20_000)
+    assert "idle" in entry.inner_text()
+    dashboard_farm.workers.kill(name)
+    page.wait_for_function(
+        """(name) => [...document.querySelectorAll('#workers li.worker')].some(li =>
+             li.querySelector('code').textContent === name && li.textContent.includes('not answering'))""",
+        arg=name, timeout=30_000)
+    assert "last seen" in entry.inner_text()
+    still_there = dashboard_farm.workers.alive()[0]
+    assert "not answering" not in page.locator("#workers li.worker",
+                                               has=page.locator(f"code:text-is('{still_there}')")).inner_text()

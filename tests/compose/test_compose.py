@@ -148,7 +148,8 @@ def farm(tmp_path_factory):
         farm.compose("up", "--build", "-d", "--wait", "--scale", "worker=2", timeout=1800)
         yield farm
     finally:
-        farm.save_logs()
+        if farm.containers(all_states=True):  # a test failed before the `down` test
+            farm.save_logs()
         farm.client.close()
         subprocess.run([COMPOSE, "-p", farm.project, "down", "-v", "--remove-orphans"], cwd=ROOT, env=farm.env,
                        capture_output=True, timeout=300)
@@ -214,6 +215,7 @@ def test_job_completes_when_redis_restarts_mid_job(farm):
 
 def test_down_removes_containers_volumes_and_network(farm):
     assert farm.containers(all_states=True)
+    farm.save_logs()
     farm.compose("down", "-v", "--remove-orphans", timeout=300)
     assert farm.containers(all_states=True) == []
     label = f"label=com.docker.compose.project={farm.project}"

@@ -251,6 +251,8 @@
         var last = JSON.parse(event.data);
         if (last.state === "deleted") { window.location.href = "/"; return; }
         apply(last);
+        // the server reuses the workers' answers for 2 s: ask once more after that
+        if (workers) setTimeout(function () { refreshFragment(workers); }, 2500);
       });
       // On a dropped connection EventSource reconnects by itself.
     }
