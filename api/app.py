@@ -15,6 +15,7 @@ from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
+from api.live import LiveStatus
 from api.routes import jobs, system
 from api.routes.jobs import API_PREFIX, SpecInvalid
 from api.uploads import UploadError
@@ -85,11 +86,13 @@ def create_app(*, reconcile: bool = True) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         store_root().mkdir(parents=True, exist_ok=True)
+        app.state.live = LiveStatus()
         stop = threading.Event()
         if reconcile:
             threading.Thread(target=_reconcile_forever, args=(stop,), name="pathfarm-reconcile", daemon=True).start()
         yield
         stop.set()
+        await app.state.live.close()
 
     app = FastAPI(title="pathfarm", version="0.1.0", lifespan=lifespan, docs_url="/docs",
                   openapi_url=f"{API_PREFIX}/openapi.json",

@@ -4,17 +4,26 @@ PATHFARM_TOKENS. A token sees and acts on its owner's jobs only."""
 from __future__ import annotations
 
 import hmac
+from collections import OrderedDict
+from functools import lru_cache
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
 
 from services.pipeline.jobs import Job, find_job
-from services.settings import get_settings
+from services.settings import Settings, get_settings
 
 COOKIE_NAME = "pathfarm_token"
+CACHED_JOBS = 4096
 
 bearer_scheme = HTTPBearer(auto_error=False, description="a token of PATHFARM_TOKENS")
 cookie_scheme = APIKeyCookie(name=COOKIE_NAME, auto_error=False, description="set by the dashboard's sign-in form")
+
+
+@lru_cache(maxsize=8)
+def _token_owners(tokens_setting: str) -> dict[str, str]:
+    # parsed once per setting (an @file is read at the first request, not at each)
+    return Settings.parse_tokens(tokens_setting)
 
 
 def owner_for_token(token: str | None) -> str | None:
@@ -22,7 +31,7 @@ def owner_for_token(token: str | None) -> str | None:
     if not token:
         return None
     found = None
-    for known, owner in get_settings().token_owners.items():
+    for known, owner in _token_owners(get_settings().tokens).items():
         if hmac.compare_digest(known.encode(), token.encode()):
             found = owner
     return found
@@ -38,7 +47,7 @@ def owner_from_request(request: Request) -> str | None:
     return owner_for_token(request.cookies.get(COOKIE_NAME))
 
 
-def current_owner(
+async def current_owner(
     request: Request,
     _bearer: HTTPAuthorizationCredentials | None = Depends(bearer_scheme),
     _cookie: str | None = Depends(cookie_scheme),
@@ -52,10 +61,28 @@ def current_owner(
     return owner
 
 
-def owned_job(job_id: str, owner: str = Depends(current_owner)) -> Job:
+_jobs: OrderedDict[str, Job] = OrderedDict()
+
+
+def find_job_cached(job_id: str) -> Job | None:
+    """find_job, remembering the job (its owner and spec never change) for as long as
+    its folder is there."""
+    job = _jobs.get(job_id)
+    if job is not None and job.layout.meta.exists():
+        return job
+    _jobs.pop(job_id, None)
+    job = find_job(job_id)
+    if job is not None:
+        _jobs[job_id] = job
+        while len(_jobs) > CACHED_JOBS:
+            _jobs.popitem(last=False)
+    return job
+
+
+async def owned_job(job_id: str, owner: str = Depends(current_owner)) -> Job:
     """Dependency: the caller's job, or 404 (also for another owner's job: its
     existence is not the caller's business)."""
-    job = find_job(job_id)
+    job = find_job_cached(job_id)
     if job is None or job.owner != owner:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
     return job

@@ -50,8 +50,8 @@ class FarmBenchConfig:
     workers: int = 2
     repeats: int = 2
     pollers: int = 50
-    poll_interval_s: float = 0.2
-    poll_duration_s: float = 8.0
+    poll_interval_s: float = 1.0  # a dashboard refreshing once a second
+    poll_duration_s: float = 10.0
 
     @property
     def job(self) -> dict:

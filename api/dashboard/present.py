@@ -103,16 +103,14 @@ def finalize_cell(status: dict) -> Cell:
     return Cell("finalize", None, state, f"finalize: {state}")
 
 
-def report_components(report: dict | None) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
-    """(modelled, dropped): (component, why) pairs from the renderer's scene analysis."""
+def report_components(report: dict | None) -> tuple[list[tuple[str, str, str]], list[tuple[str, str]]]:
+    """(modelled as (component, light-path expression, why), dropped as (component,
+    why)) from report.json's `components` and `dropped`."""
     if not report:
         return [], []
-    analysis = report.get("render", {}).get("attributes", {}).get("analysis")
-    if not isinstance(analysis, dict):
-        return [], []
-    reasons = analysis.get("reasons", {}) or {}
-    modelled = [(name, str(reasons.get(name, ""))) for name in analysis.get("components", [])]
-    dropped = [(name, str(why)) for name, why in (analysis.get("dropped", {}) or {}).items()]
+    modelled = [(name, str(about.get("expression") or ""), str(about.get("why") or ""))
+                for name, about in (report.get("components") or {}).items()]
+    dropped = [(name, str(why)) for name, why in (report.get("dropped") or {}).items()]
     return modelled, dropped
 
 

@@ -167,9 +167,15 @@ def list_jobs(owner: str = Depends(current_owner)) -> JobList:
 
 
 @router.get("/{job_id}", response_model=JobStatus, responses=ERRORS)
-def get_job(job: Job = Depends(owned_job)) -> JobStatus:
+async def get_job(request: Request, job: Job = Depends(owned_job)) -> Response:
     """State, per-frame per-stage state, progress, ETA, timings and errors."""
-    return job_status(job)
+    live = request.app.state.live
+    version = await live.version(job.id)
+    body = live.cached(job.id, version)
+    if body is None:
+        body = (await run_in_threadpool(job_status, job)).model_dump_json().encode()
+        live.remember(job.id, version, body)
+    return Response(body, media_type="application/json")
 
 
 @router.get("/{job_id}/events", responses=ERRORS,
@@ -181,7 +187,7 @@ async def events(request: Request, job: Job = Depends(owned_job)):
         seen: object = object()
         beat = time.monotonic()
         while not await request.is_disconnected():
-            version = await run_in_threadpool(scheduler.ledger().version, job.id)
+            version = await request.app.state.live.version(job.id)
             if version != seen or version is None:
                 if not job.layout.meta.exists():
                     yield "event: end\ndata: {\"state\": \"deleted\"}\n\n"
@@ -268,8 +274,9 @@ def retry(job: Job = Depends(owned_job)) -> JobStatus:
 
 
 @router.delete("/{job_id}", status_code=status.HTTP_204_NO_CONTENT, responses=ERRORS, response_class=Response)
-def delete(job: Job = Depends(owned_job)) -> Response:
+def delete(request: Request, job: Job = Depends(owned_job)) -> Response:
     """Stop the job and remove its files."""
     scheduler.forget(job)
     delete_job(job)
+    request.app.state.live.forget(job.id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

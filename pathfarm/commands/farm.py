@@ -283,7 +283,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         workers: int = typer.Option(2, "--workers", min=1),
         repeats: int = typer.Option(2, "--repeats", min=1),
         pollers: int = typer.Option(50, "--pollers", min=1),
-        poll_interval: float = typer.Option(0.2, "--poll-interval", min=0.0, help="seconds between one poller's GETs"),
+        poll_interval: float = typer.Option(1.0, "--poll-interval", min=0.0, help="seconds between one poller's GETs"),
     ):
         """The same job on Celery + Redis vs in-process, dispatch latency, GET /jobs/{id} under pollers."""
         from workers.bench import FarmBenchConfig, run_farm_bench
