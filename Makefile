@@ -3,7 +3,7 @@
 SHELL := /bin/bash
 VENV  ?= .venv
 PY    := $(VENV)/bin/python
-APT_PACKAGES := libllvm19 libatomic1 redis-server openimageio-tools ffmpeg chromium debootstrap ca-certificates
+APT_PACKAGES := libllvm19 libatomic1 redis-server openimageio-tools ffmpeg chromium debootstrap ca-certificates docker-compose
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
 .PHONY: setup system-packages demo test bench clean

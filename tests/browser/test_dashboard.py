@@ -116,6 +116,7 @@ def test_submit_watch_done_live_and_look_at_everything(wide_page, dashboard_farm
     report = page.locator("#report")
     assert "Components modelled" in report.inner_text()
     assert report.locator("code", has_text="diffuse_direct").count() >= 1
+    assert report.locator("td code", has_text="EDL").count() >= 1  # its light-path expression
     timing_stages = report.locator("table.numbers tbody tr td:first-child").all_inner_texts()
     assert timing_stages[:4] == ["render", "flow", "filter", "finalize"]
 
@@ -127,9 +128,13 @@ def test_submit_watch_done_live_and_look_at_everything(wide_page, dashboard_farm
     page.click("[data-action=log]")
     page.wait_for_function("() => document.querySelector('[data-detail=log]').textContent.includes('render:2')")
 
-    # the worker that ran it, seen in the last minute
+    # the worker that ran it, seen in the last minute, idle now that the job is done
     worker_name = dashboard_farm.workers.alive()[0]
-    page.wait_for_selector(f"#workers code:text('{worker_name}')", timeout=20_000)
+    worker = page.locator("#workers li.worker", has=page.locator(f"code:text-is('{worker_name}')"))
+    worker.wait_for(timeout=20_000)
+    page.wait_for_function("""(name) => [...document.querySelectorAll('#workers li.worker')].some(li =>
+        li.querySelector('code').textContent === name && li.querySelector('.worker-doing').textContent.trim() === 'idle')""",
+                           arg=worker_name, timeout=20_000)
 
     page.screenshot(path=str(artifacts / "job-done-1280.png"), full_page=True)
     page.goto("/")

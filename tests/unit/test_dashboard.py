@@ -51,14 +51,13 @@ def test_a_spatial_only_job_has_no_flow_row():
 
 def test_report_components_and_figures():
     report = {
-        "render": {"attributes": {"analysis": {
-            "components": ["diffuse_direct", "reflection"],
-            "reasons": {"diffuse_direct": "EDL is possible", "reflection": "ERDL is possible"},
-            "dropped": {"transmission": "no T lobe in the scene"}}}},
+        "components": {"diffuse_direct": {"expression": "EDL", "why": "EDL is possible"},
+                       "reflection": {"expression": "ER+D.*L", "why": "ERDL is possible"}},
+        "dropped": {"transmission": "no T lobe in the scene"},
         "quality": {"relmse": {"noisy": 0.5, "filtered": 0.012345}, "equal_error_spp": 64},
     }
     modelled, dropped = present.report_components(report)
-    assert modelled == [("diffuse_direct", "EDL is possible"), ("reflection", "ERDL is possible")]
+    assert modelled == [("diffuse_direct", "EDL", "EDL is possible"), ("reflection", "ER+D.*L", "ERDL is possible")]
     assert dropped == [("transmission", "no T lobe in the scene")]
     assert present.report_figures(report) == [
         ("quality · relmse · noisy", "0.5"), ("quality · relmse · filtered", "0.01235"),
