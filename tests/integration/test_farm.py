@@ -107,3 +107,15 @@ def test_sse_stream_reports_changes_and_ends(farm, alice):
     assert states[-1][0] == "end" and last["state"] == "done"
     done_counts = [done for event, _, done in states if event == "status"]
     assert done_counts == sorted(done_counts) and len(set(done_counts)) >= 3, states
+
+
+def test_an_urgent_job_overtakes_the_queue(farm):
+    slow = {"spp": 32, "resolution": [64, 48]}
+    routine = farm.submit(frames="0:8", priority=0, **slow)
+    urgent = farm.submit(frames="0:2", priority=9, **slow)
+    farm.wait(urgent, "done", timeout=180)
+    farm.wait(routine, "done", timeout=180)
+    starts = lambda job_id: sorted(r["started"] for n, r in farm.records(job_id).items() if n.startswith("render:"))
+    routine_starts, urgent_starts = starts(routine), starts(urgent)
+    # when the urgent job came, at most a few routine renders had started; the rest waited for it
+    assert max(urgent_starts) < routine_starts[4], (urgent_starts, routine_starts)
