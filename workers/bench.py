@@ -44,11 +44,11 @@ TARGETS = {"wall_ratio": 1.10, "dispatch_p99_ms": 50.0, "poll_p99_ms": 20.0}
 @dataclass
 class FarmBenchConfig:
     scene: str = "builtin:cornell-glass"
-    frames: str = "0:6"
+    frames: str = "0:8"
     spp: int = 4
     resolution: tuple[int, int] = (64, 48)
     workers: int = 2
-    repeats: int = 2
+    repeats: int = 3
     pollers: int = 50
     poll_interval_s: float = 1.0  # a dashboard refreshing once a second
     poll_duration_s: float = 10.0
@@ -247,9 +247,9 @@ def run_farm_bench(config: FarmBenchConfig, out: Path, log=print) -> BenchmarkOu
          "detail": f"{all_dispatch['count']} flow/filter/finalize starts"},
         {"metric": "dispatch p99 (ms)", "value": all_dispatch["p99_ms"], "target": f"<= {TARGETS['dispatch_p99_ms']:g}",
          "detail": f"max {all_dispatch['max_ms']:.1f} ms"},
-        {"metric": f"GET /jobs/{{id}} p99, idle (ms)", "value": idle["p99_ms"], "target": f"<= {TARGETS['poll_p99_ms']:g}",
+        {"metric": "GET /jobs/{id} p99, idle (ms)", "value": idle["p99_ms"], "target": f"<= {TARGETS['poll_p99_ms']:g}",
          "detail": f"p50 {idle['p50_ms']:.2f} ms, {idle['requests_per_s']:.0f} req/s, {idle['failures']} failed"},
-        {"metric": f"GET /jobs/{{id}} p99, rendering (ms)", "value": busy["p99_ms"], "target": "",
+        {"metric": "GET /jobs/{id} p99, rendering (ms)", "value": busy["p99_ms"], "target": "",
          "detail": f"p50 {busy['p50_ms']:.2f} ms, {busy['requests_per_s']:.0f} req/s, {busy['failures']} failed"},
     ]
     notes = (f"Job: {config.scene}, frames {config.frames}, {config.resolution[0]}x{config.resolution[1]}, "

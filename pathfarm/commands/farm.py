@@ -276,12 +276,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def bench_farm(
         out: Path = typer.Option(Path("out/bench"), "--out"),
         scene: str = typer.Option("builtin:cornell-glass", "--scene"),
-        frames: str = typer.Option("0:6", "--frames"),
+        frames: str = typer.Option("0:8", "--frames"),
         spp: int = typer.Option(4, "--spp", min=1),
         width: int = typer.Option(64, "--width", min=1),
         height: int = typer.Option(48, "--height", min=1),
         workers: int = typer.Option(2, "--workers", min=1),
-        repeats: int = typer.Option(2, "--repeats", min=1),
+        repeats: int = typer.Option(3, "--repeats", min=1),
         pollers: int = typer.Option(50, "--pollers", min=1),
         poll_interval: float = typer.Option(1.0, "--poll-interval", min=0.0, help="seconds between one poller's GETs"),
     ):

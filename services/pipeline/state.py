@@ -11,9 +11,8 @@ worker), both of which the API shows as pending.
 """
 from __future__ import annotations
 
-import json
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from typing import Literal
 
 from pydantic import BaseModel, Field, field_validator
@@ -117,10 +116,6 @@ def job_state(graph: StageGraph, records: Mapping[TaskKey, TaskRecord], cancelle
     return "running"
 
 
-def progress(records: Mapping[TaskKey, TaskRecord]) -> float:
-    return sum(r.state == "done" for r in records.values()) / max(1, len(records))
-
-
 def stage_timings(records: Mapping[TaskKey, TaskRecord]) -> dict[str, dict[str, float]]:
     """Per stage: count, total, mean and max wall seconds of the successful runs."""
     by_stage: dict[str, list[float]] = {}
@@ -145,24 +140,3 @@ def errors(records: Mapping[TaskKey, TaskRecord]) -> list[dict]:
 
 def now() -> float:
     return time.time()
-
-
-def records_to_json(records: Mapping[TaskKey, TaskRecord]) -> dict[str, dict]:
-    return {str(key): record.model_dump() for key, record in records.items()}
-
-
-def records_from_json(data: Mapping[str, str | dict], graph: StageGraph | None = None) -> dict[TaskKey, TaskRecord]:
-    records = {}
-    for name, value in data.items():
-        key = TaskKey.parse(name.decode() if isinstance(name, bytes) else name)
-        if graph is not None and key not in graph:
-            continue
-        payload = json.loads(value) if isinstance(value, (str, bytes)) else value
-        records[key] = TaskRecord.model_validate(payload)
-    return records
-
-
-def ordered(graph: StageGraph, records: Mapping[TaskKey, TaskRecord]) -> Iterable[tuple[TaskKey, TaskRecord]]:
-    for key in graph.tasks:
-        if key in records:
-            yield key, records[key]
