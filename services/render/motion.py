@@ -74,7 +74,9 @@ from services.settings import get_settings
 mi = mitsuba()
 
 MAX_SPECULAR_VERTICES = 6
-NEWTON_ITERATIONS = 10
+NEWTON_ITERATIONS = 8
+BROYDEN_STEP_PX = 1.0
+JOINED_STEP_PX = 0.25
 MIN_SCALE = 1.0 / 64
 VISIBLE_FOOTPRINTS = 2.0
 MIN_PLANE_COSINE = 0.05
@@ -373,6 +375,25 @@ class SpecularChains:
     def size(self) -> int:
         return dr.width(self.lane)
 
+    def representatives(self, spp: int) -> mi.UInt32:
+        """For each chain, the first chain of the same pixel and kind through the same
+        shapes (itself where there is none). The samples of a pixel that see the same
+        chain share one walk: its motion differs between them only by the change of
+        the motion field across the pixel."""
+        index = dr.arange(mi.UInt32, self.size)
+        pixel = self.lane // spp
+        first = mi.UInt32(index)
+        for back in range(1, spp):  # chains of one pixel and kind are adjacent
+            other = index - back
+            same = index >= back
+            take = lambda v: dr.gather(type(v), v, other, same)  # noqa: E731
+            same &= (take(pixel) == pixel) & (take(self.reflection) == self.reflection)
+            same &= (take(self.count) == self.count) & (take(self.end_slot) == self.end_slot)
+            for shape in self.shapes:
+                same &= take(shape) == shape
+            first = dr.select(same, other, first)
+        return first
+
     def subset(self, index: mi.UInt32) -> "SpecularChains":
         take = lambda v: dr.gather(type(v), v, index)  # noqa: E731
         return SpecularChains(
@@ -473,13 +494,23 @@ def _solve_2x2(j00, j01, j10, j11, c: mi.Point2f) -> tuple[mi.Point2f, mi.Bool]:
     return mi.Point2f((j11 * c.x - j01 * c.y) * inv_det, (j00 * c.y - j10 * c.x) * inv_det), ok
 
 
+def _concatenate(arrays: list) -> mi.UInt32:
+    out = dr.zeros(mi.UInt32, sum(dr.width(a) for a in arrays))
+    offset = 0
+    for array in arrays:
+        dr.scatter(out, array, dr.arange(mi.UInt32, dr.width(array)) + offset)
+        offset += dr.width(array)
+    return out
+
+
 class _Walk:
     """The manifold walk of a set of chains, one state entry per chain.
 
     `anchor` is the last accepted iterate (a film position whose chain is intact),
-    with its constraint `c` and Jacobian `jacobian` = dC/du (row-major), and the
-    Newton step there, `step` = J^-1 C. `scale` is the damping of the next step
-    (the fraction of the Newton step to try); `result` the converged position."""
+    with its constraint `c`, the Jacobian estimate `jacobian` = dC/du (row-major,
+    once `has_jacobian`) and the Newton step there, `step` = J^-1 C. `scale` is the
+    fraction of that step the next `candidate` takes; `fresh` marks a chain not yet
+    evaluated; `result` is the converged film position, `valid` whether it is one."""
 
     def __init__(self, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera, sample_t: mi.Point2f):
         size = chains.size
@@ -487,31 +518,56 @@ class _Walk:
         self.target = motion.move_points(chains.end_slot, chains.end_point)
         # The constraint lives in the plane through x_k' normal to the chain's last
         # segment (transported): the segment crosses it near perpendicularly, so C is
-        # defined (and smooth) even where the segment hits another surface first.
+        # defined (and smooth) even where the segment meets another surface first.
         self.plane_normal = motion.move_directions(chains.end_slot, chains.end_direction)
         self.tangent_u, self.tangent_v = mi.coordinate_system(self.plane_normal)
         # Start from the chain of frame t transported: its first vertex, moved with its
-        # object, seen from the new camera; failing that, from where it was seen at t.
+        # object, seen from the new camera.
         start, in_front = camera.project(motion.move_points(chains.first_slot, chains.first_point))
         self.candidate = dr.select(in_front, start, sample_t)
         self.anchor = mi.Point2f(self.candidate)
         self.anchored = dr.zeros(mi.Bool, size)
+        self.fresh = dr.ones(mi.Bool, size)
+        self.evaluations = dr.zeros(mi.UInt32, size)
+        self.tolerance = dr.full(mi.Float, CONVERGED_PX, size)
+        self.c = dr.zeros(mi.Point2f, size)
         self.c_norm = dr.full(mi.Float, dr.inf, size)
+        self.jacobian = [dr.zeros(mi.Float, size) for _ in range(4)]
+        self.has_jacobian = dr.zeros(mi.Bool, size)
         self.step = dr.zeros(mi.Point2f, size)
         self.scale = dr.ones(mi.Float, size)
         self.result = mi.Point2f(sample_t)
-        self.converged = dr.zeros(mi.Bool, size)
-        self.given_up = dr.zeros(mi.Bool, size)
+        self.done = dr.zeros(mi.Bool, size)
+        self.valid = dr.zeros(mi.Bool, size)
         self.h = (float(JACOBIAN_STEP_PX / camera.crop_size[0]), float(JACOBIAN_STEP_PX / camera.crop_size[1]))
         dr.eval(self.target, self.plane_normal, self.tangent_u, self.tangent_v, self.candidate)
 
-    def evaluate(self, scene, shapes, walking: mi.UInt32):
-        """C and J (forward differences) at the walking chains' candidates, in one
-        trace of three lanes per chain, [u | u + h_x | u + h_y]; whether the three
-        chains are intact; the candidate's end-shape hit."""
-        n = dr.width(walking)
-        lanes = dr.arange(mi.UInt32, 3 * n)
-        which, chain = lanes // n, dr.gather(mi.UInt32, walking, lanes % n)
+    def seed(self, chain: mi.UInt32, candidate: mi.Point2f, jacobian, where: mi.Bool,
+             tolerance: float = CONVERGED_PX) -> None:
+        """Start chains `chain` (where `where`) from `candidate` with a Jacobian known
+        from a walk that solved a neighbouring problem (Broyden corrects it), and
+        converge them at Newton steps below `tolerance` pixels."""
+        take = lambda array: dr.gather(type(array), array, chain)  # noqa: E731
+        candidate = dr.select(where, candidate, take(self.candidate))
+        kept = [dr.select(where, new, take(old)) for new, old in zip(jacobian, self.jacobian)]
+        updates = [(self.candidate, candidate), (self.anchor, candidate),
+                   (self.has_jacobian, take(self.has_jacobian) | where), *zip(self.jacobian, kept),
+                   (self.tolerance, dr.select(where, tolerance, take(self.tolerance)))]
+        dr.eval(*[value for _, value in updates])
+        for array, value in updates:
+            dr.scatter(array, value, chain)
+
+    def iterate(self, scene, shapes, walking: mi.UInt32) -> None:
+        """One Newton iteration of the walking chains, in one trace: three lanes,
+        [u | u + h_x | u + h_y], for a chain without a Jacobian (forward
+        differences), one lane for a chain with one (Broyden's update)."""
+        known = dr.gather(mi.Bool, self.has_jacobian, walking)
+        differenced = dr.gather(mi.UInt32, walking, dr.compress(~known))
+        updated = dr.gather(mi.UInt32, walking, dr.compress(known))
+        n_d, n_u = dr.width(differenced), dr.width(updated)
+        lanes = dr.arange(mi.UInt32, 3 * n_d + n_u)
+        which = lanes // n_d if n_d else dr.full(mi.UInt32, 3, n_u)  # 0, 1, 2: u, u + h_x, u + h_y; 3: Broyden
+        chain = dr.gather(mi.UInt32, _concatenate([differenced] * (3 if n_d else 0) + ([updated] if n_u else [])), lanes)
         at = dr.gather(mi.Point2f, self.candidate, chain) + mi.Point2f(dr.select(which == 1, self.h[0], 0.0),
                                                                        dr.select(which == 2, self.h[1], 0.0))
         target = dr.gather(mi.Point3f, self.target, chain)
@@ -521,86 +577,132 @@ class _Walk:
         c_all = mi.Point2f(dr.dot(offset, dr.gather(mi.Vector3f, self.tangent_u, chain)),
                            dr.dot(offset, dr.gather(mi.Vector3f, self.tangent_v, chain)))
         dr.eval(c_all, intact, end_hit)
-        part = [dr.arange(mi.UInt32, n) + k * n for k in range(3)]
-        c, c_x, c_y = (dr.gather(mi.Point2f, c_all, i) for i in part)
-        intact = dr.gather(mi.Bool, intact, part[0]) & dr.gather(mi.Bool, intact, part[1]) & \
-            dr.gather(mi.Bool, intact, part[2])
-        h = self.h
-        jacobian = ((c_x.x - c.x) / h[0], (c_y.x - c.x) / h[1], (c_x.y - c.y) / h[0], (c_y.y - c.y) / h[1])
-        return c, jacobian, intact, dr.gather(mi.Point3f, end_hit, part[0])
+        take = lambda array, index: dr.gather(type(array), array, index)  # noqa: E731
+        if n_d:
+            part = [dr.arange(mi.UInt32, n_d) + k * n_d for k in range(3)]
+            c, c_x, c_y = (take(c_all, i) for i in part)
+            h = self.h
+            jacobian = ((c_x.x - c.x) / h[0], (c_y.x - c.x) / h[1], (c_x.y - c.y) / h[0], (c_y.y - c.y) / h[1])
+            chains_intact = take(intact, part[0]) & take(intact, part[1]) & take(intact, part[2])
+            self._advance(differenced, c, jacobian, chains_intact, take(end_hit, part[0]))
+        if n_u:
+            i = dr.arange(mi.UInt32, n_u) + 3 * n_d
+            c, chains_intact = take(c_all, i), take(intact, i)
+            # Broyden: J += (dC - J du) du^T / |du|^2, the secant from the anchor.
+            du = take(self.candidate, updated) - take(self.anchor, updated)
+            dc = c - take(self.c, updated)
+            j00, j01, j10, j11 = (take(j, updated) for j in self.jacobian)
+            r = mi.Point2f(dc.x - (j00 * du.x + j01 * du.y), dc.y - (j10 * du.x + j11 * du.y))
+            weight = dr.select(~take(self.fresh, updated) & (dr.squared_norm(du) > 0), dr.rcp(dr.squared_norm(du)), 0)
+            jacobian = (j00 + r.x * du.x * weight, j01 + r.x * du.y * weight,
+                        j10 + r.y * du.x * weight, j11 + r.y * du.y * weight)
+            self._advance(updated, c, jacobian, chains_intact, take(end_hit, i))
 
-    def advance(self, walking: mi.UInt32, c: mi.Point2f, jacobian, intact: mi.Bool, end_hit: mi.Point3f,
-                first: bool) -> None:
+    def _advance(self, chain: mi.UInt32, c: mi.Point2f, jacobian, intact: mi.Bool, end_hit: mi.Point3f) -> None:
         """Accept a candidate whose chain is intact and whose |C| decreased: it becomes
-        the anchor, and the damping relaxes (x2, up to a full step). Otherwise the
-        damping tightens (/4) from the same anchor. A chain whose Newton step at an
-        accepted anchor is below CONVERGED_PX converges (the step applied); one damped
-        below MIN_SCALE gives up, as does one with neither start intact."""
-        take = lambda array: dr.gather(type(array), array, walking)  # noqa: E731
+        the anchor, and the damping relaxes (x2, up to the full step). Otherwise the
+        damping tightens from the same anchor: Dennis & Schnabel's backtracking, the minimiser of the parabola
+        through f(0), f'(0) = -2 f(0) and f(scale) of f = |C|^2 / 2 along the Newton
+        direction, kept within [scale/10, scale/2], or a quarter of the step where the
+        chain broke. The next step uses Broyden's update of J only if it is shorter
+        than BROYDEN_STEP_PX, else J is differenced at the candidate. A chain converges when the Newton step at an accepted anchor is
+        below CONVERGED_PX (the step is applied) and the last segment really reaches
+        x_k' (its hit on the end shape lies within VISIBLE_FOOTPRINTS pixel
+        footprints, from J's columns: nothing in front); it gives up when damped
+        below MIN_SCALE, when neither start is intact, when x_k' is hidden, or after
+        NEWTON_ITERATIONS evaluations."""
+        take = lambda array: dr.gather(type(array), array, chain)  # noqa: E731
         step, invertible = _solve_2x2(*jacobian, c)
         c_norm = dr.norm(c)
         accept = intact & invertible & (c_norm < take(self.c_norm))
         candidate = take(self.candidate)
-        anchor = dr.select(accept, candidate, take(self.anchor))
-        anchor_step = dr.select(accept, step, take(self.step))
-        # Backtracking (Dennis & Schnabel's quadratic model of f = |C|^2 / 2 along the
-        # Newton direction, f'(0) = -2 f(0)): the minimiser of the parabola through
-        # f(0), f'(0) and f(scale), kept within [scale / 10, scale / 2]; a quarter of
-        # the step where the chain broke and f(scale) is unknown.
+
         tried, f0, f1 = take(self.scale), 0.5 * dr.square(take(self.c_norm)), 0.5 * dr.square(c_norm)
         parabola = f0 * dr.square(tried) / dr.maximum(f1 - f0 + 2 * f0 * tried, 1e-30)
         shrunk = dr.select(intact & dr.isfinite(f0), dr.clip(parabola, 0.1 * tried, 0.5 * tried), 0.25 * tried)
         scale = dr.select(accept, dr.minimum(2 * tried, 1.0), shrunk)
-        converged = accept & (_norm(self.camera.to_pixels(step)) < CONVERGED_PX)
-        # Converged onto x_k': the end point is valid only if the last segment really
-        # reaches it (nothing in front): its hit on the end shape lies within a pixel's
-        # footprint of x_k' (J's columns are world units per film unit).
+        anchor, anchor_step = dr.select(accept, candidate, take(self.anchor)), dr.select(accept, step, take(self.step))
+        anchored = take(self.anchored) | accept
+
+        converged = accept & (_norm(self.camera.to_pixels(step)) < take(self.tolerance))
         j00, j01, j10, j11 = jacobian
         footprint = dr.maximum(dr.sqrt(dr.square(j00) + dr.square(j10)) / float(self.camera.crop_size[0]),
                                dr.sqrt(dr.square(j01) + dr.square(j11)) / float(self.camera.crop_size[1]))
         visible = dr.norm(end_hit - take(self.target)) < VISIBLE_FOOTPRINTS * footprint
-        anchored = take(self.anchored) | accept
-        # Where the start itself is broken, try the position the chain had at t.
+        # Where the transported start is broken, try the position the chain had at t.
         next_candidate = dr.select(anchored, anchor - scale * anchor_step, take(self.sample_t))
-        given_up = dr.select(anchored, scale < MIN_SCALE, not first) | (converged & ~visible)
-        result = dr.select(converged, candidate - step, take(self.result))
-        updates = ((self.anchor, anchor), (self.step, anchor_step), (self.scale, scale), (self.anchored, anchored),
-                   (self.c_norm, dr.select(accept, c_norm, take(self.c_norm))), (self.candidate, next_candidate),
-                   (self.converged, converged & visible), (self.given_up, given_up), (self.result, result))
+        evaluations = take(self.evaluations) + 1
+        gives_up = dr.select(anchored, scale < MIN_SCALE, ~take(self.fresh)) | (converged & ~visible)
+        gives_up |= ~converged & (evaluations >= NEWTON_ITERATIONS)
+        kept = [dr.select(accept, new, take(old)) for new, old in zip(jacobian, self.jacobian)]
+        # Broyden's update serves the next step if it is short; a long step or a
+        # rejected one differences J afresh.
+        secant = accept & (_norm(self.camera.to_pixels(scale * anchor_step)) < BROYDEN_STEP_PX)
+        updates = [(self.anchor, anchor), (self.step, anchor_step), (self.scale, scale), (self.anchored, anchored),
+                   (self.c, dr.select(accept, c, take(self.c))), (self.c_norm, dr.select(accept, c_norm, take(self.c_norm))),
+                   (self.has_jacobian, secant), (self.candidate, next_candidate), (self.fresh, dr.zeros(mi.Bool, dr.width(chain))),
+                   (self.evaluations, evaluations),
+                   (self.done, converged | gives_up), (self.valid, converged & visible),
+                   (self.result, dr.select(converged, candidate - step, take(self.result))),
+                   *zip(self.jacobian, kept)]
         dr.eval(*[value for _, value in updates])
         for array, value in updates:
-            dr.scatter(array, value, walking)
+            dr.scatter(array, value, chain)
 
 
 def specular_motion(
-    scene, shapes: ShapeTable, samples: PrimarySamples, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    scene, shapes: ShapeTable, samples: PrimarySamples, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera,
+    opposite: _Walk | None = None,
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], _Walk | None]:
     """Path-space motion of every chain to the neighbour frame (the manifold walk of
-    the module docstring), per kind: {"R": (motion, valid), "T": ...}. The scene
-    must be set to the neighbour frame.
+    the module docstring), per kind: {"R": (motion, valid), "T": ...}, and the walk,
+    to seed the walk to the other neighbour (`opposite`). The scene must be set to
+    the neighbour frame.
 
-    Each iteration traces, for every chain still walking, its candidate and the two
-    forward-difference neighbours that give J (one trace, three lanes per chain),
-    then accepts or damps the step (`_Walk.advance`). Converged and abandoned chains
-    leave the walk, so later iterations trace only the few lanes still walking."""
+    Each iteration is one trace of the chains still walking (`_Walk.iterate`);
+    converged and abandoned chains leave the walk. Only the first chain of each
+    pixel and chain signature walks; the pixel's other samples through the same
+    shapes then take one Newton step from its solution, which verifies them one by
+    one (occlusion can differ within a pixel) at the cost of one trace. Where `opposite` converged, a chain starts from the mirrored
+    solution (for motion smooth in time the image moves back as far as it moves on)
+    with that walk's Jacobian."""
     pixel = dr.gather(mi.UInt32, samples.pixel, chains.lane)
-    sample_t = dr.gather(mi.Point2f, samples.sample, chains.lane)
     if chains.size == 0:
-        empty = samples.per_pixel(sample_t, mi.Bool(False), pixel)
-        return {"R": empty, "T": empty}
+        empty = samples.per_pixel(dr.zeros(mi.Point2f, 0), mi.Bool(False), pixel)
+        return {"R": empty, "T": empty}, None
+    sample_t = dr.gather(mi.Point2f, samples.sample, chains.lane)
     walk = _Walk(chains, motion, camera, sample_t)
-    walking = dr.arange(mi.UInt32, chains.size)
-    for iteration in range(NEWTON_ITERATIONS):
-        walk.advance(walking, *walk.evaluate(scene, shapes, walking), first=iteration == 0)
-        still = ~dr.gather(mi.Bool, walk.converged | walk.given_up, walking)
-        walking = dr.gather(mi.UInt32, walking, dr.compress(still))
+    everything = dr.arange(mi.UInt32, chains.size)
+    if opposite is not None:
+        walk.seed(everything, 2 * sample_t - opposite.result, opposite.jacobian, opposite.valid)
+    first = chains.representatives(samples.spp)
+    walking = dr.compress(first == everything)
+    for _ in range(NEWTON_ITERATIONS):
+        walk.iterate(scene, shapes, walking)
+        walking = dr.gather(mi.UInt32, walking, dr.compress(~dr.gather(mi.Bool, walk.done, walking)))
         if dr.width(walking) == 0:
             break
+    # The other samples of a pixel take one Newton step from their leader's solution
+    # (shifted by their offset in the pixel) with its Jacobian; whichever does not
+    # converge in that step, or whose leader did not, stays invalid. The start is
+    # within the change of the motion across a pixel of the solution, so a step below
+    # JOINED_STEP_PX leaves an error of the order of its square (Newton) or of the
+    # Jacobian's error times it: hundredths of a pixel.
+    dependents = dr.compress(first != everything)
+    leader = dr.gather(mi.UInt32, first, dependents)
+    joining = dr.compress(dr.gather(mi.Bool, walk.valid, leader))
+    dependents, leader = dr.gather(mi.UInt32, dependents, joining), dr.gather(mi.UInt32, leader, joining)
+    if dr.width(dependents):
+        take = lambda array: dr.gather(type(array), array, leader)  # noqa: E731
+        shifted = dr.gather(mi.Point2f, sample_t, dependents) + take(walk.result) - take(sample_t)
+        walk.seed(dependents, shifted, [take(j) for j in walk.jacobian], dr.ones(mi.Bool, dr.width(dependents)),
+                  JOINED_STEP_PX)
+        walk.iterate(scene, shapes, dependents)
     motion_px = camera.to_pixels(walk.result - sample_t)
     return {
-        "R": samples.per_pixel(motion_px, walk.converged & chains.reflection, pixel),
-        "T": samples.per_pixel(motion_px, walk.converged & ~chains.reflection, pixel),
-    }
+        "R": samples.per_pixel(motion_px, walk.valid & chains.reflection, pixel),
+        "T": samples.per_pixel(motion_px, walk.valid & ~chains.reflection, pixel),
+    }, walk
 
 
 # ---------------------------------------------------------------------------- the layers
@@ -655,7 +757,7 @@ def motion_layers(
     zero_motion = np.zeros((samples.height, samples.width, 2), np.float32)
     zero_valid = np.zeros((samples.height, samples.width, 1), np.float32)
     spent = {"primary_s": 0.0, "specular_s": 0.0}
-    scene_moved = False
+    scene_moved, last_walk = False, None
     for neighbour, motion_name, valid_name in ((t + 1, ".motion", ".motion_valid"), (t - 1, ".motion_prev", ".motion_prev_valid")):
         if neighbour not in frames:
             for name in [*primary_names, *specular_components]:
@@ -673,7 +775,7 @@ def motion_layers(
             clock = time.perf_counter()
             loaded.set_frame(animation, neighbour)
             scene_moved = True
-            by_kind = specular_motion(scene, shapes, samples, chains, motion, camera)
+            by_kind, last_walk = specular_motion(scene, shapes, samples, chains, motion, camera, last_walk)
             for name, kind in specular_components.items():
                 layers[name + motion_name], layers[name + valid_name] = by_kind[kind]
             spent["specular_s"] += time.perf_counter() - clock
