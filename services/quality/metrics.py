@@ -1,0 +1,87 @@
+"""Error measures of the speed/accuracy harness (DESIGN.md, "The speed/accuracy
+harness").
+
+    relMSE(x, ref) = mean((x − ref)² / (ref² + 1e-2))          over pixels and channels
+    temporal error = relMSE(x_{t+1} − x_t, ref_{t+1} − ref_t)   pooled over the frame pairs
+
+The temporal error is what flicker is: a filter whose frames each look fine but
+disagree from frame to frame has a large one. The equal-error spp of a result is the
+spp at which plain path tracing reaches the same relMSE, read off the noisy-input
+curve in log-log (where relMSE ∝ 1/spp) and extrapolated along that law beyond the
+largest spp measured.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+REL_MSE_EPSILON = 1e-2
+
+
+def _checked(x: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x, reference = np.asarray(x, np.float64), np.asarray(reference, np.float64)
+    if x.shape != reference.shape:
+        raise ValueError(f"image {x.shape} and reference {reference.shape} differ in shape")
+    if x.size == 0:
+        raise ValueError("relMSE of an empty image")
+    if not (np.isfinite(x).all() and np.isfinite(reference).all()):
+        raise ValueError("relMSE of an image with NaN or Inf")
+    return x, reference
+
+
+def rel_mse(x: np.ndarray, reference: np.ndarray) -> float:
+    x, reference = _checked(x, reference)
+    return float(np.mean((x - reference) ** 2 / (reference ** 2 + REL_MSE_EPSILON)))
+
+
+def temporal_error(frames: Sequence[np.ndarray], references: Sequence[np.ndarray]) -> float:
+    """relMSE of the frame-to-frame differences against the reference's, over all
+    consecutive pairs together."""
+    if len(frames) != len(references):
+        raise ValueError(f"{len(frames)} frames but {len(references)} references")
+    if len(frames) < 2:
+        raise ValueError("the temporal error needs at least two frames")
+    total, count = 0.0, 0
+    for t in range(len(frames) - 1):
+        dx, dr = _checked(np.asarray(frames[t + 1]) - frames[t], np.asarray(references[t + 1]) - references[t])
+        total += float(np.sum((dx - dr) ** 2 / (dr ** 2 + REL_MSE_EPSILON)))
+        count += dx.size
+    return total / count
+
+
+@dataclass(frozen=True)
+class EqualError:
+    spp: float  # plain path tracing's spp at the same relMSE
+    extrapolated: bool  # beyond the measured spp, along the fitted power law
+
+
+def equal_error_spp(spp: Sequence[float], noisy_error: Sequence[float], target_error: float) -> EqualError:
+    """The spp at which the noisy-input curve (spp -> relMSE, decreasing) reaches
+    `target_error`: interpolated linearly in log-log between the two measured points
+    that bracket it, extrapolated with the slope of the last two (first two) points
+    beyond the ends. A flat curve (no decrease) cannot be extrapolated: inf."""
+    if len(spp) != len(noisy_error) or len(spp) < 2:
+        raise ValueError("the noisy-error curve needs at least two (spp, relMSE) points")
+    if not (target_error > 0 and all(e > 0 for e in noisy_error) and all(s > 0 for s in spp)):
+        raise ValueError("spp and errors must be positive")
+    order = np.argsort(spp)
+    log_spp = np.log(np.asarray(spp, np.float64)[order])
+    log_err = np.log(np.asarray(noisy_error, np.float64)[order])
+    log_target = math.log(target_error)
+
+    def along(i: int, j: int) -> float:
+        slope = (log_err[j] - log_err[i]) / (log_spp[j] - log_spp[i])
+        if slope >= 0:
+            return math.inf
+        return float(math.exp(log_spp[i] + (log_target - log_err[i]) / slope))
+
+    for i in range(len(log_spp) - 1):
+        high, low = log_err[i], log_err[i + 1]
+        if low <= log_target <= high and high > low:
+            return EqualError(along(i, i + 1), False)
+    if log_target < log_err[-1]:
+        return EqualError(along(len(log_spp) - 2, len(log_spp) - 1), True)
+    return EqualError(along(0, 1), True)

@@ -1,0 +1,58 @@
+"""relMSE, temporal error and the equal-error spp on inputs with known answers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.quality.metrics import equal_error_spp, rel_mse, temporal_error
+
+
+def test_rel_mse_by_hand():
+    reference = np.array([[0.0, 1.0], [2.0, 0.1]])
+    x = reference + np.array([[0.1, 0.1], [0.0, -0.1]])
+    expected = np.mean([0.01 / 0.01, 0.01 / 1.01, 0.0, 0.01 / 0.02])
+    assert rel_mse(x, reference) == pytest.approx(expected, rel=1e-12)
+    assert rel_mse(reference, reference) == 0.0
+
+
+def test_rel_mse_is_relative():
+    rng = np.random.default_rng(0)
+    reference = rng.uniform(1, 2, (8, 8, 3))
+    relative_noise = rng.normal(0, 0.05, reference.shape)
+    x = reference * (1 + relative_noise)
+    # Bright enough that the 1e-2 is negligible: relMSE is the mean squared relative error.
+    assert rel_mse(100 * x, 100 * reference) == pytest.approx(np.mean(relative_noise ** 2), rel=1e-4)
+
+
+def test_rel_mse_rejects_bad_input():
+    with pytest.raises(ValueError, match="shape"):
+        rel_mse(np.zeros((2, 2)), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        rel_mse(np.array([np.nan]), np.array([1.0]))
+
+
+def test_temporal_error_sees_flicker_not_a_constant_bias():
+    reference = [np.full((4, 4), v) for v in (1.0, 1.5, 2.0)]
+    biased = [r + 0.3 for r in reference]  # wrong, but steady
+    flicker = [r + s for r, s in zip(reference, (0.1, -0.1, 0.1))]
+    assert temporal_error(biased, reference) == pytest.approx(0.0, abs=1e-15)
+    # Each difference is off by 0.2 where the reference moves by 0.5.
+    assert temporal_error(flicker, reference) == pytest.approx(0.04 / 0.26)
+    with pytest.raises(ValueError, match="two frames"):
+        temporal_error(reference[:1], reference[:1])
+
+
+def test_equal_error_spp_on_a_one_over_spp_curve():
+    spp = [1, 2, 4, 8, 16, 32]
+    noisy = [0.8 / s for s in spp]
+    inside = equal_error_spp(spp, noisy, 0.8 / 10)
+    assert inside.spp == pytest.approx(10, rel=1e-9) and not inside.extrapolated
+    beyond = equal_error_spp(spp, noisy, 0.8 / 500)
+    assert beyond.spp == pytest.approx(500, rel=1e-9) and beyond.extrapolated
+    below = equal_error_spp(spp, noisy, 1.6)
+    assert below.spp == pytest.approx(0.5, rel=1e-9) and below.extrapolated
+
+
+def test_equal_error_spp_of_a_flat_curve_is_infinite():
+    result = equal_error_spp([1, 2], [0.5, 0.5], 0.1)
+    assert result.spp == float("inf")
