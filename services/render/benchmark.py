@@ -7,6 +7,7 @@ kernel compilation) against its steady per-frame cost (in-place update + render)
 """
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from pathlib import Path
@@ -26,6 +27,15 @@ def _timed(fn) -> float:
     fn()
     dr.sync_thread()
     return time.perf_counter() - started
+
+
+def _timed_both(fn) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process's threads). CPU time barely moves
+    when other processes share the cores, so its ratio is the steadier figure."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    dr.sync_thread()
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], repeats: int, out: Path,
@@ -53,11 +63,16 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
         dr.eval(image)
 
     render_with(path, 0)  # compile `path` too before timing
-    path_times, fsm_times = [], []
+    path_times, fsm_times, path_cpu, fsm_cpu = [], [], [], []
     for i in range(repeats):
-        fsm_times.append(_timed(lambda: render_with(prepared.integrator, 1 + i)))
-        path_times.append(_timed(lambda: render_with(path, 1 + i)))
+        wall, cpu = _timed_both(lambda: render_with(prepared.integrator, 1 + i))
+        fsm_times.append(wall)
+        fsm_cpu.append(cpu)
+        wall, cpu = _timed_both(lambda: render_with(path, 1 + i))
+        path_times.append(wall)
+        path_cpu.append(cpu)
     path_s, fsm_s = statistics.median(path_times), statistics.median(fsm_times)
+    path_cpu_s, fsm_cpu_s = statistics.median(path_cpu), statistics.median(fsm_cpu)
 
     result = {
         "scene": scene,
@@ -72,6 +87,10 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
         "ratio": fsm_s / path_s,
         "path_times_s": path_times,
         "fsm_times_s": fsm_times,
+        "path_cpu_s": path_cpu_s,
+        "fsm_cpu_s": fsm_cpu_s,
+        "cpu_ratio": fsm_cpu_s / path_cpu_s,
+        "load_average": list(os.getloadavg()),
         "first_frame_s": first_frame_s,
         "steady_frame_s": statistics.median(steady),
         "frame_update_s": statistics.median(prepared.loaded.frame_update_seconds),
@@ -79,12 +98,16 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
     rows = [
         {"measure": "Mitsuba `path`, warm render (median)", "seconds": path_s},
         {"measure": "FSM integrator, warm render (median)", "seconds": fsm_s},
-        {"measure": "ratio fsm / path", "seconds": result["ratio"]},
+        {"measure": "ratio fsm / path (wall)", "seconds": result["ratio"]},
+        {"measure": "Mitsuba `path`, CPU time of the render (median)", "seconds": path_cpu_s},
+        {"measure": "FSM integrator, CPU time of the render (median)", "seconds": fsm_cpu_s},
+        {"measure": "ratio fsm / path (CPU time)", "seconds": result["cpu_ratio"]},
         {"measure": "first frame of a job (load, analyse, compile, render)", "seconds": first_frame_s},
         {"measure": "steady frame (in-place update + render)", "seconds": result["steady_frame_s"]},
         {"measure": "in-place frame update alone", "seconds": result["frame_update_s"]},
     ]
     title = f"Render: {scene}, {resolution[0]}x{resolution[1]}, {spp} spp, {mi.variant()}"
     notes = (f"Components: {', '.join(prepared.plan.components)} ({result['aov_channels']} AOV channels). "
-             f"Alternating warm renders, {repeats} each; ratio target <= 1.25.")
+             f"Alternating warm renders, {repeats} each; ratio target <= 1.25. Load average during the run: "
+             f"{', '.join(f'{x:.1f}' for x in result['load_average'])} (CPU-time ratios hold under load, wall ones do not).")
     return write_benchmark(out, "render", result, rows, title, ["measure", "seconds"], notes)
