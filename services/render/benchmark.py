@@ -16,8 +16,10 @@ import drjit as dr
 
 from services.mitsuba_env import mitsuba
 from services.pipeline.spec import JobSpec
+from services.scene.builtin import builtin_scene
 from services.quality.tables import BenchmarkOutput, write_benchmark
-from services.render.stage import _cache, prepare_scene, render_aovs
+from services.render.motion import motion_layers
+from services.render.stage import MOTION_SPP, _cache, motion_requests, prepare_scene, render_aovs
 
 mi = mitsuba()
 
@@ -38,14 +40,40 @@ def _timed_both(fn) -> tuple[float, float]:
     return time.perf_counter() - wall, time.process_time() - cpu
 
 
+def _motion_cost(prepared, n_frames: int) -> dict:
+    """Warm cost of a middle frame's motion layers (both neighbours), split into
+    primary-hit and path-space parts; empty for a scene without animation."""
+    if n_frames < 3:
+        return {}
+    frames = range(n_frames)
+    primary, specular = motion_requests(prepared.analysis, list(prepared.plan.components))
+    runs = []
+    for _ in range(3):  # the first call compiles the walk's kernels
+        timings: dict[str, float] = {}
+        motion_layers(prepared.loaded, prepared.animation, 1, frames, primary, specular,
+                      spp=MOTION_SPP, seed=1, timings=timings)
+        runs.append(timings)
+    warm = runs[1:]
+    return {
+        "motion_spp": MOTION_SPP,
+        "motion_first_call_s": runs[0]["total_s"],
+        "motion_s": statistics.median(r["total_s"] for r in warm),
+        "primary_motion_s": statistics.median(r["primary_s"] for r in warm),
+        "specular_motion_s": statistics.median(r["specular_s"] for r in warm),
+    }
+
+
 def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], repeats: int, out: Path,
                          frames: int = 4) -> BenchmarkOutput:
-    spec = JobSpec(scene=scene if scene.startswith("builtin:") else None, spp=spp, resolution=resolution)
+    animation = None
+    if scene.startswith("builtin:"):
+        animation = builtin_scene(scene.removeprefix("builtin:"))[1]
+    n_frames = min(frames, animation.frames) if animation is not None else 1
+    spec = JobSpec(scene=scene if animation is not None else None, spp=spp, resolution=resolution,
+                   animation=animation, frames=f"0:{n_frames}")
     _cache.clear()  # the first frame must pay for loading and compiling
     started = time.perf_counter()
     prepared = prepare_scene(scene, spec)
-    animation = prepared.animation
-    n_frames = min(frames, animation.frames) if animation is not None else 1
 
     prepared.loaded.set_frame(animation, 0)
     render_aovs(prepared, spp, seed=0)
@@ -74,6 +102,8 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
     path_s, fsm_s = statistics.median(path_times), statistics.median(fsm_times)
     path_cpu_s, fsm_cpu_s = statistics.median(path_cpu), statistics.median(fsm_cpu)
 
+    motion = _motion_cost(prepared, n_frames)
+
     result = {
         "scene": scene,
         "spp": spp,
@@ -94,7 +124,10 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
         "first_frame_s": first_frame_s,
         "steady_frame_s": statistics.median(steady),
         "frame_update_s": statistics.median(prepared.loaded.frame_update_seconds),
+        **motion,
     }
+    if motion:
+        result["specular_motion_fraction"] = motion["specular_motion_s"] / fsm_s
     rows = [
         {"measure": "Mitsuba `path`, warm render (median)", "seconds": path_s},
         {"measure": "FSM integrator, warm render (median)", "seconds": fsm_s},
@@ -106,6 +139,13 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
         {"measure": "steady frame (in-place update + render)", "seconds": result["steady_frame_s"]},
         {"measure": "in-place frame update alone", "seconds": result["frame_update_s"]},
     ]
+    if motion:
+        rows += [
+            {"measure": "motion vectors of a frame, both neighbours (warm)", "seconds": motion["motion_s"]},
+            {"measure": "  primary-hit motion", "seconds": motion["primary_motion_s"]},
+            {"measure": "  path-space (specular) motion", "seconds": motion["specular_motion_s"]},
+            {"measure": "specular motion / FSM render (target < 0.30)", "seconds": result["specular_motion_fraction"]},
+        ]
     title = f"Render: {scene}, {resolution[0]}x{resolution[1]}, {spp} spp, {mi.variant()}"
     notes = (f"Components: {', '.join(prepared.plan.components)} ({result['aov_channels']} AOV channels). "
              f"Alternating warm renders, {repeats} each; ratio target <= 1.25. Load average during the run: "
