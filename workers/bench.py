@@ -8,7 +8,9 @@ processes and the API (`pathfarm serve`) on free loopback ports, then measures:
   side warmed up once with the same job, so both have the scene loaded and its
   kernels compiled, as a running farm has);
 - dispatch latency: for every stage that waits on inputs (flow, filter, finalize),
-  from its last input landing (the ledger's `ready_at`) to its start on a worker;
+  from its last input landing (the ledger's `ready_at`) to its start on a worker,
+  the clock starting instead when that worker came free if it was busy then (and,
+  apart, the raw ready -> start, which includes that wait);
 - GET /jobs/{id} latency with N concurrent pollers on loopback, each polling every
   `poll_interval_s`, against an idle farm and against one that is rendering.
 """
@@ -167,13 +169,24 @@ def _in_process_job(folder: Path, job: dict) -> float:
     return time.perf_counter() - started
 
 
-def _dispatch_latencies_ms(ledger: Ledger, job_ids: list[str]) -> dict[str, list[float]]:
-    by_stage: dict[str, list[float]] = {}
+def _dispatch_latencies_ms(ledger: Ledger, job_ids: list[str]) -> tuple[list[float], list[float]]:
+    """For every stage that waits on inputs (flow, filter, finalize): (ready -> start,
+    and dispatch proper). Dispatch proper starts the clock when the input landed or,
+    if the worker that ran the stage was still busy then, when it came free: waiting
+    for a worker is a matter of how many there are, not of dispatching (a worker that
+    is free takes a ready stage the moment it is published)."""
+    raw, dispatch = [], []
     for job_id in job_ids:
-        for key, record in ledger.read(job_id)[1].items():
-            if key.stage != "render" and record.ready_at is not None and record.started is not None:
-                by_stage.setdefault(key.stage, []).append((record.started - record.ready_at) * 1000.0)
-    return by_stage
+        records = ledger.read(job_id)[1]
+        runs = [(r.pid, r.started, r.finished) for r in records.values() if r.started is not None and r.finished]
+        for key, record in records.items():
+            if key.stage == "render" or record.ready_at is None or record.started is None:
+                continue
+            before = [end for pid, start, end in runs if pid == record.pid and end <= record.started]
+            free = max([record.ready_at, *before])
+            raw.append((record.started - record.ready_at) * 1000.0)
+            dispatch.append((record.started - free) * 1000.0)
+    return raw, dispatch
 
 
 async def _poll(url: str, pollers: int, interval_s: float, duration_s: float) -> dict:
@@ -215,8 +228,9 @@ def run_farm_bench(config: FarmBenchConfig, out: Path, log=print) -> BenchmarkOu
             farm_walls.append(wall)
             farm_ids.append(job_id)
             log(f"repeat {repeat}: in-process {local_walls[-1]:.2f} s, farm {farm_walls[-1]:.2f} s")
-        dispatch = _dispatch_latencies_ms(ledger, farm_ids)
-        all_dispatch = _percentiles([v for values in dispatch.values() for v in values])
+        waited, dispatched = _dispatch_latencies_ms(ledger, farm_ids)
+        all_dispatch = _percentiles(dispatched)
+        ready_to_start = _percentiles(waited)
 
         status_url = f"{farm.api_url}/api/v1/jobs/{farm_ids[-1]}"
         log(f"{config.pollers} pollers on GET /jobs/{{id}}, idle farm")
@@ -236,7 +250,8 @@ def run_farm_bench(config: FarmBenchConfig, out: Path, log=print) -> BenchmarkOu
         "targets": TARGETS,
         "wall": {"farm_s": farm_walls, "in_process_s": local_walls, "farm_median_s": farm_wall,
                  "in_process_median_s": local_wall, "ratio": farm_wall / local_wall},
-        "dispatch": {"all": all_dispatch, **{stage: _percentiles(values) for stage, values in dispatch.items()}},
+        "dispatch": all_dispatch,
+        "ready_to_start": ready_to_start,
         "poll_idle": idle,
         "poll_busy": busy,
     }
@@ -247,6 +262,8 @@ def run_farm_bench(config: FarmBenchConfig, out: Path, log=print) -> BenchmarkOu
          "detail": f"{all_dispatch['count']} flow/filter/finalize starts"},
         {"metric": "dispatch p99 (ms)", "value": all_dispatch["p99_ms"], "target": f"<= {TARGETS['dispatch_p99_ms']:g}",
          "detail": f"max {all_dispatch['max_ms']:.1f} ms"},
+        {"metric": "ready -> start p99 (ms)", "value": ready_to_start["p99_ms"], "target": "",
+         "detail": f"p50 {ready_to_start['p50_ms']:.1f} ms; includes waiting while every worker was busy"},
         {"metric": "GET /jobs/{id} p99, idle (ms)", "value": idle["p99_ms"], "target": f"<= {TARGETS['poll_p99_ms']:g}",
          "detail": f"p50 {idle['p50_ms']:.2f} ms, {idle['requests_per_s']:.0f} req/s, {idle['failures']} failed"},
         {"metric": "GET /jobs/{id} p99, rendering (ms)", "value": busy["p99_ms"], "target": "",
@@ -255,6 +272,8 @@ def run_farm_bench(config: FarmBenchConfig, out: Path, log=print) -> BenchmarkOu
     notes = (f"Job: {config.scene}, frames {config.frames}, {config.resolution[0]}x{config.resolution[1]}, "
              f"{config.spp} spp; {config.workers} workers (`pathfarm worker`, one stage process each); "
              f"{config.pollers} pollers, each every {config.poll_interval_s:g} s for {config.poll_duration_s:g} s, "
-             f"on loopback. Dispatch latency: the ledger's ready_at (last input landed) to the stage's start.")
+             f"on loopback. Dispatch latency: from the ledger's ready_at (last input landed), or from the moment "
+             f"the worker that ran the stage came free if it was busy then, to the stage's start; "
+             f"ready -> start counts the wait for a busy farm too.")
     return write_benchmark(out, "farm", result, rows, "pathfarm bench farm", ["metric", "value", "target", "detail"],
                            notes)
