@@ -77,6 +77,9 @@ MAX_SPECULAR_VERTICES = 6
 NEWTON_ITERATIONS = 8
 BROYDEN_STEP_PX = 1.0
 JOINED_STEP_PX = 0.25
+# Chains of a block of LEADER_BLOCK x LEADER_BLOCK pixels start from one walk's solution.
+LEADER_BLOCK = 1
+JOINED_EVALUATIONS = 3
 MIN_SCALE = 1.0 / 64
 VISIBLE_FOOTPRINTS = 2.0
 MIN_PLANE_COSINE = 0.05
@@ -300,7 +303,7 @@ class PrimarySamples:
         jitter = sampler.next_2d()
         sample = mi.Point2f((mi.Float(pixel % width) + jitter.x) / width, (mi.Float(pixel // width) + jitter.y) / height)
         ray, _ = sensor.sample_ray(0.0, 0.5, sample, sampler.next_2d())
-        si = scene.ray_intersect(ray)
+        si = scene.ray_intersect(ray, RETRACE_FLAGS, False)
         slot = shapes.slot(si)
         dr.eval(sample, ray, si, slot)
         return cls(width, height, spp, sample, pixel, ray, si, slot)
@@ -337,6 +340,7 @@ def _scatter(reflection: mi.Bool, d: mi.Vector3f, n: mi.Vector3f, eta: mi.Float)
     """Direction after a specular vertex: the mirror reflection about the shading
     normal where `reflection`, else Snell refraction with relative index eta (1:
     straight through). False where refraction is totally internally reflected."""
+    n = mi.Vector3f(n)
     cos_d = dr.dot(d, n)
     reflected = d - 2 * cos_d * n
     entering = cos_d < 0
@@ -375,24 +379,26 @@ class SpecularChains:
     def size(self) -> int:
         return dr.width(self.lane)
 
-    def representatives(self, spp: int) -> mi.UInt32:
-        """For each chain, the first chain of the same pixel and kind through the same
-        shapes (itself where there is none). The samples of a pixel that see the same
-        chain share one walk: its motion differs between them only by the change of
-        the motion field across the pixel."""
+    def representatives(self, width: int, height: int, spp: int) -> mi.UInt32:
+        """For each chain, the chain of the same kind and through the same shapes seen
+        by the first sample of the first pixel of its block of LEADER_BLOCK^2 pixels
+        (itself where there is none): the chains of a block that are the same chain
+        walk once, and the others start from that solution (`specular_motion`)."""
         index = dr.arange(mi.UInt32, self.size)
+        samples = width * height * spp
+        by_sample = dr.full(mi.UInt32, self.size, 2 * samples)  # chain of (kind, sample); size: none
+        kind = dr.select(self.reflection, 0, samples)
+        dr.scatter(by_sample, index, kind + self.lane)
         pixel = self.lane // spp
-        first = mi.UInt32(index)
-        for back in range(1, spp):  # chains of one pixel and kind are adjacent
-            other = index - back
-            same = index >= back
-            take = lambda v: dr.gather(type(v), v, other, same)  # noqa: E731
-            same &= (take(pixel) == pixel) & (take(self.reflection) == self.reflection)
-            same &= (take(self.count) == self.count) & (take(self.end_slot) == self.end_slot)
-            for shape in self.shapes:
-                same &= take(shape) == shape
-            first = dr.select(same, other, first)
-        return first
+        x, y = pixel % width, pixel // width
+        corner = (y - y % LEADER_BLOCK) * width + (x - x % LEADER_BLOCK)
+        other = dr.gather(mi.UInt32, by_sample, kind + corner * spp)
+        same = other < self.size
+        take = lambda v: dr.gather(type(v), v, other, same)  # noqa: E731
+        same &= (take(self.count) == self.count) & (take(self.end_slot) == self.end_slot)
+        for shape in self.shapes:
+            same &= take(shape) == shape
+        return dr.select(same, other, index)
 
     def subset(self, index: mi.UInt32) -> "SpecularChains":
         take = lambda v: dr.gather(type(v), v, index)  # noqa: E731
@@ -413,24 +419,19 @@ class SpecularChains:
         lane = mi.UInt32(np.concatenate([starts[k] for k in kinds]).astype(np.uint32))
         reflection = mi.Bool(np.concatenate([np.full(starts[k].size, k == "R") for k in kinds]))
         size = dr.width(lane)
-        si = dr.gather(mi.SurfaceInteraction3f, samples.si, lane)
-        slot = dr.gather(mi.UInt32, samples.slot, lane)
-        first_slot, first_point = mi.UInt32(slot), mi.Point3f(si.p)
-        d = dr.gather(mi.Vector3f, samples.ray.d, lane)
+        if size == 0:
+            return cls(lane, reflection, *[dr.zeros(t, 0) for t in (mi.UInt32,)], [], *[
+                dr.zeros(t, 0) for t in (mi.UInt32, mi.Point3f, mi.Vector3f, mi.UInt32, mi.Point3f)])
         kind_lobe = dr.select(reflection, 0, 1)  # has_kind(): R, else T
-        alive = dr.full(mi.Bool, True, size)
-        finished = dr.zeros(mi.Bool, size)
-        count, end_slot = dr.zeros(mi.UInt32, size), dr.zeros(mi.UInt32, size)
-        end_point, end_direction = dr.zeros(mi.Point3f, size), dr.zeros(mi.Vector3f, size)
-        chain = []
-        for depth in range(MAX_SPECULAR_VERTICES):
-            if size == 0 or not dr.any(alive)[0]:
-                break
-            chain.append(dr.select(alive, slot, 0))
-            eta = dr.gather(mi.Float, shapes.eta, slot, alive)
-            d, ok = _scatter(reflection, d, si.sh_frame.n, eta)
-            alive &= ok
-            si = scene.ray_intersect(si.spawn_ray(d), alive)
+        index = dr.arange(mi.UInt32, size)
+        visited = dr.zeros(mi.UInt32, size * MAX_SPECULAR_VERTICES)  # slot of each specular vertex
+
+        def body(si, d, depth, alive, finished, count, end_slot, end_point, end_direction):
+            slot = shapes.slot(si, alive)
+            dr.scatter(visited, slot, index * MAX_SPECULAR_VERTICES + depth, alive)
+            d, refracted = _scatter(reflection, d, si.sh_frame.n, dr.gather(mi.Float, shapes.eta, slot, alive))
+            alive &= refracted
+            si = scene.ray_intersect(si.spawn_ray(d), RETRACE_FLAGS, False, alive)
             slot = shapes.slot(si, alive)
             hit = alive & si.is_valid()
             non_specular = hit & dr.gather(mi.Bool, shapes.diffuse, slot, hit)
@@ -438,13 +439,21 @@ class SpecularChains:
             end_point = dr.select(non_specular, si.p, end_point)
             end_direction = dr.select(non_specular, d, end_direction)
             count = dr.select(non_specular, depth + 1, count)
-            finished |= non_specular
             specular_next = dr.gather(mi.Bool, shapes.lobe_of_kind, slot * 2 + kind_lobe, hit)
-            alive = hit & ~non_specular & specular_next
-            dr.eval(d, si, slot, alive, finished, end_slot, end_point, end_direction, count, chain[-1])
-        depth_used = int(dr.max(dr.select(finished, count, 0))[0]) if size else 0
-        recorded = cls(lane, reflection, count, chain[:depth_used], end_slot, end_point, end_direction, first_slot,
-                       first_point)
+            alive = hit & ~non_specular & specular_next & (depth + 1 < MAX_SPECULAR_VERTICES)
+            return si, d, depth + 1, alive, finished | non_specular, count, end_slot, end_point, end_direction
+
+        si = dr.gather(mi.SurfaceInteraction3f, samples.si, lane)
+        first_slot, first_point = dr.gather(mi.UInt32, samples.slot, lane), mi.Point3f(si.p)
+        state = (si, dr.gather(mi.Vector3f, samples.ray.d, lane), dr.zeros(mi.UInt32, size), dr.ones(mi.Bool, size),
+                 dr.zeros(mi.Bool, size), dr.zeros(mi.UInt32, size), dr.zeros(mi.UInt32, size),
+                 dr.zeros(mi.Point3f, size), dr.zeros(mi.Vector3f, size))
+        _, _, _, _, finished, count, end_slot, end_point, end_direction = dr.while_loop(
+            state, lambda *state: state[3], body, label="record specular chains")
+        dr.eval(finished, count, end_slot, end_point, end_direction, visited)  # one kernel for all outputs
+        depth_used = int(dr.max(dr.select(finished, count, 0))[0])
+        chain = [dr.gather(mi.UInt32, visited, index * MAX_SPECULAR_VERTICES + k) for k in range(depth_used)]
+        recorded = cls(lane, reflection, count, chain, end_slot, end_point, end_direction, first_slot, first_point)
         return recorded.subset(dr.compress(finished))
 
 
@@ -454,36 +463,45 @@ def _retrace(scene, shapes: ShapeTable, camera: PinholeCamera, chains: SpecularC
     specular vertices. Returns where the last segment crosses the plane through
     `target` normal to `plane_normal`, whether the specular vertices met the same
     shapes in the same order (the chain is intact), and the first surface point the
-    last segment hits if that is on the end shape (else NaN)."""
-    count = chains.count
+    last segment hits if that is on the end shape (else NaN).
+
+    The segments are a Dr.Jit symbolic loop: `scene.ray_intersect` is traced once
+    (tracing it is costly: it dispatches over every shape of the scene), not once
+    per vertex."""
+    count, size = chains.count, chains.size
     ray = camera.ray(sample)
-    si, d = scene.ray_intersect(ray, RETRACE_FLAGS, False), ray.d
-    origin = mi.Point3f(ray.o)
-    intact = mi.Bool(True)
-    crossing = dr.zeros(mi.Point3f, chains.size)
-    end_hit = dr.full(mi.Point3f, dr.nan, chains.size)
-    for depth in range(len(chains.shapes) + 1):
-        at_end = count == depth
+
+    def expected_shape(depth):
+        expected = chains.shapes[0]
+        for index in range(1, len(chains.shapes)):
+            expected = dr.select(depth == index, chains.shapes[index], expected)
+        return expected
+
+    def body(origin, d, depth, intact, active, crossing, end_hit):
+        si = scene.ray_intersect(mi.Ray3f(origin, d), RETRACE_FLAGS, False, active)
         # The last segment: its crossing of the target plane, and what it hits.
+        at_end = active & (count == depth)
         along = dr.dot(target - origin, plane_normal) / dr.dot(d, plane_normal)
-        facing = dr.dot(d, plane_normal) > MIN_PLANE_COSINE
         crossing = dr.select(at_end, origin + along * d, crossing)
-        intact &= ~at_end | facing
+        intact &= ~at_end | (dr.dot(d, plane_normal) > MIN_PLANE_COSINE)
         on_end = si.is_valid() & (shapes.slot(si, at_end & intact) == chains.end_slot)
         end_hit = dr.select(at_end & on_end, si.p, end_hit)
-        if depth == len(chains.shapes):
-            break
-        walking = intact & (depth < count)
+        # A specular vertex: the expected shape, then the law of its kind.
+        walking = active & intact & (depth < count)
         slot = shapes.slot(si, walking)
-        intact &= ~walking | (si.is_valid() & (slot == chains.shapes[depth]))
+        intact &= ~walking | (si.is_valid() & (slot == expected_shape(depth)))
         walking &= intact
-        eta = dr.gather(mi.Float, shapes.eta, slot, walking)
-        d, refracted = _scatter(chains.reflection, d, si.sh_frame.n, eta)
+        d_next, refracted = _scatter(chains.reflection, d, si.sh_frame.n, dr.gather(mi.Float, shapes.eta, slot, walking))
         intact &= ~walking | refracted
-        next_ray = si.spawn_ray(d)
-        origin = dr.select(walking, next_ray.o, origin)
-        si = scene.ray_intersect(next_ray, RETRACE_FLAGS, False, walking & refracted)
-    return crossing, intact, end_hit
+        walking &= refracted
+        origin = dr.select(walking, si.spawn_ray(d_next).o, origin)
+        return origin, dr.select(walking, d_next, d), depth + 1, intact, walking, crossing, end_hit
+
+    state = (mi.Point3f(ray.o), mi.Vector3f(ray.d), dr.zeros(mi.UInt32, size), dr.ones(mi.Bool, size),
+             dr.ones(mi.Bool, size), dr.zeros(mi.Point3f, size), dr.full(mi.Point3f, dr.nan, size))
+    state = dr.while_loop(state, lambda *state: state[4], body, labels=(
+        "origin", "direction", "depth", "intact", "active", "crossing", "end_hit"), label="specular chain")
+    return state[5], state[3], state[6]
 
 
 def _solve_2x2(j00, j01, j10, j11, c: mi.Point2f) -> tuple[mi.Point2f, mi.Bool]:
@@ -543,16 +561,18 @@ class _Walk:
         dr.eval(self.target, self.plane_normal, self.tangent_u, self.tangent_v, self.candidate)
 
     def seed(self, chain: mi.UInt32, candidate: mi.Point2f, jacobian, where: mi.Bool,
-             tolerance: float = CONVERGED_PX) -> None:
+             tolerance: float = CONVERGED_PX, budget: int = NEWTON_ITERATIONS) -> None:
         """Start chains `chain` (where `where`) from `candidate` with a Jacobian known
         from a walk that solved a neighbouring problem (Broyden corrects it), and
-        converge them at Newton steps below `tolerance` pixels."""
+        converge them at Newton steps below `tolerance` pixels; give every chain of
+        `chain` `budget` evaluations."""
         take = lambda array: dr.gather(type(array), array, chain)  # noqa: E731
         candidate = dr.select(where, candidate, take(self.candidate))
         kept = [dr.select(where, new, take(old)) for new, old in zip(jacobian, self.jacobian)]
         updates = [(self.candidate, candidate), (self.anchor, candidate),
                    (self.has_jacobian, take(self.has_jacobian) | where), *zip(self.jacobian, kept),
-                   (self.tolerance, dr.select(where, tolerance, take(self.tolerance)))]
+                   (self.tolerance, dr.select(where, tolerance, take(self.tolerance))),
+                   (self.evaluations, dr.full(mi.UInt32, NEWTON_ITERATIONS - budget, dr.width(chain)))]
         dr.eval(*[value for _, value in updates])
         for array, value in updates:
             dr.scatter(array, value, chain)
@@ -660,10 +680,10 @@ def specular_motion(
     the neighbour frame.
 
     Each iteration is one trace of the chains still walking (`_Walk.iterate`);
-    converged and abandoned chains leave the walk. Only the first chain of each
-    pixel and chain signature walks; the pixel's other samples through the same
-    shapes then take one Newton step from its solution, which verifies them one by
-    one (occlusion can differ within a pixel) at the cost of one trace. Where `opposite` converged, a chain starts from the mirrored
+    converged and abandoned chains leave the walk. One chain per block of pixels and
+    chain signature walks (`SpecularChains.representatives`); the block's other
+    chains through the same shapes then start from its solution, which they
+    mostly verify in one Newton step (occlusion can differ within a block). Where `opposite` converged, a chain starts from the mirrored
     solution (for motion smooth in time the image moves back as far as it moves on)
     with that walk's Jacobian."""
     pixel = dr.gather(mi.UInt32, samples.pixel, chains.lane)
@@ -675,29 +695,33 @@ def specular_motion(
     everything = dr.arange(mi.UInt32, chains.size)
     if opposite is not None:
         walk.seed(everything, 2 * sample_t - opposite.result, opposite.jacobian, opposite.valid)
-    first = chains.representatives(samples.spp)
+    first = chains.representatives(samples.width, samples.height, samples.spp)
     walking = dr.compress(first == everything)
     for _ in range(NEWTON_ITERATIONS):
         walk.iterate(scene, shapes, walking)
         walking = dr.gather(mi.UInt32, walking, dr.compress(~dr.gather(mi.Bool, walk.done, walking)))
         if dr.width(walking) == 0:
             break
-    # The other samples of a pixel take one Newton step from their leader's solution
-    # (shifted by their offset in the pixel) with its Jacobian; whichever does not
-    # converge in that step, or whose leader did not, stays invalid. The start is
-    # within the change of the motion across a pixel of the solution, so a step below
-    # JOINED_STEP_PX leaves an error of the order of its square (Newton) or of the
-    # Jacobian's error times it: hundredths of a pixel.
+    # The other chains of a block start from their leader's solution, shifted by their
+    # offset from it, with its Jacobian: they start within the change of the motion
+    # across the block of the solution, so a Newton step below JOINED_STEP_PX leaves
+    # an error of the order of its square or of the Jacobian's error times it
+    # (hundredths of a pixel). That step also verifies each of them (the chain and
+    # occlusion can differ within a block). Where the leader failed they start on
+    # their own. Either way they get JOINED_EVALUATIONS evaluations.
     dependents = dr.compress(first != everything)
-    leader = dr.gather(mi.UInt32, first, dependents)
-    joining = dr.compress(dr.gather(mi.Bool, walk.valid, leader))
-    dependents, leader = dr.gather(mi.UInt32, dependents, joining), dr.gather(mi.UInt32, leader, joining)
     if dr.width(dependents):
+        leader = dr.gather(mi.UInt32, first, dependents)
         take = lambda array: dr.gather(type(array), array, leader)  # noqa: E731
         shifted = dr.gather(mi.Point2f, sample_t, dependents) + take(walk.result) - take(sample_t)
-        walk.seed(dependents, shifted, [take(j) for j in walk.jacobian], dr.ones(mi.Bool, dr.width(dependents)),
-                  JOINED_STEP_PX)
-        walk.iterate(scene, shapes, dependents)
+        walk.seed(dependents, shifted, [take(j) for j in walk.jacobian], take(walk.valid), JOINED_STEP_PX,
+                  budget=JOINED_EVALUATIONS)
+        walking = dependents
+        for _ in range(JOINED_EVALUATIONS):
+            walk.iterate(scene, shapes, walking)
+            walking = dr.gather(mi.UInt32, walking, dr.compress(~dr.gather(mi.Bool, walk.done, walking)))
+            if dr.width(walking) == 0:
+                break
     motion_px = camera.to_pixels(walk.result - sample_t)
     return {
         "R": samples.per_pixel(motion_px, walk.valid & chains.reflection, pixel),
