@@ -1,8 +1,76 @@
-"""Commands registered on the pathfarm CLI."""
+"""`pathfarm bench flow`, `bench filter` and `bench tradeoff`: the flow and filter
+stages measured, and the speed/accuracy trade (DESIGN.md, "The speed/accuracy
+harness")."""
 from __future__ import annotations
+
+from pathlib import Path
 
 import typer
 
 
+def bench_flow(
+    size: int = typer.Option(512, "--size", min=16, help="width and height of the synthetic pair"),
+    repeats: int = typer.Option(15, "--repeats", min=1, help="warm repeats; the best is reported"),
+    out: Path = typer.Option(Path("out/bench"), "--out"),
+) -> None:
+    """Time per pair and endpoint error on synthetic pairs with known motion."""
+    from services.quality.bench import run_flow_benchmark
+
+    result = run_flow_benchmark(out, size=size, repeats=repeats)
+    typer.echo(result.markdown)
+    typer.echo(f"wrote {result.json_path} and {result.markdown_path}")
+
+
+def bench_filter(
+    width: int = typer.Option(1280, "--width", min=1),
+    height: int = typer.Option(720, "--height", min=1),
+    spp: int = typer.Option(16, "--spp", min=1),
+    repeats: int = typer.Option(2, "--repeats", min=1, help="warm repeats; the best is reported"),
+    out: Path = typer.Option(Path("out/bench"), "--out"),
+) -> None:
+    """Seconds per frame (all default components, 3 frames) against OIDN, with relMSE."""
+    from services.quality.bench import run_filter_benchmark
+
+    result = run_filter_benchmark(out, width=width, height=height, spp=spp, repeats=repeats)
+    typer.echo(result.markdown)
+    typer.echo(f"wrote {result.json_path} and {result.markdown_path}")
+
+
+def bench_tradeoff(
+    scene: str = typer.Option("builtin:cornell-glass", "--scene",
+                              help="SCENE: builtin:NAME (default: moving glass and metal), an .xml or a .zip"),
+    max_spp: int = typer.Option(256, "--max-spp", min=1, help="spp 1, 2, 4, ... up to this"),
+    reference_factor: int = typer.Option(16, "--reference-factor", min=16, help="reference spp = this x max spp"),
+    frames: int = typer.Option(3, "--frames", min=2),
+    width: int = typer.Option(160, "--width", min=1),
+    height: int = typer.Option(120, "--height", min=1),
+    out: Path = typer.Option(Path("out/bench"), "--out"),
+) -> None:
+    """relMSE, temporal error and equal-error spp of the filter, spatial NL-means and OIDN, against time."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from pathfarm.commands.options import fail
+    from services.quality.tradeoff import TradeoffConfig, run_tradeoff, spps_up_to
+
+    try:
+        config = TradeoffConfig(scene=scene, spps=spps_up_to(max_spp), reference_factor=reference_factor,
+                                frames=frames, width=width, height=height)
+    except ValueError as error:
+        raise fail(str(error)) from None
+    passes = -(-config.reference_spp // config.pass_spp)
+    steps = passes + len(config.spps) * 2 * frames
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[last]}")) as bar:
+        task = bar.add_task("tradeoff", total=steps, last="")
+        try:
+            result = run_tradeoff(out, config, lambda message: bar.update(task, advance=1, last=message))
+        except ValueError as error:
+            raise fail(str(error)) from None
+    typer.echo(result.markdown)
+    typer.echo(f"wrote {result.json_path} and {result.markdown_path}")
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    pass
+    bench.command("flow")(bench_flow)
+    bench.command("filter")(bench_filter)
+    bench.command("tradeoff")(bench_tradeoff)

@@ -35,7 +35,7 @@ from numba import njit, prange
 _DISTANCE_CAP = np.float32(1e4)
 # Tiles small enough that one offset's inputs for a tile stay in L2: streaming whole
 # rows of 18 planes per offset from L3 made the filter memory bound.
-_TILE_ROWS = 32
+_TILE_ROWS = 64
 _TILE_COLUMNS = 1280
 
 
@@ -214,6 +214,13 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
                                     dc = c_p[x] - c_q[x]
                                     phi2_j = (da * da + db * db + dc * dc - (fv_p[x] + min(fv_p[x], fv_q[x]))) * norm[x]
                                     phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
+                            elif group_start[j + 1] - first == 1:  # depth, visibility
+                                a_p = p_features[first, py, px0:px0 + cols]
+                                a_q = q_features[first, qy, px0 + dx:px0 + dx + cols]
+                                for x in range(cols):
+                                    da = a_p[x] - a_q[x]
+                                    phi2_j = (da * da - (fv_p[x] + min(fv_p[x], fv_q[x]))) * norm[x]
+                                    phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
                             else:
                                 for x in range(cols):
                                     feature_distance[x] = -(fv_p[x] + min(fv_p[x], fv_q[x]))
@@ -286,12 +293,43 @@ class WindowFrame:
     valid: np.ndarray
     features: dict[str, np.ndarray]
     feature_variances: dict[str, np.ndarray]
+    # ‖∇f_j‖² per feature, needed of frame t only; computed when absent.
+    feature_gradients: dict[str, np.ndarray] | None = None
 
 
-def _planar_padded(arrays: list[np.ndarray], pad: int) -> np.ndarray:
-    """(H, W, C) per frame -> (S, C, H + 2 pad, W + 2 pad), edges replicated."""
-    stacked = np.stack([np.moveaxis(np.asarray(a, np.float32), -1, 0) for a in arrays])
-    return np.ascontiguousarray(np.pad(stacked, ((0, 0), (0, 0), (pad, pad), (pad, pad)), mode="edge"))
+@njit(parallel=True, fastmath=False, cache=True)
+def _pack_into(out, image, pad, summed):
+    """out (P, H + 2 pad, W + 2 pad) <- image (H, W, C), channel-planar with the edges
+    replicated into the pad; with `summed`, one plane Σ_c max(image_c, 0) (a
+    feature's total variance)."""
+    height, width, channels = image.shape
+    for yp in prange(height + 2 * pad):
+        y = min(max(yp - pad, 0), height - 1)
+        for xp in range(width + 2 * pad):
+            x = min(max(xp - pad, 0), width - 1)
+            if summed:
+                total = np.float32(0.0)
+                for c in range(channels):
+                    total += max(image[y, x, c], np.float32(0.0))
+                out[0, yp, xp] = total
+            else:
+                for c in range(channels):
+                    out[c, yp, xp] = image[y, x, c]
+
+
+def _planar_padded(arrays: list[np.ndarray], pad: int, summed: bool = False) -> np.ndarray:
+    """Each frame's (H, W, C) arrays, concatenated along channels -> (S, P, H + 2 pad,
+    W + 2 pad) with edges replicated; `summed` makes one plane per array."""
+    height, width = arrays[0][0].shape[:2]
+    planes = sum(1 if summed else a.shape[-1] for a in arrays[0])
+    out = np.empty((len(arrays), planes, height + 2 * pad, width + 2 * pad), np.float32)
+    for s, frame_arrays in enumerate(arrays):
+        plane = 0
+        for array in frame_arrays:
+            count = 1 if summed else array.shape[-1]
+            _pack_into(out[s, plane:plane + count], np.ascontiguousarray(array, np.float32), pad, summed)
+            plane += count
+    return out
 
 
 def feature_gradient_norm(feature: np.ndarray) -> np.ndarray:
@@ -312,28 +350,27 @@ def joint_nlmeans(window: list[WindowFrame], radius: int, patch: int, k_c: float
     centre = window[0]
     height, width, channels = centre.value.shape
     pad = radius + patch
-    values = _planar_padded([frame.value for frame in window], pad)
-    variances = _planar_padded([np.maximum(frame.variance, 0) for frame in window], pad)
+    values = _planar_padded([[frame.value] for frame in window], pad)
+    variances = _planar_padded([[np.maximum(frame.variance, 0)] for frame in window], pad)
     valid = np.zeros((len(window), height + 2 * pad, width + 2 * pad), np.float32)
     for s, frame in enumerate(window):
         valid[s, pad:pad + height, pad:pad + width] = frame.valid > 0  # 1 or 0: w is multiplied by it
     # A feature with one value over the whole window has Φ_j² ≤ 0 everywhere, which
     # never raises max(max(0, d_c²), Φ²): leaving it out changes no weight.
+    first_value = lambda n: centre.features[n].flat[0]
     feature_names = [n for n in (feature_names or [])
-                     if not all(np.ptp(frame.features[n]) == 0 and np.array_equal(frame.features[n].flat[:1],
-                                                                                  centre.features[n].flat[:1])
-                                for frame in window)]
+                     if not all(np.all(frame.features[n] == first_value(n)) for frame in window)]
     if feature_names:
-        features = _planar_padded([np.concatenate([frame.features[n] for n in feature_names], axis=-1)
-                                   for frame in window], pad)
-        feature_variances = _planar_padded(
-            [np.stack([np.maximum(frame.feature_variances[n], 0).sum(axis=-1) for n in feature_names], axis=-1)
-             for frame in window], pad)
+        features = _planar_padded([[frame.features[n] for n in feature_names] for frame in window], pad)
+        feature_variances = _planar_padded([[frame.feature_variances[n] for n in feature_names]
+                                            for frame in window], pad, summed=True)
         sizes = [centre.features[n].shape[-1] for n in feature_names]
         group_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
         # 1 / (k_f² max(τ, ‖∇f_j[p]‖²)), at the pixels p of frame t.
-        inv_feature_norm = np.stack([1.0 / (k_f * k_f * np.maximum(tau, feature_gradient_norm(centre.features[n])))
-                                     for n in feature_names]).astype(np.float32)
+        gradients = centre.feature_gradients or {}
+        inv_feature_norm = np.stack([
+            1.0 / (k_f * k_f * np.maximum(tau, gradients[n] if n in gradients else feature_gradient_norm(centre.features[n])))
+            for n in feature_names]).astype(np.float32)
     else:
         features = np.zeros((len(window), 0) + values.shape[2:], np.float32)
         feature_variances = features

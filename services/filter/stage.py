@@ -11,13 +11,14 @@ window and the timings) go into the EXR attributes under `filter.`.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from services.flow.inputs import RenderFrame
 from services.filter.features import available_features, depth_scale, prefiltered_features
-from services.filter.nlmeans import NLMeansParams, joint_nlmeans
+from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, joint_nlmeans
 from services.filter.window import PreparedFrame, centre_frame, motion_to_neighbour, warped_frame
 from services.pipeline.spec import JobSpec
 from services.store.exr import read_exr, sanitize, write_exr
@@ -85,8 +86,18 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
     return filtered.astype(np.float32), described, radius
 
 
-def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams = NLMeansParams()) -> Path:
-    """Filter frame t of the job; returns the path of `filtered/TTTT.exr`."""
+@dataclass
+class FilterInputs:
+    """What filter(t) reads: the renders of its window and the flows between them."""
+
+    t: int
+    renders: dict[int, RenderFrame]
+    flows: dict[str, dict[str, np.ndarray] | None]  # 'prev': flow(t-1), 'next': flow(t)
+    nonfinite: int  # NaN/Inf replaced while reading
+    read_seconds: float
+
+
+def read_filter_inputs(layout: JobLayout, spec: JobSpec, t: int) -> FilterInputs:
     if t not in spec.frame_range:
         raise ValueError(f"frame {t} is outside the job's frames {spec.frame_range.start}:{spec.frame_range.stop}")
     started = time.perf_counter()
@@ -95,7 +106,7 @@ def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams
         renders[s], replaced = _read_render(layout.render(s))
         nonfinite += replaced
     centre = renders[t]
-    for s, frame in renders.items():
+    for frame in renders.values():
         if frame.shape != centre.shape or frame.components != centre.components:
             raise ValueError(f"{frame.path} does not match {centre.path}: size {frame.shape} vs {centre.shape}, "
                              f"components {frame.components} vs {centre.components}")
@@ -104,7 +115,14 @@ def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams
         if s in renders:
             flows[direction], replaced = _read_flow(layout.flow(flow_t))
             nonfinite += replaced
+    return FilterInputs(t, renders, flows, nonfinite, time.perf_counter() - started)
 
+
+def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = NLMeansParams()
+                  ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """The filtered frame: (`color` and each component, attributes)."""
+    started = time.perf_counter()
+    t, renders, centre = inputs.t, inputs.renders, inputs.renders[inputs.t]
     attributes = {"frame": str(t), "spp": centre.attributes.get("spp", ""),
                   "components": ",".join(centre.components),
                   "filter.method": spec.filter.method, "filter.temporal": str(spec.filter.temporal).lower()}
@@ -116,25 +134,35 @@ def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams
     else:
         feature_names = available_features(centre.layers)
         scale = depth_scale(centre.layers)
-        prefilter_started = time.perf_counter()
-        frames = {s: PreparedFrame(s, render, *prefiltered_features(render.layers, feature_names, params, scale))
-                  for s, render in renders.items()}
-        attributes["filter.prefilter_seconds"] = f"{time.perf_counter() - prefilter_started:.4f}"
+        frames = {}
+        for s, render in renders.items():
+            features, variances = prefiltered_features(render.layers, feature_names, params, scale)
+            gradients = {n: feature_gradient_norm(features[n]) for n in feature_names} if s == t else {}
+            frames[s] = PreparedFrame(s, render, features, variances, gradients)
+        attributes["filter.prefilter_seconds"] = f"{time.perf_counter() - started:.4f}"
         attributes["filter.features"] = ",".join(feature_names)
         total = np.zeros(centre.shape + (3,), np.float64)
         for c in centre.components:
             component_started = time.perf_counter()
-            layers[c], described, radius = filter_component(c, frames, t, flows, feature_names, params)
+            layers[c], described, radius = filter_component(c, frames, t, inputs.flows, feature_names, params)
             total += layers[c]
             attributes[f"filter.{c}.window"] = ",".join(described)
             attributes[f"filter.{c}.radius"] = str(radius)
             attributes[f"filter.{c}.seconds"] = f"{time.perf_counter() - component_started:.4f}"
         layers["color"] = total.astype(np.float32)
-    attributes["filter.nonfinite_inputs"] = str(nonfinite)
+    attributes["filter.nonfinite_inputs"] = str(inputs.nonfinite)
+    attributes["filter.read_seconds"] = f"{inputs.read_seconds:.4f}"
     attributes["filter.seconds"] = f"{time.perf_counter() - started:.4f}"
+    return layers, attributes
+
+
+def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams = NLMeansParams()) -> Path:
+    """Filter frame t of the job; returns the path of `filtered/TTTT.exr`."""
+    inputs = read_filter_inputs(layout, spec, t)
+    layers, attributes = filter_inputs(inputs, spec, params)
     out = layout.filtered(t)
     color = layers.pop("color")
     write_exr(out, {"color": color, **layers}, attributes)
     write_png(layout.preview(t), color)
-    write_png(layout.noisy_preview(t), centre.layers["color"])
+    write_png(layout.noisy_preview(t), inputs.renders[t].layers["color"])
     return out

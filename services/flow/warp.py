@@ -26,8 +26,9 @@ def _taps(position: float, size: int):
 @njit(parallel=True, fastmath=False, cache=True)
 def _warp(image, variance, motion, with_variance):
     height, width, channels = image.shape
+    variance_channels = variance.shape[2]
     warped = np.empty((height, width, channels), np.float32)
-    warped_variance = np.empty((height, width, channels) if with_variance else (1, 1, channels), np.float32)
+    warped_variance = np.empty((height, width, variance_channels) if with_variance else (1, 1, 1), np.float32)
     inside = np.empty((height, width), np.bool_)
     for y in prange(height):
         for x in range(width):
@@ -43,7 +44,8 @@ def _warp(image, variance, motion, with_variance):
             for c in range(channels):
                 warped[y, x, c] = (w00 * image[y0, x0, c] + w01 * image[y0, x1, c]
                                    + w10 * image[y1, x0, c] + w11 * image[y1, x1, c])
-                if with_variance:
+            if with_variance:
+                for c in range(variance_channels):
                     warped_variance[y, x, c] = (w00 * w00 * variance[y0, x0, c] + w01 * w01 * variance[y0, x1, c]
                                                 + w10 * w10 * variance[y1, x0, c] + w11 * w11 * variance[y1, x1, c])
     return warped, warped_variance, inside
@@ -57,14 +59,15 @@ def _as_hwc(array: np.ndarray) -> np.ndarray:
 def warp(image: np.ndarray, motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(image(p + motion(p)) as (H, W, C), inside mask (H, W))."""
     image = _as_hwc(image)
-    warped, _, inside = _warp(image, image[:1, :1], np.ascontiguousarray(motion, np.float32), False)
+    warped, _, inside = _warp(image, image[:1, :1, :1], np.ascontiguousarray(motion, np.float32), False)
     return warped, inside
 
 
 def warp_with_variance(image: np.ndarray, variance: np.ndarray, motion: np.ndarray
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(warped image, Σ w_i² Var_i, inside mask)."""
+    """(warped image, Σ w_i² Var_i, inside mask). The variance may have other channels
+    than the image (several layers warped in one pass share the taps)."""
     image, variance = _as_hwc(image), _as_hwc(variance)
-    if image.shape != variance.shape:
-        raise ValueError(f"image {image.shape} and variance {variance.shape} differ in shape")
+    if image.shape[:2] != variance.shape[:2] or image.shape[:2] != motion.shape[:2]:
+        raise ValueError(f"image {image.shape}, variance {variance.shape} and motion {motion.shape} differ in size")
     return _warp(image, variance, np.ascontiguousarray(motion, np.float32), True)

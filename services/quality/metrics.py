@@ -54,34 +54,29 @@ def temporal_error(frames: Sequence[np.ndarray], references: Sequence[np.ndarray
 
 @dataclass(frozen=True)
 class EqualError:
-    spp: float  # plain path tracing's spp at the same relMSE
-    extrapolated: bool  # beyond the measured spp, along the fitted power law
+    spp: float  # plain path tracing's spp at the same relMSE (nan: the curve does not fall)
+    extrapolated: bool  # outside the measured spp, along the fitted power law
+    slope: float  # of the fitted log relMSE against log spp; -1 for an ideal Monte Carlo curve
 
 
 def equal_error_spp(spp: Sequence[float], noisy_error: Sequence[float], target_error: float) -> EqualError:
-    """The spp at which the noisy-input curve (spp -> relMSE, decreasing) reaches
-    `target_error`: interpolated linearly in log-log between the two measured points
-    that bracket it, extrapolated with the slope of the last two (first two) points
-    beyond the ends. A flat curve (no decrease) cannot be extrapolated: inf."""
+    """The spp at which plain path tracing reaches `target_error`, from its measured
+    curve (spp -> relMSE of the noisy input). The curve is fitted by least squares as
+    relMSE = a · spp^b in log-log: the error of a Monte Carlo mean falls as 1/spp
+    (b ≈ −1), and a fit through every point is steadier than interpolating between two
+    neighbours whose own relMSE is noisy (one firefly more or less). A curve that
+    does not fall (b > −0.1, ten times flatter than Monte Carlo) has no equal-error
+    spp: nan."""
     if len(spp) != len(noisy_error) or len(spp) < 2:
         raise ValueError("the noisy-error curve needs at least two (spp, relMSE) points")
     if not (target_error > 0 and all(e > 0 for e in noisy_error) and all(s > 0 for s in spp)):
         raise ValueError("spp and errors must be positive")
-    order = np.argsort(spp)
-    log_spp = np.log(np.asarray(spp, np.float64)[order])
-    log_err = np.log(np.asarray(noisy_error, np.float64)[order])
-    log_target = math.log(target_error)
-
-    def along(i: int, j: int) -> float:
-        slope = (log_err[j] - log_err[i]) / (log_spp[j] - log_spp[i])
-        if slope >= 0:
-            return math.inf
-        return float(math.exp(log_spp[i] + (log_target - log_err[i]) / slope))
-
-    for i in range(len(log_spp) - 1):
-        high, low = log_err[i], log_err[i + 1]
-        if low <= log_target <= high and high > low:
-            return EqualError(along(i, i + 1), False)
-    if log_target < log_err[-1]:
-        return EqualError(along(len(log_spp) - 2, len(log_spp) - 1), True)
-    return EqualError(along(0, 1), True)
+    log_spp = np.log(np.asarray(spp, np.float64))
+    log_err = np.log(np.asarray(noisy_error, np.float64))
+    if np.ptp(log_spp) == 0:
+        raise ValueError("the noisy-error curve needs at least two different spp")
+    slope, intercept = np.polyfit(log_spp, log_err, 1)
+    if slope > -0.1:
+        return EqualError(math.nan, True, float(slope))
+    found = math.exp((math.log(target_error) - intercept) / slope)
+    return EqualError(found, not (min(spp) <= found <= max(spp)), float(slope))

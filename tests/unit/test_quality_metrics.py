@@ -47,12 +47,21 @@ def test_equal_error_spp_on_a_one_over_spp_curve():
     noisy = [0.8 / s for s in spp]
     inside = equal_error_spp(spp, noisy, 0.8 / 10)
     assert inside.spp == pytest.approx(10, rel=1e-9) and not inside.extrapolated
+    assert inside.slope == pytest.approx(-1.0)
     beyond = equal_error_spp(spp, noisy, 0.8 / 500)
     assert beyond.spp == pytest.approx(500, rel=1e-9) and beyond.extrapolated
     below = equal_error_spp(spp, noisy, 1.6)
     assert below.spp == pytest.approx(0.5, rel=1e-9) and below.extrapolated
 
 
-def test_equal_error_spp_of_a_flat_curve_is_infinite():
-    result = equal_error_spp([1, 2], [0.5, 0.5], 0.1)
-    assert result.spp == float("inf")
+def test_equal_error_spp_fits_through_noise():
+    spp = [1, 2, 4, 8, 16]
+    wobble = [1.2, 0.8, 1.1, 0.9, 1.0]  # a firefly more or less per point
+    noisy = [0.5 / s * w for s, w in zip(spp, wobble)]
+    found = equal_error_spp(spp, noisy, 0.5 / 64)
+    assert 40 < found.spp < 100 and found.extrapolated
+
+
+def test_equal_error_spp_of_a_flat_curve_is_undefined():
+    result = equal_error_spp([1, 2, 4], [0.5, 0.6, 0.5], 0.1)
+    assert np.isnan(result.spp)

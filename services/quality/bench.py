@@ -1,0 +1,154 @@
+"""`pathfarm bench flow` and `pathfarm bench filter`: speed and accuracy of the two
+stages on synthetic frames whose truth is known (services/quality/synthetic.py).
+
+Wall time on a shared machine moves with everyone else's load, so each timing is
+the best of several warm repeats, the process CPU time is reported beside it, and
+the load average at the start is recorded.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from services.filter.nlmeans import NLMeansParams
+from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
+from services.flow.estimate import FlowParams, flow_between
+from services.flow.stage import flow_pair
+from services.pipeline.spec import FilterSpec, JobSpec
+from services.quality.metrics import rel_mse
+from services.quality.peers import oidn_denoise
+from services.quality.synthetic import MovingTexture, SyntheticScene, endpoint_error
+from services.quality.tables import BenchmarkOutput, write_benchmark
+from services.store.exr import read_exr, write_exr
+from services.store.layout import JobLayout
+
+FLOW_TARGET_MS = 25.0
+FLOW_TARGET_EPE = 0.1
+FILTER_TARGET_S = 5.0
+
+
+def timed(fn: Callable[[], object], repeats: int) -> tuple[dict, object]:
+    """Best and median wall seconds and the CPU seconds of the best run, after one
+    warm-up call (JIT, caches)."""
+    result = fn()
+    walls, cpus = [], []
+    for _ in range(repeats):
+        wall, cpu = time.perf_counter(), time.process_time()
+        result = fn()
+        walls.append(time.perf_counter() - wall)
+        cpus.append(time.process_time() - cpu)
+    best = int(np.argmin(walls))
+    return {"best_s": walls[best], "median_s": statistics.median(walls), "cpu_s": cpus[best]}, result
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15) -> BenchmarkOutput:
+    params = FlowParams()
+    rng = np.random.default_rng(0)
+    cases = {
+        "shift (0.37, -0.61) + rotation 0.6°": MovingTexture(size, size),
+        "translation (3.2, -1.7)": MovingTexture(size, size, shift=(3.2, -1.7), rotation_deg=0.0),
+    }
+    rows, load = [], _load()
+    for name, texture in cases.items():
+        frames = (texture.frame(0), texture.frame(1))
+        timing, result = timed(lambda: flow_between(*frames, params=params), repeats)
+        rows.append({"pair": name, "ms_per_pair": 1e3 * timing["best_s"], "median_ms": 1e3 * timing["median_s"],
+                     "cpu_ms": 1e3 * timing["cpu_s"],
+                     "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
+                     "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
+                     "valid_fraction": float(result.forward_valid.mean())})
+    # The same first pair with 5% relative noise and its variance, as at moderate spp.
+    texture = cases[next(iter(cases))]
+    clean = (texture.frame(0), texture.frame(1))
+    variance = [(0.05 * f) ** 2 for f in clean]
+    noisy = [f + np.sqrt(v) * rng.standard_normal(f.shape).astype(np.float32) for f, v in zip(clean, variance)]
+    timing, result = timed(lambda: flow_between(*noisy, *variance, params=params), repeats)
+    rows.append({"pair": "first pair, 5% noise", "ms_per_pair": 1e3 * timing["best_s"],
+                 "median_ms": 1e3 * timing["median_s"], "cpu_ms": 1e3 * timing["cpu_s"],
+                 "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
+                 "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
+                 "valid_fraction": float(result.forward_valid.mean())})
+    first = rows[0]
+    met = {"time": first["ms_per_pair"] < FLOW_TARGET_MS,
+           "epe": max(first["epe_fwd_px"], first["epe_bwd_px"]) < FLOW_TARGET_EPE}
+    notes = (f"{size}x{size}, a pair = forward + backward flow + both occlusion masks + the grey conversion; "
+             f"best of {repeats} warm runs (median and CPU beside it); load average at start {load}.\n"
+             f"Targets: < {FLOW_TARGET_MS:g} ms per pair ({'met' if met['time'] else 'NOT met'}), "
+             f"EPE < {FLOW_TARGET_EPE:g} px ({'met' if met['epe'] else 'NOT met'}) on the first pair.")
+    result_json = {"size": size, "repeats": repeats, "load_average": load, "params": asdict(params),
+                   "targets": {"ms_per_pair": FLOW_TARGET_MS, "epe_px": FLOW_TARGET_EPE}, "met": met, "rows": rows}
+    return write_benchmark(out, "flow", result_json, rows, "Flow: time per pair and endpoint error", notes=notes)
+
+
+def _synthetic_job(root: Path, scene: SyntheticScene, frames: int, spp: int) -> tuple[JobLayout, float]:
+    layout = JobLayout(root)
+    for t in range(frames):
+        layers, attributes = scene.noisy(t, spp)
+        write_exr(layout.render(t), layers, attributes)
+    started = time.perf_counter()
+    for t in range(frames - 1):
+        flow_pair(layout, t)
+    return layout, (time.perf_counter() - started) / max(frames - 1, 1)
+
+
+def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: int = 16,
+                         repeats: int = 2) -> BenchmarkOutput:
+    """Frame 1 of a 3-frame synthetic job with all default components: the filter
+    (from files, and its compute alone), spatial-only NL-means, and OIDN."""
+    params = NLMeansParams()
+    load = _load()
+    scene = SyntheticScene(height, width)
+    layout, flow_s = _synthetic_job(Path(out) / "bench-filter-job", scene, 3, spp)
+    reference = scene.clean(1)
+    noisy_layers, _ = read_exr(layout.render(1))
+    noisy = noisy_layers["color"]
+    spec = JobSpec(frames="0:3", spp=spp)
+    spatial_spec = JobSpec(frames="0:3", spp=spp, filter=FilterSpec(temporal=False))
+
+    stage_timing, _ = timed(lambda: filter_frame(layout, spec, 1, params), repeats)
+    filtered, attributes = read_exr(layout.filtered(1))
+    inputs = read_filter_inputs(layout, spec, 1)
+    compute_timing, _ = timed(lambda: filter_inputs(inputs, spec, params), repeats)
+    spatial_inputs = read_filter_inputs(layout, spatial_spec, 1)
+    spatial_timing, (spatial_layers, _) = timed(lambda: filter_inputs(spatial_inputs, spatial_spec, params), repeats)
+    albedo, normal = noisy_layers["albedo"], noisy_layers["normal"]
+    oidn_timing, oidn_color = timed(lambda: oidn_denoise(noisy), repeats)
+    oidn_aux_timing, oidn_aux_color = timed(lambda: oidn_denoise(noisy, albedo, normal), repeats)
+
+    rows = [
+        {"method": "noisy input", "seconds": 0.0, "cpu_s": 0.0, "relmse": rel_mse(noisy, reference["color"])},
+        {"method": "NL-means, 3 frames (stage: read + filter + write)", "seconds": stage_timing["best_s"],
+         "cpu_s": stage_timing["cpu_s"], "relmse": rel_mse(filtered["color"], reference["color"])},
+        {"method": "NL-means, 3 frames (filter compute only)", "seconds": compute_timing["best_s"],
+         "cpu_s": compute_timing["cpu_s"], "relmse": rel_mse(filtered["color"], reference["color"])},
+        {"method": "NL-means, spatial only (r=10)", "seconds": spatial_timing["best_s"],
+         "cpu_s": spatial_timing["cpu_s"], "relmse": rel_mse(spatial_layers["color"], reference["color"])},
+        {"method": "OIDN (colour)", "seconds": oidn_timing["best_s"], "cpu_s": oidn_timing["cpu_s"],
+         "relmse": rel_mse(oidn_color, reference["color"])},
+        {"method": "OIDN (colour + albedo + normal)", "seconds": oidn_aux_timing["best_s"],
+         "cpu_s": oidn_aux_timing["cpu_s"], "relmse": rel_mse(oidn_aux_color, reference["color"])},
+    ]
+    components = attributes["components"].split(",")
+    breakdown = {"read_s": float(attributes["filter.read_seconds"]),
+                 "prefilter_s": float(attributes["filter.prefilter_seconds"]),
+                 **{f"{c}_s": float(attributes[f"filter.{c}.seconds"]) for c in components}}
+    met = compute_timing["best_s"] < FILTER_TARGET_S
+    notes = (f"{width}x{height}, {len(components)} components ({', '.join(components)}), frames 0-2 at {spp} spp, "
+             f"frame 1 filtered; {os.cpu_count()} cores, load average at start {load}; best of {repeats} warm runs, "
+             f"CPU seconds of that run beside it. Flow per pair (all flowed components, with EXR io): {flow_s:.2f} s.\n"
+             f"Target: filter compute < {FILTER_TARGET_S:g} s ({'met' if met else 'NOT met'}). Breakdown of the last "
+             f"stage run (s): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in breakdown.items()) + ".")
+    result = {"width": width, "height": height, "spp": spp, "components": components, "load_average": load,
+              "params": asdict(params), "flow_seconds_per_pair": flow_s, "target_s": FILTER_TARGET_S, "met": met,
+              "breakdown": breakdown, "rows": rows}
+    return write_benchmark(out, "filter", result, rows, "Filter: seconds per frame and relMSE", notes=notes)

@@ -1,0 +1,271 @@
+"""The speed/accuracy harness (`pathfarm bench tradeoff`, DESIGN.md "The
+speed/accuracy harness"): one animation rendered at spp 1, 2, 4, ... and a reference
+of at least 16x the largest spp; for every spp the render, flow and filter times and
+the relMSE of the noisy input, of the spatio-temporal filter, of spatial-only
+NL-means and of OIDN with and without albedo/normal, on the same noisy frames; the
+temporal error (flicker) of each; and the equal-error spp of each (the spp at which
+plain path tracing matches it). Writes bench-tradeoff.json, a markdown table and
+two plots (error against spp, error against time per frame).
+
+Every run is a real job folder under OUT/tradeoff-jobs, made by the job intake and
+rendered by the render stage, so the seeds differ between the reference passes and
+the noisy inputs (seed = hash(job, frame)). The reference is the spp-weighted mean of
+passes of at most `pass_spp` each (one pass of 4096 spp would not fit in memory).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from services.pipeline.spec import FilterSpec, JobSpec
+from services.quality.metrics import equal_error_spp, rel_mse, temporal_error
+from services.quality.peers import oidn_denoise
+from services.quality.tables import BenchmarkOutput, write_benchmark
+from services.store.exr import read_exr
+from services.store.layout import JobLayout
+
+METHODS = ("noisy", "nlmeans", "nlmeans_spatial", "oidn", "oidn_aux")
+LABELS = {"noisy": "noisy input", "nlmeans": "NL-means t-1..t+1", "nlmeans_spatial": "NL-means spatial",
+          "oidn": "OIDN colour", "oidn_aux": "OIDN + albedo/normal"}
+
+
+@dataclass(frozen=True)
+class TradeoffConfig:
+    scene: str = "builtin:cornell-glass"
+    spps: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+    reference_factor: int = 16
+    frames: int = 3
+    width: int = 160
+    height: int = 120
+    pass_spp: int = 256
+
+    def __post_init__(self):
+        if not self.spps or min(self.spps) < 1:
+            raise ValueError(f"spps must be positive, got {self.spps}")
+        if self.reference_factor < 16:
+            raise ValueError(f"the reference needs at least 16x the largest spp, got {self.reference_factor}x")
+        if self.frames < 2:
+            raise ValueError("the temporal error needs at least 2 frames")
+
+    @property
+    def reference_spp(self) -> int:
+        return self.reference_factor * max(self.spps)
+
+
+@dataclass
+class SppResult:
+    spp: int
+    render_s: float = 0.0  # per frame
+    flow_s: float = 0.0  # per frame (the pairs' total over the frames)
+    filter_s: float = 0.0
+    spatial_s: float = 0.0
+    oidn_s: float = 0.0
+    oidn_aux_s: float = 0.0
+    relmse: dict[str, float] = field(default_factory=dict)
+    temporal: dict[str, float] = field(default_factory=dict)
+    equal_error_spp: dict[str, float] = field(default_factory=dict)
+    equal_error_extrapolated: dict[str, bool] = field(default_factory=dict)
+
+    def seconds_per_frame(self, method: str) -> float:
+        return self.render_s + {"noisy": 0.0, "nlmeans": self.flow_s + self.filter_s,
+                                "nlmeans_spatial": self.spatial_s, "oidn": self.oidn_s,
+                                "oidn_aux": self.oidn_aux_s}[method]
+
+
+def _job(root: Path, name: str, config: TradeoffConfig, spp: int, temporal: bool = True):
+    from services.pipeline.jobs import create_job
+
+    spec = JobSpec(frames=f"0:{config.frames}", spp=spp, resolution=(config.width, config.height),
+                   filter=FilterSpec(temporal=temporal))
+    return create_job(spec, config.scene, root=root / name, job_id=name)
+
+
+def _render_all(job, progress) -> float:
+    from services.render.stage import render_frame
+
+    started = time.perf_counter()
+    for t in job.spec.frame_range:
+        render_frame(job.layout, job.spec, t)
+        progress(f"{job.id}: rendered frame {t}")
+    return (time.perf_counter() - started) / len(job.spec.frame_range)
+
+
+def render_reference(root: Path, config: TradeoffConfig, progress) -> list[np.ndarray]:
+    """The reference colour of every frame: the spp-weighted mean of passes rendered
+    with their own seeds. Passes already on disk (an earlier run) are reused."""
+    remaining, index = config.reference_spp, 0
+    total = [np.zeros((config.height, config.width, 3), np.float64) for _ in range(config.frames)]
+    while remaining > 0:
+        spp = min(config.pass_spp, remaining)
+        job = _job(root, f"reference-{index:03d}", config, spp)
+        for t in job.spec.frame_range:
+            if not job.layout.render(t).is_file():
+                from services.render.stage import render_frame
+
+                render_frame(job.layout, job.spec, t)
+            total[t - job.spec.frame_range.start] += spp * read_exr(job.layout.render(t))[0]["color"]
+        progress(f"reference pass {index}: {spp} spp ({config.reference_spp - remaining + spp}/{config.reference_spp})")
+        remaining -= spp
+        index += 1
+    return [(frame / config.reference_spp).astype(np.float32) for frame in total]
+
+
+def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[np.ndarray], progress) -> SppResult:
+    """Render, flow and filter one spp; time every stage; score every method."""
+    from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
+    from services.flow.stage import flow_pair
+
+    result = SppResult(spp)
+    job = _job(root, f"spp-{spp:05d}", config, spp)
+    layout: JobLayout = job.layout
+    frames = list(job.spec.frame_range)
+    result.render_s = _render_all(job, progress)
+    started = time.perf_counter()
+    for t in frames[:-1]:
+        flow_pair(layout, t)
+    result.flow_s = (time.perf_counter() - started) / len(frames)
+    outputs: dict[str, list[np.ndarray]] = {m: [] for m in METHODS}
+    spatial_spec = job.spec.model_copy(update={"filter": FilterSpec(temporal=False)})
+    timings = {"filter_s": 0.0, "spatial_s": 0.0, "oidn_s": 0.0, "oidn_aux_s": 0.0}
+    for t in frames:
+        started = time.perf_counter()
+        filter_frame(layout, job.spec, t)
+        timings["filter_s"] += time.perf_counter() - started
+        outputs["nlmeans"].append(read_exr(layout.filtered(t))[0]["color"])
+        started = time.perf_counter()
+        spatial_layers, _ = filter_inputs(read_filter_inputs(layout, spatial_spec, t), spatial_spec)
+        timings["spatial_s"] += time.perf_counter() - started
+        outputs["nlmeans_spatial"].append(spatial_layers["color"])
+        noisy = read_exr(layout.render(t))[0]
+        outputs["noisy"].append(noisy["color"])
+        started = time.perf_counter()
+        outputs["oidn"].append(oidn_denoise(noisy["color"]))
+        timings["oidn_s"] += time.perf_counter() - started
+        started = time.perf_counter()
+        outputs["oidn_aux"].append(oidn_denoise(noisy["color"], noisy.get("albedo"), noisy.get("normal")))
+        timings["oidn_aux_s"] += time.perf_counter() - started
+        progress(f"spp {spp}: filtered frame {t}")
+    for name, seconds in timings.items():
+        setattr(result, name, seconds / len(frames))
+    for method, images in outputs.items():
+        result.relmse[method] = float(np.mean([rel_mse(x, r) for x, r in zip(images, reference)]))
+        result.temporal[method] = temporal_error(images, reference)
+    return result
+
+
+def add_equal_error(results: list[SppResult]) -> None:
+    spps = [r.spp for r in results]
+    noisy = [r.relmse["noisy"] for r in results]
+    if len(set(spps)) < 2:
+        return
+    for r in results:
+        for method in METHODS:
+            found = equal_error_spp(spps, noisy, r.relmse[method])
+            r.equal_error_spp[method] = found.spp
+            r.equal_error_extrapolated[method] = found.extrapolated
+
+
+def _plots(out: Path, results: list[SppResult], reference_floor: float) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for name, x_of, xlabel in (("spp", lambda r, m: r.spp, "samples per pixel"),
+                               ("time", lambda r, m: r.seconds_per_frame(m), "seconds per frame (render + denoise)")):
+        figure, axis = plt.subplots(figsize=(6.4, 4.4), dpi=120)
+        for method in METHODS:
+            axis.plot([x_of(r, method) for r in results], [r.relmse[method] for r in results], marker="o",
+                      label=LABELS[method])
+        if name == "spp":
+            axis.axhline(reference_floor, color="grey", linestyle=":", label="reference noise (est.)")
+        axis.set_xscale("log")
+        axis.set_yscale("log")
+        axis.set_xlabel(xlabel)
+        axis.set_ylabel("relMSE")
+        axis.grid(True, which="both", alpha=0.3)
+        axis.legend(fontsize=8)
+        figure.tight_layout()
+        path = Path(out) / f"tradeoff-error-vs-{name}.png"
+        figure.savefig(path)
+        plt.close(figure)
+        paths.append(path)
+    return paths
+
+
+def _row(r: SppResult) -> dict:
+    ratio = lambda m: r.equal_error_spp.get(m, math.nan) / r.spp
+    return {
+        "spp": r.spp, "render_s": r.render_s, "flow_s": r.flow_s, "filter_s": r.filter_s,
+        "noisy": r.relmse["noisy"], "nlmeans": r.relmse["nlmeans"], "spatial": r.relmse["nlmeans_spatial"],
+        "oidn": r.relmse["oidn"], "oidn_aux": r.relmse["oidn_aux"],
+        "noisy/nlmeans": r.relmse["noisy"] / max(r.relmse["nlmeans"], 1e-30),
+        "eq_spp_x nlmeans": ratio("nlmeans"), "eq_spp_x oidn_aux": ratio("oidn_aux"),
+        "temporal nlmeans": r.temporal["nlmeans"], "temporal oidn_aux": r.temporal["oidn_aux"],
+        "temporal oidn": r.temporal["oidn"],
+    }
+
+
+def _verdicts(results: list[SppResult]) -> list[str]:
+    lines = []
+    at16 = next((r for r in results if r.spp == 16), None)
+    if at16 is not None:
+        gain = at16.relmse["noisy"] / at16.relmse["nlmeans"]
+        lines.append(f"- 16 spp: filtered relMSE {gain:.1f}x below the noisy input (target 8x: "
+                     f"{'met' if gain >= 8 else 'NOT met'}).")
+    if any(math.isnan(r.equal_error_spp["nlmeans"]) for r in results):
+        lines.append("- equal-error ratio: undefined, the noisy input's relMSE does not fall with spp here "
+                     "(too few pixels or too noisy a reference to measure it).")
+        return lines + _temporal_verdict(results)
+    best = max(results, key=lambda r: r.equal_error_spp["nlmeans"] / r.spp)
+    ratio = best.equal_error_spp["nlmeans"] / best.spp
+    lines.append(f"- equal-error ratio: best {ratio:.1f}x at {best.spp} spp (target 10x: "
+                 f"{'met' if ratio >= 10 else 'NOT met'}); " + ", ".join(
+                     f"{r.spp}: {r.equal_error_spp['nlmeans'] / r.spp:.1f}x"
+                     + ("*" if r.equal_error_extrapolated["nlmeans"] else "") for r in results)
+                 + " (* extrapolated beyond the measured spp).")
+    return lines + _temporal_verdict(results)
+
+
+def _temporal_verdict(results: list[SppResult]) -> list[str]:
+    wins = [r.spp for r in results if r.temporal["nlmeans"] < min(r.temporal["oidn"], r.temporal["oidn_aux"])]
+    return [f"- temporal error below both OIDN variants at spp {wins or 'none'} of {[r.spp for r in results]}."]
+
+
+def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
+                 progress: Callable[[str], None] = lambda message: None) -> BenchmarkOutput:
+    out = Path(out)
+    root = out / "tradeoff-jobs"
+    started = time.perf_counter()
+    reference = render_reference(root, config, progress)
+    results = [measure_spp(root, config, spp, reference, progress) for spp in sorted(config.spps)]
+    add_equal_error(results)
+    # relMSE falls as 1/spp, so the reference's own noise is about this:
+    reference_floor = results[-1].relmse["noisy"] * results[-1].spp / config.reference_spp
+    plots = _plots(out, results, reference_floor)
+    rows = [_row(r) for r in results]
+    notes = "\n".join([
+        f"Scene {config.scene}, {config.width}x{config.height}, frames 0-{config.frames - 1}; reference "
+        f"{config.reference_spp} spp ({config.reference_factor}x the largest), its own relMSE about "
+        f"{reference_floor:.2g}. relMSE is the mean over the frames; the temporal error is the relMSE of "
+        "frame-to-frame differences; eq_spp_x is the equal-error spp over the spp used. Times are seconds per "
+        "frame (flow: the pairs' total over the frames).",
+        "", *_verdicts(results), "", "Plots: " + ", ".join(p.name for p in plots)])
+    payload = {"config": {**asdict(config), "reference_spp": config.reference_spp},
+               "reference_relmse_estimate": reference_floor,
+               "results": [asdict(r) for r in results], "plots": [p.name for p in plots],
+               "verdicts": _verdicts(results), "wall_s": time.perf_counter() - started}
+    return write_benchmark(out, "tradeoff", payload, rows, "Speed/accuracy trade", notes=notes)
+
+
+def spps_up_to(max_spp: int) -> tuple[int, ...]:
+    """1, 2, 4, ... up to max_spp."""
+    if max_spp < 1:
+        raise ValueError(f"max spp must be at least 1, got {max_spp}")
+    return tuple(2 ** k for k in range(int(math.log2(max_spp)) + 1))

@@ -1,0 +1,41 @@
+"""The speed/accuracy harness end to end on a real (tiny) render of the builtin
+animation with moving glass and metal: reference, every method, plots, tables."""
+from __future__ import annotations
+
+import json
+import math
+
+from services.quality.tradeoff import METHODS, TradeoffConfig, run_tradeoff
+from services.store.png import read_png
+
+
+def test_tradeoff_on_a_tiny_cornell_glass(tmp_path):
+    config = TradeoffConfig(scene="builtin:cornell-glass", spps=(1, 2, 4), reference_factor=16, frames=3,
+                            width=24, height=18)
+    messages = []
+    result = run_tradeoff(tmp_path, config, messages.append)
+    data = json.loads(result.json_path.read_text())
+    assert data["config"]["reference_spp"] == 64 >= 16 * max(config.spps)
+    # Reference passes, then each spp renders 3 frames and filters 3 frames.
+    assert len(messages) == 1 + 3 * 2 * 3
+    results = data["results"]
+    assert [r["spp"] for r in results] == [1, 2, 4]
+    for r in results:
+        for method in METHODS:
+            assert math.isfinite(r["relmse"][method]) and r["relmse"][method] >= 0
+            assert math.isfinite(r["temporal"][method])
+        assert r["render_s"] > 0 and r["flow_s"] > 0 and r["filter_s"] > 0 and r["oidn_aux_s"] > 0
+    # At 1-2 spp this scene is mostly caustic fireflies, which NL-means shares out
+    # (their variance says they are compatible) rather than removes; from 4 spp on it
+    # helps, in space and in time.
+    last = results[-1]
+    assert last["relmse"]["nlmeans"] < last["relmse"]["noisy"]
+    assert last["temporal"]["nlmeans"] < last["temporal"]["noisy"]
+    assert results[0]["relmse"]["noisy"] > last["relmse"]["noisy"]
+    assert "| spp |" in result.markdown and "equal-error" in result.markdown
+    for name in data["plots"]:
+        image = read_png(tmp_path / name)
+        assert image.shape[0] > 100 and image.shape[1] > 100
+    # The job folders are real jobs: the filtered frames and previews exist.
+    assert (tmp_path / "tradeoff-jobs" / "spp-00004" / "filtered" / "0002.exr").exists()
+    assert (tmp_path / "tradeoff-jobs" / "spp-00004" / "preview" / "0000.png").exists()

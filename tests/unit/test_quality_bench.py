@@ -1,0 +1,46 @@
+"""`bench flow` and `bench filter` on small sizes: they run, write their files, and
+their numbers mean what the tables say."""
+from __future__ import annotations
+
+import json
+
+from typer.testing import CliRunner
+
+from pathfarm.cli import app
+from services.quality.bench import run_filter_benchmark, run_flow_benchmark
+
+
+def test_flow_benchmark_writes_times_and_endpoint_errors(tmp_path):
+    result = run_flow_benchmark(tmp_path, size=96, repeats=2)
+    data = json.loads(result.json_path.read_text())
+    assert result.markdown_path.exists() and "ms_per_pair" in result.markdown
+    first = data["rows"][0]
+    assert first["ms_per_pair"] > 0 and first["cpu_ms"] > 0
+    assert first["epe_fwd_px"] < 0.1 and first["epe_bwd_px"] < 0.1
+    assert data["met"]["epe"] is True
+    assert len(data["rows"]) == 3
+
+
+def test_filter_benchmark_compares_against_oidn(tmp_path):
+    result = run_filter_benchmark(tmp_path, width=48, height=32, spp=8, repeats=1)
+    data = json.loads(result.json_path.read_text())
+    rows = {row["method"]: row for row in data["rows"]}
+    noisy = rows["noisy input"]["relmse"]
+    assert rows["NL-means, 3 frames (filter compute only)"]["relmse"] < noisy / 4
+    assert rows["NL-means, spatial only (r=10)"]["relmse"] < noisy
+    assert rows["OIDN (colour + albedo + normal)"]["seconds"] > 0
+    assert data["components"] == ["diffuse_direct", "diffuse_indirect", "reflection", "transmission",
+                                  "emission", "residual"]
+    assert set(data["breakdown"]) >= {"read_s", "prefilter_s", "residual_s"}
+
+
+def test_bench_commands_are_registered(tmp_path):
+    runner = CliRunner()
+    for command in ("flow", "filter", "tradeoff"):
+        outcome = runner.invoke(app, ["bench", command, "--help"])
+        assert outcome.exit_code == 0, outcome.output
+    outcome = runner.invoke(app, ["bench", "flow", "--size", "64", "--repeats", "1", "--out", str(tmp_path)])
+    assert outcome.exit_code == 0, outcome.output
+    assert (tmp_path / "bench-flow.json").exists() and (tmp_path / "bench-flow.md").exists()
+    outcome = runner.invoke(app, ["bench", "tradeoff", "--reference-factor", "4", "--out", str(tmp_path)])
+    assert outcome.exit_code != 0
