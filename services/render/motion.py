@@ -60,6 +60,7 @@ alone needs no scene update (only transforms and cameras).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -458,7 +459,7 @@ class SpecularChains:
 
 
 def _retrace(scene, shapes: ShapeTable, camera: PinholeCamera, chains: SpecularChains, sample: mi.Point2f,
-             target: mi.Point3f, plane_normal: mi.Vector3f):
+             target: mi.Point3f, plane_normal: mi.Vector3f, active: mi.Bool):
     """Trace each chain's kind from the camera through `sample` along the chain's
     specular vertices. Returns where the last segment crosses the plane through
     `target` normal to `plane_normal`, whether the specular vertices met the same
@@ -467,7 +468,7 @@ def _retrace(scene, shapes: ShapeTable, camera: PinholeCamera, chains: SpecularC
 
     The segments are a Dr.Jit symbolic loop: `scene.ray_intersect` is traced once
     (tracing it is costly: it dispatches over every shape of the scene), not once
-    per vertex."""
+    per vertex. Lanes outside `active` trace nothing."""
     count, size = chains.count, chains.size
     ray = camera.ray(sample)
 
@@ -498,7 +499,7 @@ def _retrace(scene, shapes: ShapeTable, camera: PinholeCamera, chains: SpecularC
         return origin, dr.select(walking, d_next, d), depth + 1, intact, walking, crossing, end_hit
 
     state = (mi.Point3f(ray.o), mi.Vector3f(ray.d), dr.zeros(mi.UInt32, size), dr.ones(mi.Bool, size),
-             dr.ones(mi.Bool, size), dr.zeros(mi.Point3f, size), dr.full(mi.Point3f, dr.nan, size))
+             mi.Bool(active), dr.zeros(mi.Point3f, size), dr.full(mi.Point3f, dr.nan, size))
     state = dr.while_loop(state, lambda *state: state[4], body, labels=(
         "origin", "direction", "depth", "intact", "active", "crossing", "end_hit"), label="specular chain")
     return state[5], state[3], state[6]
@@ -512,221 +513,249 @@ def _solve_2x2(j00, j01, j10, j11, c: mi.Point2f) -> tuple[mi.Point2f, mi.Bool]:
     return mi.Point2f((j11 * c.x - j01 * c.y) * inv_det, (j00 * c.y - j10 * c.x) * inv_det), ok
 
 
-def _concatenate(arrays: list) -> mi.UInt32:
-    out = dr.zeros(mi.UInt32, sum(dr.width(a) for a in arrays))
-    offset = 0
-    for array in arrays:
-        dr.scatter(out, array, dr.arange(mi.UInt32, dr.width(array)) + offset)
-        offset += dr.width(array)
-    return out
+@dataclass
+class _WalkProblem:
+    """What the walk of a set of chains solves, one entry per chain: the moved end
+    vertex x_k' (`target`) and the plane through it that the constraint lives in,
+    normal to the chain's last segment (transported), so the segment crosses it
+    near perpendicularly and C is defined and smooth even where the segment meets
+    another surface first; and the film position the chain had at t."""
+
+    chains: SpecularChains
+    target: mi.Point3f
+    plane_normal: mi.Vector3f
+    tangent_u: mi.Vector3f
+    tangent_v: mi.Vector3f
+    sample_t: mi.Point2f
+
+    @classmethod
+    def build(cls, chains: SpecularChains, motion: ShapeMotion, sample_t: mi.Point2f) -> "_WalkProblem":
+        plane_normal = motion.move_directions(chains.end_slot, chains.end_direction)
+        tangent_u, tangent_v = mi.coordinate_system(plane_normal)
+        problem = cls(chains, motion.move_points(chains.end_slot, chains.end_point), plane_normal, tangent_u,
+                      tangent_v, sample_t)
+        dr.eval(problem.target, problem.plane_normal, problem.tangent_u, problem.tangent_v)
+        return problem
+
+    def subset(self, index: mi.UInt32) -> "_WalkProblem":
+        take = lambda v: dr.gather(type(v), v, index)  # noqa: E731
+        return _WalkProblem(self.chains.subset(index), take(self.target), take(self.plane_normal),
+                            take(self.tangent_u), take(self.tangent_v), take(self.sample_t))
+
+    def constraint(self, scene, shapes, camera, at: mi.Point2f, active: mi.Bool):
+        """C(at) = P'(crossing - x_k'), whether the chain is intact, its end-shape hit."""
+        crossing, intact, end_hit = _retrace(scene, shapes, camera, self.chains, at, self.target, self.plane_normal,
+                                             active)
+        offset = crossing - self.target
+        return mi.Point2f(dr.dot(offset, self.tangent_u), dr.dot(offset, self.tangent_v)), intact, end_hit
 
 
-class _Walk:
-    """The manifold walk of a set of chains, one state entry per chain.
+@dataclass
+class _WalkState:
+    """The walk of one chain per lane. `anchor` is the last accepted iterate (its
+    chain intact) with its constraint `c` and |C|, the Jacobian estimate
+    `jacobian` = dC/du there (row-major; `has_jacobian`: good for Broyden's update
+    at the next step) and the Newton step J^-1 C; `scale` is the fraction of that
+    step the next `candidate` takes. `fresh`: not evaluated yet; `budget`: the
+    evaluations it may take; `tolerance`: the Newton step in pixels at which it
+    converges; `result`, `valid`: the converged film position and whether there is
+    one."""
 
-    `anchor` is the last accepted iterate (a film position whose chain is intact),
-    with its constraint `c`, the Jacobian estimate `jacobian` = dC/du (row-major,
-    once `has_jacobian`) and the Newton step there, `step` = J^-1 C. `scale` is the
-    fraction of that step the next `candidate` takes; `fresh` marks a chain not yet
-    evaluated; `result` is the converged film position, `valid` whether it is one."""
+    candidate: mi.Point2f
+    anchor: mi.Point2f
+    c: mi.Point2f
+    c_norm: mi.Float
+    j00: mi.Float
+    j01: mi.Float
+    j10: mi.Float
+    j11: mi.Float
+    has_jacobian: mi.Bool
+    step: mi.Point2f
+    scale: mi.Float
+    anchored: mi.Bool
+    fresh: mi.Bool
+    evaluations: mi.UInt32
+    budget: mi.UInt32
+    tolerance: mi.Float
+    done: mi.Bool
+    valid: mi.Bool
+    result: mi.Point2f
 
-    def __init__(self, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera, sample_t: mi.Point2f):
-        size = chains.size
-        self.chains, self.camera, self.sample_t = chains, camera, sample_t
-        self.target = motion.move_points(chains.end_slot, chains.end_point)
-        # The constraint lives in the plane through x_k' normal to the chain's last
-        # segment (transported): the segment crosses it near perpendicularly, so C is
-        # defined (and smooth) even where the segment meets another surface first.
-        self.plane_normal = motion.move_directions(chains.end_slot, chains.end_direction)
-        self.tangent_u, self.tangent_v = mi.coordinate_system(self.plane_normal)
-        # Start from the chain of frame t transported: its first vertex, moved with its
-        # object, seen from the new camera.
+    @classmethod
+    def start(cls, problem: _WalkProblem, motion: ShapeMotion, camera: PinholeCamera) -> "_WalkState":
+        """Start from the chain of frame t transported: its first vertex, moved with
+        its object, seen from the new camera."""
+        chains, size = problem.chains, problem.chains.size
         start, in_front = camera.project(motion.move_points(chains.first_slot, chains.first_point))
-        self.candidate = dr.select(in_front, start, sample_t)
-        self.anchor = mi.Point2f(self.candidate)
-        self.anchored = dr.zeros(mi.Bool, size)
-        self.fresh = dr.ones(mi.Bool, size)
-        self.evaluations = dr.zeros(mi.UInt32, size)
-        self.tolerance = dr.full(mi.Float, CONVERGED_PX, size)
-        self.c = dr.zeros(mi.Point2f, size)
-        self.c_norm = dr.full(mi.Float, dr.inf, size)
-        self.jacobian = [dr.zeros(mi.Float, size) for _ in range(4)]
-        self.has_jacobian = dr.zeros(mi.Bool, size)
-        self.step = dr.zeros(mi.Point2f, size)
-        self.scale = dr.ones(mi.Float, size)
-        self.result = mi.Point2f(sample_t)
-        self.done = dr.zeros(mi.Bool, size)
-        self.valid = dr.zeros(mi.Bool, size)
-        self.h = (float(JACOBIAN_STEP_PX / camera.crop_size[0]), float(JACOBIAN_STEP_PX / camera.crop_size[1]))
-        dr.eval(self.target, self.plane_normal, self.tangent_u, self.tangent_v, self.candidate)
+        start = dr.select(in_front, start, problem.sample_t)
+        zero = lambda kind: dr.zeros(kind, size)  # noqa: E731
+        # Every field its own array: `update` scatters into them one by one.
+        return cls(start, mi.Point2f(start), zero(mi.Point2f), dr.full(mi.Float, dr.inf, size), *[zero(mi.Float) for _ in range(4)],
+                   zero(mi.Bool), zero(mi.Point2f), dr.ones(mi.Float, size), zero(mi.Bool), dr.ones(mi.Bool, size),
+                   zero(mi.UInt32), dr.full(mi.UInt32, NEWTON_ITERATIONS, size), dr.full(mi.Float, CONVERGED_PX, size),
+                   zero(mi.Bool), zero(mi.Bool), mi.Point2f(problem.sample_t))
 
-    def seed(self, chain: mi.UInt32, candidate: mi.Point2f, jacobian, where: mi.Bool,
-             tolerance: float = CONVERGED_PX, budget: int = NEWTON_ITERATIONS) -> None:
-        """Start chains `chain` (where `where`) from `candidate` with a Jacobian known
-        from a walk that solved a neighbouring problem (Broyden corrects it), and
-        converge them at Newton steps below `tolerance` pixels; give every chain of
-        `chain` `budget` evaluations."""
-        take = lambda array: dr.gather(type(array), array, chain)  # noqa: E731
-        candidate = dr.select(where, candidate, take(self.candidate))
-        kept = [dr.select(where, new, take(old)) for new, old in zip(jacobian, self.jacobian)]
-        updates = [(self.candidate, candidate), (self.anchor, candidate),
-                   (self.has_jacobian, take(self.has_jacobian) | where), *zip(self.jacobian, kept),
-                   (self.tolerance, dr.select(where, tolerance, take(self.tolerance))),
-                   (self.evaluations, dr.full(mi.UInt32, NEWTON_ITERATIONS - budget, dr.width(chain)))]
-        dr.eval(*[value for _, value in updates])
-        for array, value in updates:
-            dr.scatter(array, value, chain)
+    def fields(self) -> tuple:
+        return tuple(getattr(self, f.name) for f in dataclasses.fields(self))
 
-    def iterate(self, scene, shapes, walking: mi.UInt32) -> None:
-        """One Newton iteration of the walking chains, in one trace: three lanes,
-        [u | u + h_x | u + h_y], for a chain without a Jacobian (forward
-        differences), one lane for a chain with one (Broyden's update)."""
-        known = dr.gather(mi.Bool, self.has_jacobian, walking)
-        differenced = dr.gather(mi.UInt32, walking, dr.compress(~known))
-        updated = dr.gather(mi.UInt32, walking, dr.compress(known))
-        n_d, n_u = dr.width(differenced), dr.width(updated)
-        lanes = dr.arange(mi.UInt32, 3 * n_d + n_u)
-        which = lanes // n_d if n_d else dr.full(mi.UInt32, 3, n_u)  # 0, 1, 2: u, u + h_x, u + h_y; 3: Broyden
-        chain = dr.gather(mi.UInt32, _concatenate([differenced] * (3 if n_d else 0) + ([updated] if n_u else [])), lanes)
-        at = dr.gather(mi.Point2f, self.candidate, chain) + mi.Point2f(dr.select(which == 1, self.h[0], 0.0),
-                                                                       dr.select(which == 2, self.h[1], 0.0))
-        target = dr.gather(mi.Point3f, self.target, chain)
-        crossing, intact, end_hit = _retrace(scene, shapes, self.camera, self.chains.subset(chain), at, target,
-                                             dr.gather(mi.Vector3f, self.plane_normal, chain))
-        offset = crossing - target
-        c_all = mi.Point2f(dr.dot(offset, dr.gather(mi.Vector3f, self.tangent_u, chain)),
-                           dr.dot(offset, dr.gather(mi.Vector3f, self.tangent_v, chain)))
-        dr.eval(c_all, intact, end_hit)
-        take = lambda array, index: dr.gather(type(array), array, index)  # noqa: E731
-        if n_d:
-            part = [dr.arange(mi.UInt32, n_d) + k * n_d for k in range(3)]
-            c, c_x, c_y = (take(c_all, i) for i in part)
-            h = self.h
-            jacobian = ((c_x.x - c.x) / h[0], (c_y.x - c.x) / h[1], (c_x.y - c.y) / h[0], (c_y.y - c.y) / h[1])
-            chains_intact = take(intact, part[0]) & take(intact, part[1]) & take(intact, part[2])
-            self._advance(differenced, c, jacobian, chains_intact, take(end_hit, part[0]))
-        if n_u:
-            i = dr.arange(mi.UInt32, n_u) + 3 * n_d
-            c, chains_intact = take(c_all, i), take(intact, i)
-            # Broyden: J += (dC - J du) du^T / |du|^2, the secant from the anchor.
-            du = take(self.candidate, updated) - take(self.anchor, updated)
-            dc = c - take(self.c, updated)
-            j00, j01, j10, j11 = (take(j, updated) for j in self.jacobian)
-            r = mi.Point2f(dc.x - (j00 * du.x + j01 * du.y), dc.y - (j10 * du.x + j11 * du.y))
-            weight = dr.select(~take(self.fresh, updated) & (dr.squared_norm(du) > 0), dr.rcp(dr.squared_norm(du)), 0)
-            jacobian = (j00 + r.x * du.x * weight, j01 + r.x * du.y * weight,
-                        j10 + r.y * du.x * weight, j11 + r.y * du.y * weight)
-            self._advance(updated, c, jacobian, chains_intact, take(end_hit, i))
+    def subset(self, index: mi.UInt32) -> "_WalkState":
+        return _WalkState(*[dr.gather(type(v), v, index) for v in self.fields()])
 
-    def _advance(self, chain: mi.UInt32, c: mi.Point2f, jacobian, intact: mi.Bool, end_hit: mi.Point3f) -> None:
-        """Accept a candidate whose chain is intact and whose |C| decreased: it becomes
-        the anchor, and the damping relaxes (x2, up to the full step). Otherwise the
-        damping tightens from the same anchor: Dennis & Schnabel's backtracking, the minimiser of the parabola
-        through f(0), f'(0) = -2 f(0) and f(scale) of f = |C|^2 / 2 along the Newton
-        direction, kept within [scale/10, scale/2], or a quarter of the step where the
-        chain broke. The next step uses Broyden's update of J only if it is shorter
-        than BROYDEN_STEP_PX, else J is differenced at the candidate. A chain converges when the Newton step at an accepted anchor is
-        below CONVERGED_PX (the step is applied) and the last segment really reaches
-        x_k' (its hit on the end shape lies within VISIBLE_FOOTPRINTS pixel
-        footprints, from J's columns: nothing in front); it gives up when damped
-        below MIN_SCALE, when neither start is intact, when x_k' is hidden, or after
-        NEWTON_ITERATIONS evaluations."""
-        take = lambda array: dr.gather(type(array), array, chain)  # noqa: E731
-        step, invertible = _solve_2x2(*jacobian, c)
-        c_norm = dr.norm(c)
-        accept = intact & invertible & (c_norm < take(self.c_norm))
-        candidate = take(self.candidate)
+    def update(self, index: mi.UInt32, part: "_WalkState") -> None:
+        for mine, theirs in zip(self.fields(), part.fields()):
+            dr.scatter(mine, theirs, index)
 
-        tried, f0, f1 = take(self.scale), 0.5 * dr.square(take(self.c_norm)), 0.5 * dr.square(c_norm)
-        parabola = f0 * dr.square(tried) / dr.maximum(f1 - f0 + 2 * f0 * tried, 1e-30)
-        shrunk = dr.select(intact & dr.isfinite(f0), dr.clip(parabola, 0.1 * tried, 0.5 * tried), 0.25 * tried)
-        scale = dr.select(accept, dr.minimum(2 * tried, 1.0), shrunk)
-        anchor, anchor_step = dr.select(accept, candidate, take(self.anchor)), dr.select(accept, step, take(self.step))
-        anchored = take(self.anchored) | accept
+    @property
+    def jacobian(self):
+        return self.j00, self.j01, self.j10, self.j11
 
-        converged = accept & (_norm(self.camera.to_pixels(step)) < take(self.tolerance))
-        j00, j01, j10, j11 = jacobian
-        footprint = dr.maximum(dr.sqrt(dr.square(j00) + dr.square(j10)) / float(self.camera.crop_size[0]),
-                               dr.sqrt(dr.square(j01) + dr.square(j11)) / float(self.camera.crop_size[1]))
-        visible = dr.norm(end_hit - take(self.target)) < VISIBLE_FOOTPRINTS * footprint
-        # Where the transported start is broken, try the position the chain had at t.
-        next_candidate = dr.select(anchored, anchor - scale * anchor_step, take(self.sample_t))
-        evaluations = take(self.evaluations) + 1
-        gives_up = dr.select(anchored, scale < MIN_SCALE, ~take(self.fresh)) | (converged & ~visible)
-        gives_up |= ~converged & (evaluations >= NEWTON_ITERATIONS)
-        kept = [dr.select(accept, new, take(old)) for new, old in zip(jacobian, self.jacobian)]
-        # Broyden's update serves the next step if it is short; a long step or a
-        # rejected one differences J afresh.
-        secant = accept & (_norm(self.camera.to_pixels(scale * anchor_step)) < BROYDEN_STEP_PX)
-        updates = [(self.anchor, anchor), (self.step, anchor_step), (self.scale, scale), (self.anchored, anchored),
-                   (self.c, dr.select(accept, c, take(self.c))), (self.c_norm, dr.select(accept, c_norm, take(self.c_norm))),
-                   (self.has_jacobian, secant), (self.candidate, next_candidate), (self.fresh, dr.zeros(mi.Bool, dr.width(chain))),
-                   (self.evaluations, evaluations),
-                   (self.done, converged | gives_up), (self.valid, converged & visible),
-                   (self.result, dr.select(converged, candidate - step, take(self.result))),
-                   *zip(self.jacobian, kept)]
-        dr.eval(*[value for _, value in updates])
-        for array, value in updates:
-            dr.scatter(array, value, chain)
+    def seeded(self, candidate: mi.Point2f, jacobian, where: mi.Bool, tolerance: float, budget) -> "_WalkState":
+        """Where `where`, start from `candidate` with a Jacobian known from a walk
+        that solved a neighbouring problem (Broyden corrects it), converging at steps
+        below `tolerance` pixels; `budget` evaluations everywhere."""
+        j00, j01, j10, j11 = (dr.select(where, new, old) for new, old in zip(jacobian, self.jacobian))
+        candidate = dr.select(where, candidate, self.candidate)
+        return dataclasses.replace(
+            self, candidate=candidate, anchor=mi.Point2f(candidate), j00=j00, j01=j01, j10=j10, j11=j11,
+            has_jacobian=self.has_jacobian | where, tolerance=dr.select(where, tolerance, self.tolerance),
+            budget=mi.UInt32(budget) + dr.zeros(mi.UInt32, dr.width(where)))
+
+
+def _solve_2x2(j00, j01, j10, j11, c: mi.Point2f) -> tuple[mi.Point2f, mi.Bool]:
+    """J^-1 c by Cramer's rule, and whether J is invertible."""
+    det = j00 * j11 - j01 * j10
+    ok = (det != 0) & dr.isfinite(det)
+    inv_det = dr.select(ok, dr.rcp(det), 0)
+    return mi.Point2f((j11 * c.x - j01 * c.y) * inv_det, (j00 * c.y - j10 * c.x) * inv_det), ok
+
+
+def _newton_iteration(scene, shapes, camera: PinholeCamera, problem: _WalkProblem, s: _WalkState) -> _WalkState:
+    """One damped Newton step of every walking lane.
+
+    C at the candidate; J from forward differences (two more chains, steps of
+    JACOBIAN_STEP_PX) where the lane has none, else Broyden's rank-one update of
+    the anchor's, J += (dC - J du) du^T / |du|^2. A candidate whose chain is intact
+    and whose |C| decreased becomes the anchor and the damping relaxes (x2, up to
+    the full step); otherwise the damping tightens from the same anchor (Dennis &
+    Schnabel's backtracking: the minimiser of the parabola through f(0),
+    f'(0) = -2 f(0) and f(scale) of f = |C|^2 / 2 along the Newton direction,
+    kept within [scale/10, scale/2]; a quarter of the step where the chain broke).
+    The next step keeps Broyden's J if it is shorter than BROYDEN_STEP_PX. A lane
+    converges when the Newton step at an accepted anchor is below its tolerance
+    (the step is applied) and the last segment really reaches x_k' (its hit on the
+    end shape lies within VISIBLE_FOOTPRINTS pixel footprints, from J's columns:
+    nothing in front); it gives up when damped below MIN_SCALE, when neither start
+    is intact, when x_k' is hidden, or when its budget of evaluations is spent."""
+    width, height = float(camera.crop_size[0]), float(camera.crop_size[1])
+    h = (JACOBIAN_STEP_PX / width, JACOBIAN_STEP_PX / height)
+    walking = ~s.done
+    u = s.candidate
+    c, intact, end_hit = problem.constraint(scene, shapes, camera, u, walking)
+    differenced = walking & ~s.has_jacobian
+    c_x, intact_x, _ = problem.constraint(scene, shapes, camera, u + mi.Point2f(h[0], 0), differenced)
+    c_y, intact_y, _ = problem.constraint(scene, shapes, camera, u + mi.Point2f(0, h[1]), differenced)
+    intact &= s.has_jacobian | (intact_x & intact_y)
+    du, dc = u - s.anchor, c - s.c
+    j00, j01, j10, j11 = s.jacobian
+    r = mi.Point2f(dc.x - (j00 * du.x + j01 * du.y), dc.y - (j10 * du.x + j11 * du.y))
+    weight = dr.select(~s.fresh & (dr.squared_norm(du) > 0), dr.rcp(dr.squared_norm(du)), 0)
+    broyden = (j00 + r.x * du.x * weight, j01 + r.x * du.y * weight, j10 + r.y * du.x * weight, j11 + r.y * du.y * weight)
+    finite = ((c_x.x - c.x) / h[0], (c_y.x - c.x) / h[1], (c_x.y - c.y) / h[0], (c_y.y - c.y) / h[1])
+    jacobian = [dr.select(s.has_jacobian, b, f) for b, f in zip(broyden, finite)]
+    step, invertible = _solve_2x2(*jacobian, c)
+    c_norm = dr.norm(c)
+    accept = walking & intact & invertible & (c_norm < s.c_norm)
+
+    tried, f0, f1 = s.scale, 0.5 * dr.square(s.c_norm), 0.5 * dr.square(c_norm)
+    parabola = f0 * dr.square(tried) / dr.maximum(f1 - f0 + 2 * f0 * tried, 1e-30)
+    shrunk = dr.select(intact & dr.isfinite(f0), dr.clip(parabola, 0.1 * tried, 0.5 * tried), 0.25 * tried)
+    scale = dr.select(accept, dr.minimum(2 * tried, 1.0), shrunk)
+    anchor, anchor_step = dr.select(accept, u, s.anchor), dr.select(accept, step, s.step)
+    anchored = s.anchored | accept
+    pixels = lambda v: _norm(mi.Point2f(v.x * width, v.y * height))  # noqa: E731
+
+    converged = accept & (pixels(step) < s.tolerance)
+    footprint = dr.maximum(dr.sqrt(dr.square(jacobian[0]) + dr.square(jacobian[2])) / width,
+                           dr.sqrt(dr.square(jacobian[1]) + dr.square(jacobian[3])) / height)
+    visible = dr.norm(end_hit - problem.target) < VISIBLE_FOOTPRINTS * footprint
+    evaluations = s.evaluations + 1
+    # Where the transported start is broken, try the position the chain had at t.
+    gives_up = dr.select(anchored, scale < MIN_SCALE, ~s.fresh) | (converged & ~visible)
+    gives_up |= ~converged & (evaluations >= s.budget)
+    kept = [dr.select(accept, new, old) for new, old in zip(jacobian, s.jacobian)]
+    next_state = _WalkState(
+        candidate=dr.select(anchored, anchor - scale * anchor_step, problem.sample_t), anchor=anchor,
+        c=dr.select(accept, c, s.c), c_norm=dr.select(accept, c_norm, s.c_norm), j00=kept[0], j01=kept[1],
+        j10=kept[2], j11=kept[3], has_jacobian=accept & (pixels(scale * anchor_step) < BROYDEN_STEP_PX),
+        step=anchor_step, scale=scale, anchored=anchored, fresh=mi.Bool(False) | dr.zeros(mi.Bool, dr.width(u)),
+        evaluations=evaluations, budget=s.budget, tolerance=s.tolerance, done=converged | gives_up,
+        valid=converged & visible, result=dr.select(converged, u - step, s.result))
+    return _WalkState(*[dr.select(walking, new, old) for new, old in zip(next_state.fields(), s.fields())])
+
+
+def _walk(scene, shapes, camera: PinholeCamera, problem: _WalkProblem, state: _WalkState) -> _WalkState:
+    """Newton iterations until every lane is done: a Dr.Jit symbolic loop, so the
+    iteration is traced once and runs as one kernel, each lane for as many
+    iterations as it needs."""
+    if problem.chains.size == 0:
+        return state
+    final = dr.while_loop(
+        state.fields(), lambda *fields: ~_WalkState(*fields).done,
+        lambda *fields: _newton_iteration(scene, shapes, camera, problem, _WalkState(*fields)).fields(),
+        label="manifold walk")
+    state = _WalkState(*final)
+    dr.eval(state.fields())
+    return state
 
 
 def specular_motion(
     scene, shapes: ShapeTable, samples: PrimarySamples, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera,
-    opposite: _Walk | None = None,
-) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], _Walk | None]:
+    opposite: _WalkState | None = None,
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], _WalkState | None]:
     """Path-space motion of every chain to the neighbour frame (the manifold walk of
-    the module docstring), per kind: {"R": (motion, valid), "T": ...}, and the walk,
-    to seed the walk to the other neighbour (`opposite`). The scene must be set to
-    the neighbour frame.
+    the module docstring), per kind: {"R": (motion, valid), "T": ...}, and the final
+    walk state, to seed the walk to the other neighbour (`opposite`). The scene must
+    be set to the neighbour frame.
 
-    Each iteration is one trace of the chains still walking (`_Walk.iterate`);
-    converged and abandoned chains leave the walk. One chain per block of pixels and
-    chain signature walks (`SpecularChains.representatives`); the block's other
-    chains through the same shapes then start from its solution, which they
-    mostly verify in one Newton step (occlusion can differ within a block). Where `opposite` converged, a chain starts from the mirrored
-    solution (for motion smooth in time the image moves back as far as it moves on)
-    with that walk's Jacobian."""
+    One chain per block of pixels and chain signature walks first
+    (`SpecularChains.representatives`); the block's other chains through the same
+    shapes then start from its solution, shifted by their offset from it, with its
+    Jacobian: they start within the change of the motion across the block of the
+    solution, so a Newton step below JOINED_STEP_PX leaves an error of the order of
+    its square or of the Jacobian's error times it (hundredths of a pixel), and that
+    step also verifies each of them (the chain and occlusion can differ within a
+    block). They get JOINED_EVALUATIONS evaluations, or the full budget where their
+    leader failed. Where the `opposite` walk converged, a chain starts from the
+    mirrored solution (for motion smooth in time the image moves back as far as it
+    moves on) with that walk's Jacobian."""
     pixel = dr.gather(mi.UInt32, samples.pixel, chains.lane)
     if chains.size == 0:
         empty = samples.per_pixel(dr.zeros(mi.Point2f, 0), mi.Bool(False), pixel)
         return {"R": empty, "T": empty}, None
     sample_t = dr.gather(mi.Point2f, samples.sample, chains.lane)
-    walk = _Walk(chains, motion, camera, sample_t)
-    everything = dr.arange(mi.UInt32, chains.size)
+    problem = _WalkProblem.build(chains, motion, sample_t)
+    state = _WalkState.start(problem, motion, camera)
     if opposite is not None:
-        walk.seed(everything, 2 * sample_t - opposite.result, opposite.jacobian, opposite.valid)
+        state = state.seeded(2 * sample_t - opposite.result, opposite.jacobian, opposite.valid, CONVERGED_PX,
+                             NEWTON_ITERATIONS)
+    everything = dr.arange(mi.UInt32, chains.size)
     first = chains.representatives(samples.width, samples.height, samples.spp)
-    walking = dr.compress(first == everything)
-    for _ in range(NEWTON_ITERATIONS):
-        walk.iterate(scene, shapes, walking)
-        walking = dr.gather(mi.UInt32, walking, dr.compress(~dr.gather(mi.Bool, walk.done, walking)))
-        if dr.width(walking) == 0:
-            break
-    # The other chains of a block start from their leader's solution, shifted by their
-    # offset from it, with its Jacobian: they start within the change of the motion
-    # across the block of the solution, so a Newton step below JOINED_STEP_PX leaves
-    # an error of the order of its square or of the Jacobian's error times it
-    # (hundredths of a pixel). That step also verifies each of them (the chain and
-    # occlusion can differ within a block). Where the leader failed they start on
-    # their own. Either way they get JOINED_EVALUATIONS evaluations.
+    leaders = dr.compress(first == everything)
+    state.update(leaders, _walk(scene, shapes, camera, problem.subset(leaders), state.subset(leaders)))
     dependents = dr.compress(first != everything)
     if dr.width(dependents):
-        leader = dr.gather(mi.UInt32, first, dependents)
-        take = lambda array: dr.gather(type(array), array, leader)  # noqa: E731
-        shifted = dr.gather(mi.Point2f, sample_t, dependents) + take(walk.result) - take(sample_t)
-        walk.seed(dependents, shifted, [take(j) for j in walk.jacobian], take(walk.valid), JOINED_STEP_PX,
-                  budget=JOINED_EVALUATIONS)
-        walking = dependents
-        for _ in range(JOINED_EVALUATIONS):
-            walk.iterate(scene, shapes, walking)
-            walking = dr.gather(mi.UInt32, walking, dr.compress(~dr.gather(mi.Bool, walk.done, walking)))
-            if dr.width(walking) == 0:
-                break
-    motion_px = camera.to_pixels(walk.result - sample_t)
+        leader = state.subset(dr.gather(mi.UInt32, first, dependents))
+        own = state.subset(dependents)
+        shifted = problem.subset(dependents).sample_t + leader.result - dr.gather(mi.Point2f, sample_t, dr.gather(
+            mi.UInt32, first, dependents))
+        own = own.seeded(shifted, leader.jacobian, leader.valid, JOINED_STEP_PX,
+                         dr.select(leader.valid, JOINED_EVALUATIONS, NEWTON_ITERATIONS))
+        state.update(dependents, _walk(scene, shapes, camera, problem.subset(dependents), own))
+    motion_px = camera.to_pixels(state.result - sample_t)
     return {
-        "R": samples.per_pixel(motion_px, walk.valid & chains.reflection, pixel),
-        "T": samples.per_pixel(motion_px, walk.valid & ~chains.reflection, pixel),
-    }, walk
+        "R": samples.per_pixel(motion_px, state.valid & chains.reflection, pixel),
+        "T": samples.per_pixel(motion_px, state.valid & ~chains.reflection, pixel),
+    }, state
 
 
 # ---------------------------------------------------------------------------- the layers

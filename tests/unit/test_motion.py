@@ -346,12 +346,12 @@ def _reflections_at_t(loaded, animation, t):
     return xs, ys, ends, end_ids, signature
 
 
-def _seen_through_mirror(loaded, animation, t, raster, targets):
-    """Whether the chain through raster positions at frame t ends at `targets`
-    (nothing occludes the mirrored point)."""
+def _seen_through_mirror(loaded, animation, t, raster, targets, target_ids, within=1e-2):
+    """Whether the chain through raster positions at frame t ends on the targets'
+    shapes within `within` of them (nothing occludes the mirrored point)."""
     loaded.set_frame(animation, t)
-    ends, _, signature = _trace_chains(loaded.scene, raster[:, 0], raster[:, 1], "R", {"mirror"})
-    return (signature != "") & (np.linalg.norm(ends - targets, axis=1) < 1e-2)
+    ends, end_ids, signature = _trace_chains(loaded.scene, raster[:, 0], raster[:, 1], "R", {"mirror"})
+    return (signature != "") & (end_ids == target_ids) & (np.linalg.norm(ends - targets, axis=1) < within)
 
 
 def test_plane_mirror_motion_is_the_motion_of_the_mirrored_point(tmp_path):
@@ -373,8 +373,13 @@ def test_plane_mirror_motion_is_the_motion_of_the_mirrored_point(tmp_path):
             pick = chain & (end_ids == shape_id)
             moved[pick] = _move(loaded, animation, shape_id, t, neighbour, ends[pick])
         image, inside_by = _mirrored_image(loaded, animation, neighbour, moved)
-        unoccluded = _seen_through_mirror(loaded, animation, neighbour, image, moved)
+        unoccluded = _seen_through_mirror(loaded, animation, neighbour, image, moved, end_ids)
         seen = (inside_by > 0.02) & unoccluded
+        # Hidden across the whole pixel (the layer's samples are jittered in it): half
+        # a pixel away from the mirrored position the end shape is not seen either.
+        hidden = ~unoccluded
+        for offset in ((0.5, 0), (-0.5, 0), (0, 0.5), (0, -0.5)):
+            hidden &= ~_seen_through_mirror(loaded, animation, neighbour, image + offset, moved, end_ids, within=np.inf)
         loaded.set_frame(animation, t)
         expected = image - np.c_[xs, ys]
         got, valid = _flat(layers[f"reflection.{name}"]), _flat(layers[f"reflection.{name}_valid"])[:, 0]
@@ -388,7 +393,7 @@ def test_plane_mirror_motion_is_the_motion_of_the_mirrored_point(tmp_path):
         assert np.percentile(error, 95) < 0.3, name
         # Where the mirrored point is outside the mirror or hidden at the neighbour
         # frame, nothing valid may be claimed.
-        gone = chain & mirror_interior & end_interior & ((inside_by < -0.02) | ((inside_by > 0.02) & ~unoccluded))
+        gone = chain & mirror_interior & end_interior & ((inside_by < -0.02) | ((inside_by > 0.02) & hidden))
         assert gone.sum() > 5 and not (valid[gone] > 0.5).any(), name
         box = compare & (end_ids == "box")
         assert box.sum() > 10 and np.median(np.linalg.norm(got[box] - expected[box], axis=1)) < 0.05
