@@ -79,7 +79,7 @@ NEWTON_ITERATIONS = 8
 BROYDEN_STEP_PX = 1.0
 JOINED_STEP_PX = 0.25
 # Chains of a block of LEADER_BLOCK x LEADER_BLOCK pixels start from one walk's solution.
-LEADER_BLOCK = 1
+LEADER_BLOCK = 2
 JOINED_EVALUATIONS = 3
 MIN_SCALE = 1.0 / 64
 VISIBLE_FOOTPRINTS = 2.0
@@ -309,16 +309,21 @@ class PrimarySamples:
         dr.eval(sample, ray, si, slot)
         return cls(width, height, spp, sample, pixel, ray, si, slot)
 
-    def per_pixel(self, value: mi.Point2f, valid: mi.Bool, pixel: mi.UInt32 | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def per_pixel(self, value: mi.Point2f, valid: mi.Bool, lane: mi.UInt32 | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Mean of `value` over each pixel's valid samples, (H,W,2), and the valid
-        fraction, (H,W,1). `pixel` names the lanes' pixels when they are a subset."""
-        pixels = self.width * self.height
-        pixel = self.pixel if pixel is None else pixel
+        fraction, (H,W,1). `lane` names the samples the values belong to when they
+        are a subset (the others are invalid)."""
         weight = dr.select(valid, 1.0, 0.0)
-        sums = [dr.zeros(mi.Float, pixels) for _ in range(3)]
-        for buffer, v in zip(sums, (value.x * weight, value.y * weight, weight)):
-            dr.scatter_reduce(dr.ReduceOp.Add, buffer, v, pixel)
-        sx, sy, count = (b.numpy() for b in sums)
+        channels = [value.x * weight, value.y * weight, weight]
+        if lane is not None:
+            full = [dr.zeros(mi.Float, dr.width(self.pixel)) for _ in channels]
+            for target, channel in zip(full, channels):
+                dr.scatter(target, channel, lane, valid)  # a sample can have chains of both kinds
+            channels = full
+        # A pixel's samples are adjacent lanes: a block sum, no atomics.
+        sums = [dr.block_sum(channel, self.spp) for channel in channels]
+        dr.eval(sums)
+        sx, sy, count = (np.asarray(v.numpy(), dtype=np.float64) for v in sums)
         mean = np.where(count[:, None] > 0, np.stack([sx, sy], -1) / np.maximum(count, 1)[:, None], 0.0)
         shape = (self.height, self.width)
         return mean.reshape(*shape, 2).astype(np.float32), (count / self.spp).reshape(*shape, 1).astype(np.float32)
@@ -728,9 +733,8 @@ def specular_motion(
     leader failed. Where the `opposite` walk converged, a chain starts from the
     mirrored solution (for motion smooth in time the image moves back as far as it
     moves on) with that walk's Jacobian."""
-    pixel = dr.gather(mi.UInt32, samples.pixel, chains.lane)
     if chains.size == 0:
-        empty = samples.per_pixel(dr.zeros(mi.Point2f, 0), mi.Bool(False), pixel)
+        empty = samples.per_pixel(dr.zeros(mi.Point2f, 1), mi.Bool(False), dr.zeros(mi.UInt32, 1))
         return {"R": empty, "T": empty}, None
     sample_t = dr.gather(mi.Point2f, samples.sample, chains.lane)
     problem = _WalkProblem.build(chains, motion, sample_t)
@@ -753,8 +757,8 @@ def specular_motion(
         state.update(dependents, _walk(scene, shapes, camera, problem.subset(dependents), own))
     motion_px = camera.to_pixels(state.result - sample_t)
     return {
-        "R": samples.per_pixel(motion_px, state.valid & chains.reflection, pixel),
-        "T": samples.per_pixel(motion_px, state.valid & ~chains.reflection, pixel),
+        "R": samples.per_pixel(motion_px, state.valid & chains.reflection, chains.lane),
+        "T": samples.per_pixel(motion_px, state.valid & ~chains.reflection, chains.lane),
     }, state
 
 
