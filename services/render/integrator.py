@@ -102,6 +102,11 @@ class FSMIntegrator(mi.SamplingIntegrator):
             self.configure(RenderPlan.for_scene(scene))
         return self.plan
 
+    def _loop_constants(self, scene) -> tuple[int, int, int, bool, bool]:
+        plan = self._plan_for(scene)
+        return (plan.automaton.start, len(plan.components), plan.lobes.lobes,
+                plan.lobes.several_smooth_lobes, bool(plan.diffuse_components))
+
     def aov_names(self):
         if self.plan is None:
             return []
@@ -114,12 +119,9 @@ class FSMIntegrator(mi.SamplingIntegrator):
 
     @dr.syntax
     def sample(self, scene, sampler, ray, medium=None, active=True):
-        plan = self._plan_for(scene)
+        # Plain values only: Dr.Jit would take a dataclass read in the loop for loop state
+        start, n_components, n_lobes, split_nee_by_lobe, want_primary_albedo = self._loop_constants(scene)
         transition, emit, lobe_symbol, lobe_has_diffuse, smooth_symbol = self._tables
-        n_lobes = plan.lobes.lobes
-        split_nee_by_lobe = plan.lobes.several_smooth_lobes
-        n_components = len(plan.components)
-        want_primary_albedo = bool(plan.diffuse_components)
         bsdf_ctx = mi.BSDFContext()
 
         # --------------------- Configure loop state ----------------------
@@ -128,8 +130,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
         β = mi.Spectrum(1)
         η = mi.Float(1)
         active = mi.Bool(active)
-        state = mi.UInt32(plan.automaton.start)      # automaton state after E
-        del plan  # Dr.Jit would treat it as loop state
+        state = mi.UInt32(start)                     # automaton state after E
         L_c = [mi.Spectrum(0) for _ in range(n_components)]  # radiance per component
 
         # Previous vertex, for MIS of emitters hit by BSDF sampling
