@@ -26,6 +26,7 @@ import numpy as np
 from services.mitsuba_env import mitsuba
 from services.render.lobes import NULL, LobeTable
 from services.render.lpe import ComponentAutomaton, compile_components
+from services.store.exr import channel_letters
 
 mi = mitsuba()
 
@@ -110,8 +111,6 @@ class FSMIntegrator(mi.SamplingIntegrator):
     def aov_names(self):
         if self.plan is None:
             return []
-        from services.store.exr import channel_letters
-
         return [f"{layer}.{letter}" for layer, n in self.plan.aov_layers() for letter in channel_letters(layer, n)]
 
     def to_string(self):
