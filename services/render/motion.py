@@ -8,55 +8,70 @@ any other layer: the motion is the mean over the samples whose motion is valid, 
 
 Primary-hit motion (diffuse components, emission). The primary hit x of each sample
 at frame t moves with its object, x' = M_s(t+1) M_s(t)^-1 x, M_s being the transform
-the animation applies to shape s as loaded (rigid or affine: exact), and is projected
-through the camera of frame t+1 (`PinholeCamera`, the sensor's own projection). A
-sample that sees no surface sees the environment: its direction is projected from the
-new camera. The shape of each hit comes from the Dr.Jit instance id its `ShapePtr`
-holds, mapped to the order of `scene.shapes()` through a small table, and selects the
-shape's delta transform by a gather: no per-pixel Python.
+the animation applies to shape s as loaded (`LoadedScene.object_transform`; the
+loader moves meshes by rewriting their vertices with it, so rigid and affine motion
+is exact), and is projected through the camera of frame t+1 (`PinholeCamera`, the
+sensor's own projection). A sample that sees no surface sees the environment: its
+direction is projected from the new camera. The shape of each hit comes from the
+Dr.Jit instance id its `ShapePtr` holds, mapped to the order of `scene.shapes()` by a
+small table, and selects the shape's delta transform by a gather: no per-pixel Python.
+Occlusion at t+1 is not tested here (the filter's weights handle disocclusion).
 
 Path-space motion (reflection R, transmission T). At frame t each sample follows the
-lobe of its kind (always reflect for R, always refract for T) from the eye through
-the specular vertices x_1 ... x_{k-1} to the first non-specular vertex x_k: a vertex
-whose BSDF has a D lobe (services/render/lobes.py, the integrator's classification),
-except the first, which only needs a lobe of the kind (a coated surface reflects
-first). A chain that escapes, meets a surface without a lobe of its kind, is totally
-internally reflected or is longer than `MAX_SPECULAR_VERTICES` has no motion.
+lobe of its kind (always reflect for R, always refract for T, about the shading
+normal) from the eye through the specular vertices x_1 ... x_{k-1} to the first
+non-specular vertex x_k: a vertex whose BSDF has a D lobe (services/render/lobes.py,
+the integrator's classification), except the first, which only needs a lobe of the
+kind (a coated surface reflects first). A chain that escapes, meets a surface without
+a lobe of its kind, is totally internally reflected or is longer than
+`MAX_SPECULAR_VERTICES` has no motion (valid 0).
 
-At frame t+1 the walk looks for the chain through the same sequence of shapes that
-connects the new camera to the moved end vertex x_k' (moved with its object; the
-specular surfaces are where the scene at t+1 puts them). A specular chain is a
-function of the image position u of its first vertex: tracing from the camera
-through u and obeying the law of reflection (half-vector = shading normal) or Snell's
-law at every specular vertex gives the end point y(u) on the end shape. The manifold
-walk solves
+At the neighbour frame the walk looks for the chain through the same shapes that
+connects the new camera to x_k' (x_k moved with its object; the specular surfaces
+are where the scene at t+1 puts them). A specular chain is a function of the image
+position u of its first vertex: tracing from the camera through u, obeying the law of
+reflection (half-vector = shading normal) or Snell's law at each specular vertex,
+gives the last segment. The manifold walk solves
 
-    C(u) = P' (y(u) - x_k') = 0,
+    C(u) = P (q(u) - x_k') = 0,
 
-P' projecting onto the tangent plane of x_k' (two equations, two unknowns), by Newton
-steps u <- u - J^-1 C(u), with J = dC/du from forward differences of the re-traced
-chain (steps of `JACOBIAN_STEP_PX`). This is manifold exploration (Jakob & Marschner
-2012) in the parameterisation by the first vertex: every iterate is a path that
-satisfies all specular constraints exactly, so Newton moves along the specular
+q(u) being where the last segment crosses the plane through x_k' normal to the
+chain's last segment at t (transported), P the projection onto that plane: two
+equations, two unknowns, defined and smooth even where the segment meets another
+surface first. Newton steps u <- u - s J^-1 C(u) with J = dC/du from forward
+differences of the re-traced chain (steps of JACOBIAN_STEP_PX), then Broyden's
+rank-one updates while the steps stay short. This is manifold exploration (Jakob &
+Marschner 2012) in the parameterisation by the first vertex: every iterate is a path
+that satisfies all specular constraints exactly, so Newton moves along the specular
 manifold only, and the constraint Jacobian of Mitsuba 0.5's `SpecularManifold` (the
 block-tridiagonal system on the vertices' positions and normal derivatives) is what
-the chain rule through the re-trace computes. Chains of any length (a glass ball: two
-refractions) and curved surfaces (spheres, meshes with interpolated normals) are
-therefore one case. The walk starts from the chain of frame t transported to t+1: the
-first vertex moved with its object and projected through the new camera. A step whose
-re-traced chain changes its shape sequence is halved back toward the last good iterate.
+the chain rule through the re-trace computes; chains of any length (a glass ball:
+two refractions) and curved surfaces (spheres, meshes with interpolated normals) are
+one case. The damping s backtracks (`_newton_iteration`) where a step breaks the
+chain or does not reduce |C|, as Jakob's walk shrinks its step on failure.
 
-A sample's motion is valid only if, at the last iteration, the chain (and both of its
-difference neighbours) still meets the same shapes and ends on the end shape, and the
-Newton step is below `CONVERGED_PX` pixels (J^-1 C is the remaining error in the
-image): no solution (the object left the mirror), a changed chain or an occluded end
-vertex give valid 0, not a wrong vector. Only the samples with a chain of the kind
-take part (lanes compressed with `dr.compress`), a fixed number of iterations, masks
-per lane.
+The walk starts from the chain of frame t transported: its first vertex moved with its
+object and projected through the new camera. The walk to t-1 starts, where the walk
+to t+1 converged, from the mirrored solution (motion smooth in time moves back as far
+as it moves on) with that walk's Jacobian. One chain per block of LEADER_BLOCK^2
+pixels and chain signature walks; the block's other chains through the same shapes
+start from its solution, shifted by their offset, and mostly verify it in one step.
+
+Validity: a chain's motion is valid only if it converged (Newton step below its
+tolerance at an accepted iterate whose chain, and both difference neighbours, met the
+same shapes) and its last segment's first hit is on the end shape within
+VISIBLE_FOOTPRINTS pixel footprints of x_k'. No solution (the object left the
+mirror), a changed chain, an occluded end vertex, or a walk out of its budget give
+valid 0, not a wrong vector.
+
+Cost: the chains are Dr.Jit symbolic loops (`scene.ray_intersect` is traced once: it
+dispatches over every shape of the scene) and the whole walk is one symbolic loop per
+phase, each lane iterating as long as it needs: a few kernels per frame, all pixels
+at once, on the render's variant.
 
 Scene state: the walk re-traces the scene at t+1 and t-1, so `motion_layers` sets the
 scene to those frames and, before it returns, back to frame t. Primary-hit motion
-alone needs no scene update (only transforms and cameras).
+alone needs no scene update besides frame t itself.
 """
 from __future__ import annotations
 
@@ -89,7 +104,6 @@ CONVERGED_PX = 0.05
 KINDS = ("R", "T")
 # The walk needs positions and shading normals, not texture coordinates or their partials.
 RETRACE_FLAGS = mi.RayFlags.Minimal | mi.RayFlags.ShadingFrame
-MOTION_SUFFIXES = (".motion", ".motion_valid", ".motion_prev", ".motion_prev_valid")
 
 
 def _opaque(value: float) -> mi.Float:
@@ -196,7 +210,6 @@ class ShapeTable:
                               its T lobe, 1 where it has none
     """
 
-    count: int
     slot_of_registry_id: mi.UInt32
     lobe_of_kind: mi.Bool
     diffuse: mi.Bool
@@ -218,7 +231,6 @@ class ShapeTable:
             params = mi.traverse(bsdf) if bsdf is not None else {}
             eta.append(float(np.asarray(params["eta"]).ravel()[0]) if "T" in symbols and "eta" in params else 1.0)
         return cls(
-            count=len(shapes),
             slot_of_registry_id=mi.UInt32(lut),
             lobe_of_kind=mi.Bool(np.array(lobe_of_kind, dtype=bool)),
             diffuse=mi.Bool(np.array(diffuse, dtype=bool)),
@@ -235,34 +247,29 @@ class ShapeTable:
 
 class ShapeMotion:
     """Each shape's delta transform from frame t to a neighbour, as one flat table
-    gathered by slot: 12 floats of the affine map x' = A x + b, then 9 of A^-T for the
-    normals. Slot 0 (no shape) is the identity."""
+    gathered by slot: the 12 floats of the affine map x' = A x + b. Slot 0 (no
+    shape) is the identity."""
 
-    STRIDE = 21
+    STRIDE = 12
 
     def __init__(self, deltas: np.ndarray):
         deltas = np.asarray(deltas, dtype=np.float64).reshape(-1, 4, 4)
-        rows = [np.concatenate([np.eye(4)[:3].ravel(), np.eye(3).ravel()])]
         for delta in deltas:
             if not np.allclose(delta[3], [0, 0, 0, 1]):
                 raise ValueError(f"object transforms must be affine; got a projective last row {delta[3]}")
-            rows.append(np.concatenate([delta[:3].ravel(), np.linalg.inv(delta[:3, :3]).T.ravel()]))
-        self.table = mi.Float(np.concatenate(rows).astype(np.float32))
+        rows = np.concatenate([np.eye(4)[None, :3], deltas[:, :3]]).reshape(-1)
+        self.table = mi.Float(rows.astype(np.float32))
 
-    def _row(self, slot, start, count, active):
-        return [dr.gather(mi.Float, self.table, slot * self.STRIDE + start + k, active) for k in range(count)]
+    def _affine(self, slot, active):
+        return [dr.gather(mi.Float, self.table, slot * self.STRIDE + k, active) for k in range(self.STRIDE)]
 
     def move_points(self, slot: mi.UInt32, p: mi.Point3f, active=True) -> mi.Point3f:
-        a = self._row(slot, 0, 12, active)
+        a = self._affine(slot, active)
         return mi.Point3f(*[a[4 * r] * p.x + a[4 * r + 1] * p.y + a[4 * r + 2] * p.z + a[4 * r + 3] for r in range(3)])
 
     def move_directions(self, slot: mi.UInt32, v: mi.Vector3f, active=True) -> mi.Vector3f:
-        a = self._row(slot, 0, 12, active)
+        a = self._affine(slot, active)
         return dr.normalize(mi.Vector3f(*[a[4 * r] * v.x + a[4 * r + 1] * v.y + a[4 * r + 2] * v.z for r in range(3)]))
-
-    def move_normals(self, slot: mi.UInt32, n: mi.Normal3f, active=True) -> mi.Normal3f:
-        a = self._row(slot, 12, 9, active)
-        return dr.normalize(mi.Normal3f(*[a[3 * r] * n.x + a[3 * r + 1] * n.y + a[3 * r + 2] * n.z for r in range(3)]))
 
 
 def shape_deltas(loaded, animation, t_from: int, t_to: int) -> np.ndarray:
@@ -426,8 +433,9 @@ class SpecularChains:
         reflection = mi.Bool(np.concatenate([np.full(starts[k].size, k == "R") for k in kinds]))
         size = dr.width(lane)
         if size == 0:
-            return cls(lane, reflection, *[dr.zeros(t, 0) for t in (mi.UInt32,)], [], *[
-                dr.zeros(t, 0) for t in (mi.UInt32, mi.Point3f, mi.Vector3f, mi.UInt32, mi.Point3f)])
+            none = lambda kind: dr.zeros(kind, 0)  # noqa: E731
+            return cls(lane, reflection, none(mi.UInt32), [], none(mi.UInt32), none(mi.Point3f), none(mi.Vector3f),
+                       none(mi.UInt32), none(mi.Point3f))
         kind_lobe = dr.select(reflection, 0, 1)  # has_kind(): R, else T
         index = dr.arange(mi.UInt32, size)
         visited = dr.zeros(mi.UInt32, size * MAX_SPECULAR_VERTICES)  # slot of each specular vertex
@@ -748,12 +756,11 @@ def specular_motion(
     state.update(leaders, _walk(scene, shapes, camera, problem.subset(leaders), state.subset(leaders)))
     dependents = dr.compress(first != everything)
     if dr.width(dependents):
-        leader = state.subset(dr.gather(mi.UInt32, first, dependents))
-        own = state.subset(dependents)
-        shifted = problem.subset(dependents).sample_t + leader.result - dr.gather(mi.Point2f, sample_t, dr.gather(
-            mi.UInt32, first, dependents))
-        own = own.seeded(shifted, leader.jacobian, leader.valid, JOINED_STEP_PX,
-                         dr.select(leader.valid, JOINED_EVALUATIONS, NEWTON_ITERATIONS))
+        led_by = dr.gather(mi.UInt32, first, dependents)
+        leader = state.subset(led_by)
+        shifted = dr.gather(mi.Point2f, sample_t, dependents) + leader.result - dr.gather(mi.Point2f, sample_t, led_by)
+        own = state.subset(dependents).seeded(shifted, leader.jacobian, leader.valid, JOINED_STEP_PX,
+                                              dr.select(leader.valid, JOINED_EVALUATIONS, NEWTON_ITERATIONS))
         state.update(dependents, _walk(scene, shapes, camera, problem.subset(dependents), own))
     motion_px = camera.to_pixels(state.result - sample_t)
     return {
@@ -791,8 +798,10 @@ def motion_layers(
 
     `frames` is the job's frame range (or its count, frames 0..n-1): the neighbours
     outside it have zero motion and valid 0; a single-frame job has no motion layers.
-    The scene is left set to frame t. `timings`, if given, receives seconds per part:
-    `primary_s`, `specular_s` (the walk, including its scene updates), `total_s`."""
+    The scene is left set to frame t. `timings`, if given, receives wall seconds per
+    part (for `pathfarm bench render`): `primary_s` (the primary samples and their
+    motion), `specular_s` (recording the chains, the walks and the scene updates they
+    need), `total_s`."""
     started = time.perf_counter()
     frames = _frame_range(frames)
     if t not in frames:
@@ -804,16 +813,21 @@ def motion_layers(
     if len(frames) == 1 or not (primary_names or specular_components):
         return {}
 
+    clock = time.perf_counter()
     loaded.set_frame(animation, t)
     scene = loaded.scene
     sensor = scene.sensors()[0]
     shapes = ShapeTable.build(scene)
     samples = PrimarySamples.trace(scene, shapes, spp, seed)
-    chains = SpecularChains.record(scene, shapes, samples, specular_components.values()) if specular_components else None
+    spent = {"primary_s": time.perf_counter() - clock, "specular_s": 0.0}
+    chains = None
+    if specular_components:
+        clock = time.perf_counter()
+        chains = SpecularChains.record(scene, shapes, samples, specular_components.values())
+        spent["specular_s"] += time.perf_counter() - clock
     layers: dict[str, np.ndarray] = {}
     zero_motion = np.zeros((samples.height, samples.width, 2), np.float32)
     zero_valid = np.zeros((samples.height, samples.width, 1), np.float32)
-    spent = {"primary_s": 0.0, "specular_s": 0.0}
     scene_moved, last_walk = False, None
     for neighbour, motion_name, valid_name in ((t + 1, ".motion", ".motion_valid"), (t - 1, ".motion_prev", ".motion_prev_valid")):
         if neighbour not in frames:
