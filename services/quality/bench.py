@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 import statistics
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
 
@@ -78,13 +78,26 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15) -> Benchma
                  "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
                  "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
                  "valid_fraction": float(result.forward_valid.mean())})
+    # DIS stopping at 1/4 resolution: faster, but blind to small moving objects
+    # (FlowParams.dis_finest_scale); measured so the trade is visible.
+    coarse = replace(params, dis_finest_scale=2)
+    texture = cases[next(iter(cases))]
+    frames = (texture.frame(0), texture.frame(1))
+    timing, result = timed(lambda: flow_between(*frames, params=coarse), repeats)
+    rows.append({"pair": "first pair, DIS finest scale 2", "ms_per_pair": 1e3 * timing["best_s"],
+                 "median_ms": 1e3 * timing["median_s"], "cpu_ms": 1e3 * timing["cpu_s"],
+                 "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
+                 "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
+                 "valid_fraction": float(result.forward_valid.mean())})
     first = rows[0]
     met = {"time": first["ms_per_pair"] < FLOW_TARGET_MS,
            "epe": max(first["epe_fwd_px"], first["epe_bwd_px"]) < FLOW_TARGET_EPE}
     notes = (f"{size}x{size}, a pair = forward + backward flow + both occlusion masks + the grey conversion; "
              f"best of {repeats} warm runs (median and CPU beside it); load average at start {load}.\n"
              f"Targets: < {FLOW_TARGET_MS:g} ms per pair ({'met' if met['time'] else 'NOT met'}), "
-             f"EPE < {FLOW_TARGET_EPE:g} px ({'met' if met['epe'] else 'NOT met'}) on the first pair.")
+             f"EPE < {FLOW_TARGET_EPE:g} px ({'met' if met['epe'] else 'NOT met'}) on the first pair. The default "
+             f"stops DIS at 1/2 resolution (dis_finest_scale=1): at 1/4 (last row) it is faster but a 30x36 px "
+             f"square moving 6 px came out 0.6 px slow instead of 0.07 px.")
     result_json = {"size": size, "repeats": repeats, "load_average": load, "params": asdict(params),
                    "targets": {"ms_per_pair": FLOW_TARGET_MS, "epe_px": FLOW_TARGET_EPE}, "met": met, "rows": rows}
     return write_benchmark(out, "flow", result_json, rows, "Flow: time per pair and endpoint error", notes=notes)

@@ -18,7 +18,7 @@ def test_flow_benchmark_writes_times_and_endpoint_errors(tmp_path):
     assert first["ms_per_pair"] > 0 and first["cpu_ms"] > 0
     assert first["epe_fwd_px"] < 0.1 and first["epe_bwd_px"] < 0.1
     assert data["met"]["epe"] is True
-    assert len(data["rows"]) == 3
+    assert len(data["rows"]) == 4
 
 
 def test_filter_benchmark_compares_against_oidn(tmp_path):
