@@ -254,3 +254,17 @@ def test_missing_inputs_are_named(tmp_path):
         filter_frame(layout, spec, 1)
     with pytest.raises(ValueError, match="outside"):
         filter_frame(layout, spec, 5)
+
+
+def test_same_inputs_give_the_same_pixels(tmp_path):
+    scene = SyntheticScene(40, 56)
+    layout, spec = _job(tmp_path, scene, 3, spp=4)
+    first_flow, _ = read_exr(layout.flow(0))
+    first, _ = read_exr(filter_frame(layout, spec, 1))
+    flow_pair(layout, 0)
+    again_flow, _ = read_exr(layout.flow(0))
+    again, _ = read_exr(filter_frame(layout, spec, 1))
+    for name in first:
+        np.testing.assert_array_equal(first[name], again[name])
+    for name in first_flow:
+        np.testing.assert_array_equal(first_flow[name], again_flow[name])
