@@ -857,3 +857,24 @@ def motion_layers(
     if timings is not None:
         timings.update(spent, total_s=time.perf_counter() - started)
     return layers
+
+
+def motion_cost(loaded, animation, t: int, frames: int | range, components: list[str],
+                specular_components: dict[str, str], *, spp: int = 4, repeats: int = 3) -> dict[str, float]:
+    """What `motion_layers` costs for frame t, for `pathfarm bench render` (which
+    renders the same frame with and without motion): the wall seconds `primary_s`,
+    `specular_s`, `total_s` of its `timings` and the process CPU seconds `cpu_s`
+    (steadier than wall time on a shared machine), each the minimum over `repeats`
+    runs after one that compiles the kernels."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be at least 1; got {repeats}")
+    best: dict[str, float] = {}
+    for run in range(repeats + 1):
+        timings: dict[str, float] = {}
+        cpu = time.process_time()
+        motion_layers(loaded, animation, t, frames, components, specular_components, spp=spp, timings=timings)
+        dr.sync_thread()
+        timings["cpu_s"] = time.process_time() - cpu
+        if run:
+            best = {key: min(value, best.get(key, value)) for key, value in timings.items()}
+    return best

@@ -428,7 +428,7 @@ def _check_against_oracle(loaded, animation, t, layers, component, kind, specula
     for neighbour, name in ((t + 1, "motion"), (t - 1, "motion_prev")):
         oracle, exists, has_chain = _oracle_motion(loaded, animation, t, neighbour, kind, specular_ids)
         got, valid = _flat(layers[f"{component}.{name}"]), _flat(layers[f"{component}.{name}_valid"])[:, 0]
-        chain_interior = _interior(np.where(has_chain, "c", "").reshape(HEIGHT, WIDTH)).ravel()
+        chain_interior = _interior(np.where(has_chain, "c", "").reshape(HEIGHT, WIDTH)).ravel() & has_chain
         judged = chain_interior & exists
         assert judged.sum() > 40, name
         assert np.median(np.linalg.norm(oracle[judged], axis=1)) > 0.5, name  # something moves
@@ -466,3 +466,49 @@ def test_glass_ball_over_a_textured_floor_matches_the_brute_force_oracle(tmp_pat
     layers = motion_layers(loaded, animation, t, frames, ["diffuse_direct"], {"transmission": "T", "reflection": "R"})
     _check_against_oracle(loaded, animation, t, layers, "transmission", "T", {"glass"})
     _check_against_oracle(loaded, animation, t, layers, "reflection", "R", {"glass"}, min_valid=0.6)
+
+
+def _uv_sphere_obj(path, radius=0.6, rings=24, segments=48):
+    """A triangulated sphere with per-vertex normals: a curved mirror made of a mesh,
+    whose reflections follow its interpolated shading normals."""
+    lines = []
+    for i in range(rings + 1):
+        theta = np.pi * i / rings
+        for j in range(segments + 1):
+            phi = 2 * np.pi * j / segments
+            n = np.array([np.sin(theta) * np.cos(phi), np.cos(theta), np.sin(theta) * np.sin(phi)])
+            lines.append("v {:.6f} {:.6f} {:.6f}".format(*(radius * n)))
+            lines.append("vn {:.6f} {:.6f} {:.6f}".format(*n))
+    row = segments + 1
+    for i in range(rings):
+        for j in range(segments):
+            a, b, c, d = i * row + j + 1, i * row + j + 2, (i + 1) * row + j + 1, (i + 1) * row + j + 2
+            if i > 0:
+                lines.append(f"f {a}//{a} {b}//{b} {c}//{c}")
+            if i < rings - 1:
+                lines.append(f"f {b}//{b} {d}//{d} {c}//{c}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_curved_mesh_mirror_with_shading_normals_matches_the_brute_force_oracle(tmp_path):
+    frames, t = 5, 2
+    _uv_sphere_obj(tmp_path / "ball.obj")
+    ball = """<shape type="obj" id="chrome"><string name="filename" value="ball.obj"/>
+      <transform name="to_world"><translate y="0.3" z="-0.2"/></transform><bsdf type="conductor"/></shape>"""
+    loaded = load_scene(_write_scene(tmp_path, FLOOR + BACK_WALL + ball + _box((0.6, 0.0, 1.0), 0.25),
+                                     origin=(0, 0.9, 3.0), target=(0, 0.3, 0), fov=35))
+    animation = _animation(frames, [_camera_track(frames, (0, 0.9, 3.0), (0.4, 1.0, 2.9), target=(0, 0.3, 0)),
+                                    _move_track("box", frames, (-0.6, 0.1, 0.2), angle=60),
+                                    _move_track("chrome", frames, (0.15, 0.05, 0), angle=40)])
+    layers = motion_layers(loaded, animation, t, frames, [], {"reflection": "R"})
+    _check_against_oracle(loaded, animation, t, layers, "reflection", "R", {"chrome"})
+
+
+def test_a_sensor_without_a_perspective_projection_is_refused_by_name(tmp_path):
+    path = _write_scene(tmp_path, FLOOR + _box((0, 0, 0)))
+    (tmp_path / "scene.xml").write_text((tmp_path / "scene.xml").read_text().replace(
+        '<sensor type="perspective">\n    <float name="fov" value="45"/>\n    <string name="fov_axis" value="x"/>',
+        '<sensor type="orthographic">'))
+    loaded = load_scene(path)
+    with pytest.raises(ValueError, match="perspective or thinlens sensor"):
+        motion_layers(loaded, _animation(3, []), 1, 3, ["diffuse_direct"], {})
