@@ -146,7 +146,8 @@ class PinholeCamera:
             )
         film = sensor.film()
         camera_to_sample = mi.perspective_projection(
-            film.size(), film.crop_size(), film.crop_offset(), float(params["x_fov"][0]), sensor.near_clip(), sensor.far_clip()
+            film.size(), film.crop_size(), film.crop_offset(), float(params["x_fov"][0]), sensor.near_clip(),
+            sensor.far_clip()
         )
         camera_to_sample = np.array(camera_to_sample.matrix, dtype=np.float64).reshape(4, 4)
         if to_world is None:
@@ -309,14 +310,16 @@ class PrimarySamples:
         sampler.seed(seed, lanes)
         pixel = dr.arange(mi.UInt32, lanes) // spp
         jitter = sampler.next_2d()
-        sample = mi.Point2f((mi.Float(pixel % width) + jitter.x) / width, (mi.Float(pixel // width) + jitter.y) / height)
+        sample = mi.Point2f((mi.Float(pixel % width) + jitter.x) / width,
+                            (mi.Float(pixel // width) + jitter.y) / height)
         ray, _ = sensor.sample_ray(0.0, 0.5, sample, sampler.next_2d())
         si = scene.ray_intersect(ray, RETRACE_FLAGS, False)
         slot = shapes.slot(si)
         dr.eval(sample, ray, si, slot)
         return cls(width, height, spp, sample, pixel, ray, si, slot)
 
-    def per_pixel(self, value: mi.Point2f, valid: mi.Bool, lane: mi.UInt32 | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def per_pixel(self, value: mi.Point2f, valid: mi.Bool,
+                  lane: mi.UInt32 | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Mean of `value` over each pixel's valid samples, (H,W,2), and the valid
         fraction, (H,W,1). `lane` names the samples the values belong to when they
         are a subset (the others are invalid)."""
@@ -336,7 +339,8 @@ class PrimarySamples:
         return mean.reshape(*shape, 2).astype(np.float32), (count / self.spp).reshape(*shape, 1).astype(np.float32)
 
 
-def primary_motion(samples: PrimarySamples, motion: ShapeMotion, camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
+def primary_motion(samples: PrimarySamples, motion: ShapeMotion,
+                   camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
     """Motion of each sample's primary hit to the neighbour frame (camera `camera`)."""
     hit = samples.si.is_valid()
     moved = motion.move_points(samples.slot, samples.si.p, hit)
@@ -417,7 +421,8 @@ class SpecularChains:
         take = lambda v: dr.gather(type(v), v, index)  # noqa: E731
         return SpecularChains(
             take(self.lane), take(self.reflection), take(self.count), [take(c) for c in self.shapes],
-            take(self.end_slot), take(self.end_point), take(self.end_direction), take(self.first_slot), take(self.first_point),
+            take(self.end_slot), take(self.end_point), take(self.end_direction), take(self.first_slot),
+            take(self.first_point),
         )
 
     @classmethod
@@ -505,7 +510,8 @@ def _retrace(scene, shapes: ShapeTable, camera: PinholeCamera, chains: SpecularC
         slot = shapes.slot(si, walking)
         intact &= ~walking | (si.is_valid() & (slot == expected_shape(depth)))
         walking &= intact
-        d_next, refracted = _scatter(chains.reflection, d, si.sh_frame.n, dr.gather(mi.Float, shapes.eta, slot, walking))
+        eta = dr.gather(mi.Float, shapes.eta, slot, walking)
+        d_next, refracted = _scatter(chains.reflection, d, si.sh_frame.n, eta)
         intact &= ~walking | refracted
         walking &= refracted
         origin = dr.select(walking, si.spawn_ray(d_next).o, origin)
@@ -603,7 +609,8 @@ class _WalkState:
         start = dr.select(in_front, start, problem.sample_t)
         zero = lambda kind: dr.zeros(kind, size)  # noqa: E731
         # Every field its own array: `update` scatters into them one by one.
-        return cls(start, mi.Point2f(start), zero(mi.Point2f), dr.full(mi.Float, dr.inf, size), *[zero(mi.Float) for _ in range(4)],
+        return cls(start, mi.Point2f(start), zero(mi.Point2f), dr.full(mi.Float, dr.inf, size),
+                   *[zero(mi.Float) for _ in range(4)],
                    zero(mi.Bool), zero(mi.Point2f), dr.ones(mi.Float, size), zero(mi.Bool), dr.ones(mi.Bool, size),
                    zero(mi.UInt32), dr.full(mi.UInt32, NEWTON_ITERATIONS, size), dr.full(mi.Float, CONVERGED_PX, size),
                    zero(mi.Bool), zero(mi.Bool), mi.Point2f(problem.sample_t))
@@ -672,7 +679,8 @@ def _newton_iteration(scene, shapes, camera: PinholeCamera, problem: _WalkProble
     j00, j01, j10, j11 = s.jacobian
     r = mi.Point2f(dc.x - (j00 * du.x + j01 * du.y), dc.y - (j10 * du.x + j11 * du.y))
     weight = dr.select(~s.fresh & (dr.squared_norm(du) > 0), dr.rcp(dr.squared_norm(du)), 0)
-    broyden = (j00 + r.x * du.x * weight, j01 + r.x * du.y * weight, j10 + r.y * du.x * weight, j11 + r.y * du.y * weight)
+    broyden = (j00 + r.x * du.x * weight, j01 + r.x * du.y * weight,
+               j10 + r.y * du.x * weight, j11 + r.y * du.y * weight)
     finite = ((c_x.x - c.x) / h[0], (c_y.x - c.x) / h[1], (c_x.y - c.y) / h[0], (c_y.y - c.y) / h[1])
     jacobian = [dr.select(s.has_jacobian, b, f) for b, f in zip(broyden, finite)]
     step, invertible = _solve_2x2(*jacobian, c)
@@ -700,7 +708,7 @@ def _newton_iteration(scene, shapes, camera: PinholeCamera, problem: _WalkProble
         candidate=dr.select(anchored, anchor - scale * anchor_step, problem.sample_t), anchor=anchor,
         c=dr.select(accept, c, s.c), c_norm=dr.select(accept, c_norm, s.c_norm), j00=kept[0], j01=kept[1],
         j10=kept[2], j11=kept[3], has_jacobian=accept & (pixels(scale * anchor_step) < BROYDEN_STEP_PX),
-        step=anchor_step, scale=scale, anchored=anchored, fresh=mi.Bool(False) | dr.zeros(mi.Bool, dr.width(u)),
+        step=anchor_step, scale=scale, anchored=anchored, fresh=dr.zeros(mi.Bool, dr.width(u)),
         evaluations=evaluations, budget=s.budget, tolerance=s.tolerance, done=converged | gives_up,
         valid=converged & visible, result=dr.select(converged, u - step, s.result))
     return _WalkState(*[dr.select(walking, new, old) for new, old in zip(next_state.fields(), s.fields())])
@@ -722,8 +730,8 @@ def _walk(scene, shapes, camera: PinholeCamera, problem: _WalkProblem, state: _W
 
 
 def specular_motion(
-    scene, shapes: ShapeTable, samples: PrimarySamples, chains: SpecularChains, motion: ShapeMotion, camera: PinholeCamera,
-    opposite: _WalkState | None = None,
+    scene, shapes: ShapeTable, samples: PrimarySamples, chains: SpecularChains, motion: ShapeMotion,
+    camera: PinholeCamera, opposite: _WalkState | None = None,
 ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], _WalkState | None]:
     """Path-space motion of every chain to the neighbour frame (the manifold walk of
     the module docstring), per kind: {"R": (motion, valid), "T": ...}, and the final
@@ -829,7 +837,8 @@ def motion_layers(
     zero_motion = np.zeros((samples.height, samples.width, 2), np.float32)
     zero_valid = np.zeros((samples.height, samples.width, 1), np.float32)
     scene_moved, last_walk = False, None
-    for neighbour, motion_name, valid_name in ((t + 1, ".motion", ".motion_valid"), (t - 1, ".motion_prev", ".motion_prev_valid")):
+    neighbours = ((t + 1, ".motion", ".motion_valid"), (t - 1, ".motion_prev", ".motion_prev_valid"))
+    for neighbour, motion_name, valid_name in neighbours:
         if neighbour not in frames:
             for name in [*primary_names, *specular_components]:
                 layers[name + motion_name], layers[name + valid_name] = zero_motion, zero_valid

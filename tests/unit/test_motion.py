@@ -32,7 +32,9 @@ def _write_scene(tmp_path, shapes: str, origin=(0, 0.6, 3.5), target=(0, 0.4, 0)
   <sensor type="perspective">
     <float name="fov" value="{fov}"/>
     <string name="fov_axis" value="x"/>
-    <transform name="to_world"><lookat origin="{', '.join(map(str, origin))}" target="{', '.join(map(str, target))}" up="0, 1, 0"/></transform>
+    <transform name="to_world">
+      <lookat origin="{', '.join(map(str, origin))}" target="{', '.join(map(str, target))}" up="0, 1, 0"/>
+    </transform>
     <film type="hdrfilm"><integer name="width" value="{WIDTH}"/><integer name="height" value="{HEIGHT}"/></film>
   </sensor>
   <emitter type="constant"><rgb name="radiance" value="1"/></emitter>
@@ -47,14 +49,16 @@ FLOOR = f"""<shape type="rectangle" id="floor">
     <transform name="to_world"><rotate x="1" angle="-90"/><scale value="4"/><translate y="-0.4"/></transform>
     {CHECKER.format(s=12)}</shape>"""
 FRONT_WALL = f"""<shape type="rectangle" id="front">
-    <transform name="to_world"><rotate y="1" angle="180"/><scale value="4"/><translate z="3.8"/></transform>{CHECKER.format(s=10)}</shape>"""
+    <transform name="to_world"><rotate y="1" angle="180"/><scale value="4"/><translate z="3.8"/></transform>
+    {CHECKER.format(s=10)}</shape>"""
 BACK_WALL = f"""<shape type="rectangle" id="back">
     <transform name="to_world"><scale value="4"/><translate z="-2.5"/></transform>{CHECKER.format(s=10)}</shape>"""
 
 
 def _box(origin, scale=0.25, shape_id="box"):
     return f"""<shape type="cube" id="{shape_id}">
-    <transform name="to_world"><scale value="{scale}"/><rotate y="1" angle="30"/><translate x="{origin[0]}" y="{origin[1]}" z="{origin[2]}"/></transform>
+    <transform name="to_world"><scale value="{scale}"/><rotate y="1" angle="30"/>
+      <translate x="{origin[0]}" y="{origin[1]}" z="{origin[2]}"/></transform>
     {CHECKER.format(s=3)}</shape>"""
 
 
@@ -107,7 +111,8 @@ def _numpy_project(loaded, animation, t, points):
 
 
 def _move(loaded, animation, shape_id, t_from, t_to, points):
-    delta = loaded.object_transform(animation, shape_id, t_to) @ np.linalg.inv(loaded.object_transform(animation, shape_id, t_from))
+    start = loaded.object_transform(animation, shape_id, t_from)
+    delta = loaded.object_transform(animation, shape_id, t_to) @ np.linalg.inv(start)
     return (delta @ np.c_[points, np.ones(len(points))].T).T[:, :3]
 
 
@@ -321,9 +326,11 @@ def test_motion_leaves_the_scene_at_frame_t_and_skips_specular_work_when_not_ask
 
 MIRROR_Z, MIRROR_HALF = -1.0, (1.6, 1.0)
 MIRROR = f"""<shape type="rectangle" id="mirror">
-    <transform name="to_world"><scale x="{MIRROR_HALF[0]}" y="{MIRROR_HALF[1]}"/><translate y="0.6" z="{MIRROR_Z}"/></transform>
+    <transform name="to_world"><scale x="{MIRROR_HALF[0]}" y="{MIRROR_HALF[1]}"/>
+      <translate y="0.6" z="{MIRROR_Z}"/></transform>
     <bsdf type="conductor"/></shape>"""
-GLASS_BALL = f"""<shape type="sphere" id="glass"><point name="center" x="0.5" y="0.05" z="0.2"/><float name="radius" value="0.4"/>
+GLASS_BALL = f"""<shape type="sphere" id="glass">
+    <point name="center" x="0.5" y="0.05" z="0.2"/><float name="radius" value="0.4"/>
     <bsdf type="dielectric"><float name="int_ior" value="{GLASS_IOR}"/></bsdf></shape>"""
 
 
@@ -403,6 +410,7 @@ def test_reflection_that_leaves_the_mirror_is_invalid_not_wrong(tmp_path):
     frames, t = 3, 1
     half = (0.7, 0.5)
     small = MIRROR.replace(f'x="{MIRROR_HALF[0]}" y="{MIRROR_HALF[1]}"', f'x="{half[0]}" y="{half[1]}"')
+    assert small != MIRROR
     loaded = load_scene(_write_scene(tmp_path, FLOOR + small + _box((-0.2, 0.5, 0.1), 0.25), origin=(1.6, 0.8, 2.4),
                                      target=(-0.4, 0.4, -1)))
     animation = _animation(frames, [_move_track("box", frames, (0.4, 0, 0))])
@@ -444,7 +452,8 @@ def _check_against_oracle(loaded, animation, t, layers, component, kind, specula
 
 def test_curved_mirror_motion_matches_the_brute_force_oracle(tmp_path):
     frames, t = 5, 2
-    ball = """<shape type="sphere" id="chrome"><point name="center" x="0" y="0.3" z="-0.2"/><float name="radius" value="0.7"/>
+    ball = """<shape type="sphere" id="chrome">
+      <point name="center" x="0" y="0.3" z="-0.2"/><float name="radius" value="0.7"/>
       <bsdf type="conductor"/></shape>"""
     loaded = load_scene(_write_scene(tmp_path, FLOOR + BACK_WALL + ball + _box((0.6, 0.0, 1.0), 0.25),
                                      origin=(0, 0.9, 3.0), target=(0, 0.3, 0), fov=35))
