@@ -15,7 +15,9 @@ sensor's own projection). A sample that sees no surface sees the environment: it
 direction is projected from the new camera. The shape of each hit comes from the
 Dr.Jit instance id its `ShapePtr` holds, mapped to the order of `scene.shapes()` by a
 small table, and selects the shape's delta transform by a gather: no per-pixel Python.
-Occlusion at t+1 is not tested here (the filter's weights handle disocclusion).
+Occlusion at t+1 is not tested here (the filter's weights handle disocclusion). A
+null lobe (a thin dielectric's pass-through, a mask) is not followed: the surface
+that has it is the primary hit, and a chain that meets it breaks.
 
 Path-space motion (reflection R, transmission T). At frame t each sample follows the
 lobe of its kind (always reflect for R, always refract for T, about the shading
