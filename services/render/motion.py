@@ -17,7 +17,8 @@ Dr.Jit instance id its `ShapePtr` holds, mapped to the order of `scene.shapes()`
 small table, and selects the shape's delta transform by a gather: no per-pixel Python.
 Occlusion at t+1 is not tested here (the filter's weights handle disocclusion). A
 null lobe (a thin dielectric's pass-through, a mask) is not followed: the surface
-that has it is the primary hit, and a chain that meets it breaks.
+that has it is the primary hit, and a chain continues there only by the surface's
+other lobes (a transmission chain meeting a thin dielectric ends without motion).
 
 Path-space motion (reflection R, transmission T). At frame t each sample follows the
 lobe of its kind (always reflect for R, always refract for T, about the shading
