@@ -71,32 +71,28 @@ _INV_LN2 = np.float32(1.4426950408889634)
 _EXP_LIMIT = np.float32(87.0)  # exp(−87) ≈ 1.6e-38, the smallest normal float32
 
 
-@njit(fastmath=False, cache=True, error_model="numpy")
-def exp_neg_row(distance, out, exponent_bits):
-    """out[x] = exp(−distance[x]) for distance ≥ 0, to float32 precision (~2e-7
-    relative), in loops LLVM vectorises: Numba has no vector exp without SVML, and a
-    scalar exp per pixel and offset was most of the filter's time. Range reduction
-    d = k ln 2 + r, r in [0, ln 2); exp(−r) by its Taylor series to r⁸ (error < 1.5e-7);
-    2^−k written straight into the float's exponent bits."""
-    scale = exponent_bits.view(np.float32)
-    for x in range(distance.shape[0]):
-        d = min(max(distance[x], np.float32(0.0)), _EXP_LIMIT)
-        k = np.floor(d * _INV_LN2)
-        r = (d - k * _LN2_HI) - k * _LN2_LO
-        r = -r
-        p = np.float32(1.0 / 40320.0)
-        p = p * r + np.float32(1.0 / 5040.0)
-        p = p * r + np.float32(1.0 / 720.0)
-        p = p * r + np.float32(1.0 / 120.0)
-        p = p * r + np.float32(1.0 / 24.0)
-        p = p * r + np.float32(1.0 / 6.0)
-        p = p * r + np.float32(0.5)
-        p = p * r + np.float32(1.0)
-        p = p * r + np.float32(1.0)
-        out[x] = p
-        exponent_bits[x] = (np.int32(127) - np.int32(k)) << np.int32(23)
-    for x in range(distance.shape[0]):
-        out[x] = out[x] * scale[x] if distance[x] < _EXP_LIMIT else np.float32(0.0)
+@njit(inline="always", fastmath=False, cache=True, error_model="numpy")
+def exp_neg_parts(d):
+    """exp(−d) for d ≥ 0 as (mantissa part, int32 bits of the float 2^−k): their
+    product, once the bits are read as a float32, is exp(−d) to float32 precision
+    (~4e-7 relative). Numba has no vector exp without SVML, and a scalar exp per pixel
+    and offset was most of the filter's time; this vectorises. Range reduction
+    d = k ln 2 + r, r in [0, ln 2); exp(−r) by its Taylor series to r⁸ (error
+    < 1.5e-7); 2^−k written straight into a float's exponent bits. Callers give 0
+    for d ≥ 87 (below the smallest normal float32)."""
+    d = min(max(d, np.float32(0.0)), _EXP_LIMIT)
+    k = np.floor(d * _INV_LN2)
+    r = -((d - k * _LN2_HI) - k * _LN2_LO)
+    p = np.float32(1.0 / 40320.0)
+    p = p * r + np.float32(1.0 / 5040.0)
+    p = p * r + np.float32(1.0 / 720.0)
+    p = p * r + np.float32(1.0 / 120.0)
+    p = p * r + np.float32(1.0 / 24.0)
+    p = p * r + np.float32(1.0 / 6.0)
+    p = p * r + np.float32(0.5)
+    p = p * r + np.float32(1.0)
+    p = p * r + np.float32(1.0)
+    return p, (np.int32(127) - np.int32(k)) << np.int32(23)
 
 
 @njit(inline="always", fastmath=False, cache=True, error_model="numpy")
@@ -142,6 +138,7 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
         distance = np.empty(cols, np.float32)
         w = np.empty(cols, np.float32)
         exponent_bits = np.empty(cols, np.int32)
+        scale = exponent_bits.view(np.float32)  # 2^−k of exp_neg_parts
         # The tile and its halo copied out once per frame: rows of the full image are
         # pages apart, and an offset's reads over 18 planes of 30-odd rows each missed
         # the TLB; the copies are contiguous and stay in L2 for all (2r+1)² offsets.
@@ -164,6 +161,24 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
                         py = pad - f + ly
                         qy = py + dy
                         row = delta2[ly]
+                        if channels == 3:  # colour, the three channels in one pass
+                            a_p = p_values[0, py, px0 - f:px0 - f + span]
+                            b_p = p_values[1, py, px0 - f:px0 - f + span]
+                            c_p = p_values[2, py, px0 - f:px0 - f + span]
+                            a_q = q_values[0, qy, px0 - f + dx:px0 - f + dx + span]
+                            b_q = q_values[1, qy, px0 - f + dx:px0 - f + dx + span]
+                            c_q = q_values[2, qy, px0 - f + dx:px0 - f + dx + span]
+                            va_p = p_variances[0, py, px0 - f:px0 - f + span]
+                            vb_p = p_variances[1, py, px0 - f:px0 - f + span]
+                            vc_p = p_variances[2, py, px0 - f:px0 - f + span]
+                            va_q = q_variances[0, qy, px0 - f + dx:px0 - f + dx + span]
+                            vb_q = q_variances[1, qy, px0 - f + dx:px0 - f + dx + span]
+                            vc_q = q_variances[2, qy, px0 - f + dx:px0 - f + dx + span]
+                            for lx in range(span):
+                                row[lx] = (_delta2(a_p[lx], a_q[lx], va_p[lx], va_q[lx], k_c2, eps)
+                                           + _delta2(b_p[lx], b_q[lx], vb_p[lx], vb_q[lx], k_c2, eps)
+                                           + _delta2(c_p[lx], c_q[lx], vc_p[lx], vc_q[lx], k_c2, eps))
+                            continue
                         row[:] = 0.0
                         for i in range(channels):
                             u_p = p_values[i, py, px0 - f:px0 - f + span]
@@ -235,16 +250,27 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
                                     phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
                         # d_c² by the horizontal box sum; min(w_c, w_f) = exp(−max(max(0, d_c²), Φ²))
                         box = vertical[ly]
-                        distance[:] = 0.0
-                        for k in range(2 * f):
+                        if f == 3:  # the paper's patch, its seven taps in one vectorised pass
                             for x in range(cols):
-                                distance[x] += box[x + k]
-                        last = box[2 * f:2 * f + cols]  # the last tap, added in the loop below
-                        for x in range(cols):
-                            d_c2 = max(np.float32(0.0), (distance[x] + last[x]) * patch_norm)
-                            distance[x] = max(d_c2, phi2[x])
-                        exp_neg_row(distance, w, exponent_bits)
+                                total = (box[x] + box[x + 1] + box[x + 2] + box[x + 3]
+                                         + box[x + 4] + box[x + 5] + box[x + 6])
+                                d_c2 = max(np.float32(0.0), total * patch_norm)
+                                distance[x] = max(d_c2, phi2[x])
+                                w[x], exponent_bits[x] = exp_neg_parts(distance[x])
+                        else:
+                            distance[:] = 0.0
+                            for k in range(2 * f):
+                                for x in range(cols):
+                                    distance[x] += box[x + k]
+                            last = box[2 * f:2 * f + cols]  # the last tap, added in the loop below
+                            for x in range(cols):
+                                d_c2 = max(np.float32(0.0), (distance[x] + last[x]) * patch_norm)
+                                distance[x] = max(d_c2, phi2[x])
+                                w[x], exponent_bits[x] = exp_neg_parts(distance[x])
+                        # w = exp(−distance), 0 where the candidate may not contribute.
                         contributes = q_valid[qy, px0 + dx:px0 + dx + cols]
+                        for x in range(cols):
+                            w[x] = w[x] * scale[x] * contributes[x] if distance[x] < _EXP_LIMIT else np.float32(0.0)
                         den = denominator[ly]
                         if channels == 3 and not want_variance:  # the common case, fused
                             u_0 = q_values[0, qy, px0 + dx:px0 + dx + cols]
@@ -252,14 +278,12 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
                             u_2 = q_values[2, qy, px0 + dx:px0 + dx + cols]
                             acc_0, acc_1, acc_2 = numerator[0, ly], numerator[1, ly], numerator[2, ly]
                             for x in range(cols):
-                                w_x = w[x] * contributes[x]
-                                den[x] += w_x
-                                acc_0[x] += w_x * u_0[x]
-                                acc_1[x] += w_x * u_1[x]
-                                acc_2[x] += w_x * u_2[x]
+                                den[x] += w[x]
+                                acc_0[x] += w[x] * u_0[x]
+                                acc_1[x] += w[x] * u_1[x]
+                                acc_2[x] += w[x] * u_2[x]
                             continue
                         for x in range(cols):
-                            w[x] *= contributes[x]
                             den[x] += w[x]
                         for i in range(channels):
                             u_q = q_values[i, qy, px0 + dx:px0 + dx + cols]

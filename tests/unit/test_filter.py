@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numba import njit
 
 from services.filter import NLMeansParams, WindowFrame, filter_frame, joint_nlmeans
-from services.filter.nlmeans import exp_neg_row, feature_gradient_norm
+from services.filter.nlmeans import exp_neg_parts, feature_gradient_norm
 from services.flow import flow_pair
 from services.flow.warp import warp, warp_with_variance
 from services.pipeline.spec import FilterSpec, JobSpec
@@ -105,10 +106,19 @@ def test_output_variance_is_that_of_a_weighted_mean():
     assert window  # the helper stays exercised
 
 
+@njit(error_model="numpy")
+def _exp_neg(distance):
+    out = np.empty_like(distance)
+    for x in range(distance.shape[0]):
+        mantissa, bits = exp_neg_parts(distance[x])
+        scale = np.array([bits], np.int32).view(np.float32)[0]
+        out[x] = mantissa * scale if distance[x] < 87 else 0.0
+    return out
+
+
 def test_negative_exponential_is_exact_to_float32():
     distance = np.linspace(0, 100, 200001).astype(np.float32)
-    out, bits = np.empty_like(distance), np.empty(distance.shape, np.int32)
-    exp_neg_row(distance, out, bits)
+    out = _exp_neg(distance)
     reference = np.exp(-distance.astype(np.float64))
     normal = distance < 87
     assert np.max(np.abs(out[normal] - reference[normal]) / reference[normal]) < 1e-6
