@@ -18,7 +18,7 @@ from services.mitsuba_env import mitsuba
 from services.pipeline.spec import JobSpec
 from services.scene.builtin import builtin_scene
 from services.quality.tables import BenchmarkOutput, write_benchmark
-from services.render.motion import motion_layers
+from services.render.motion import motion_cost
 from services.render.stage import MOTION_SPP, _cache, motion_requests, prepare_scene, render_aovs
 
 mi = mitsuba()
@@ -41,25 +41,22 @@ def _timed_both(fn) -> tuple[float, float]:
 
 
 def _motion_cost(prepared, n_frames: int) -> dict:
-    """Warm cost of a middle frame's motion layers (both neighbours), split into
-    primary-hit and path-space parts; empty for a scene without animation."""
+    """Warm cost of a middle frame's motion layers (both neighbours): all of them,
+    and primary-hit motion alone, so the path-space part is their difference. Empty
+    for a job of fewer than three frames."""
     if n_frames < 3:
         return {}
     frames = range(n_frames)
     primary, specular = motion_requests(prepared.analysis, list(prepared.plan.components))
-    runs = []
-    for _ in range(3):  # the first call compiles the walk's kernels
-        timings: dict[str, float] = {}
-        motion_layers(prepared.loaded, prepared.animation, 1, frames, primary, specular,
-                      spp=MOTION_SPP, seed=1, timings=timings)
-        runs.append(timings)
-    warm = runs[1:]
+    loaded, animation = prepared.loaded, prepared.animation
+    only_primary = motion_cost(loaded, animation, 1, frames, primary, {}, spp=MOTION_SPP)
+    full = motion_cost(loaded, animation, 1, frames, primary, specular, spp=MOTION_SPP)
     return {
         "motion_spp": MOTION_SPP,
-        "motion_first_call_s": runs[0]["total_s"],
-        "motion_s": statistics.median(r["total_s"] for r in warm),
-        "primary_motion_s": statistics.median(r["primary_s"] for r in warm),
-        "specular_motion_s": statistics.median(r["specular_s"] for r in warm),
+        "motion_s": full["total_s"],
+        "motion_cpu_s": full["cpu_s"],
+        "primary_motion_cpu_s": only_primary["cpu_s"],
+        "specular_motion_cpu_s": full["cpu_s"] - only_primary["cpu_s"],
     }
 
 
@@ -127,7 +124,8 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
         **motion,
     }
     if motion:
-        result["specular_motion_fraction"] = motion["specular_motion_s"] / fsm_s
+        result["specular_motion_fraction"] = motion["specular_motion_cpu_s"] / fsm_cpu_s
+        result["specular_motion_fraction_of_path"] = motion["specular_motion_cpu_s"] / path_cpu_s
     rows = [
         {"measure": "Mitsuba `path`, warm render (median)", "seconds": path_s},
         {"measure": "FSM integrator, warm render (median)", "seconds": fsm_s},
@@ -141,10 +139,12 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
     ]
     if motion:
         rows += [
-            {"measure": "motion vectors of a frame, both neighbours (warm)", "seconds": motion["motion_s"]},
-            {"measure": "  primary-hit motion", "seconds": motion["primary_motion_s"]},
-            {"measure": "  path-space (specular) motion", "seconds": motion["specular_motion_s"]},
-            {"measure": "specular motion / FSM render (target < 0.30)", "seconds": result["specular_motion_fraction"]},
+            {"measure": "motion vectors of a frame, both neighbours (warm, wall)", "seconds": motion["motion_s"]},
+            {"measure": "  CPU time, all motion", "seconds": motion["motion_cpu_s"]},
+            {"measure": "  CPU time, primary-hit motion alone", "seconds": motion["primary_motion_cpu_s"]},
+            {"measure": "  CPU time added by path-space (specular) motion", "seconds": motion["specular_motion_cpu_s"]},
+            {"measure": "specular motion / FSM render, CPU (target < 0.30)", "seconds": result["specular_motion_fraction"]},
+            {"measure": "specular motion / `path` render, CPU", "seconds": result["specular_motion_fraction_of_path"]},
         ]
     title = f"Render: {scene}, {resolution[0]}x{resolution[1]}, {spp} spp, {mi.variant()}"
     notes = (f"Components: {', '.join(prepared.plan.components)} ({result['aov_channels']} AOV channels). "
