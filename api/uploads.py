@@ -120,7 +120,7 @@ async def read_form(request: Request, folder: Path, limit: int) -> UploadedForm:
         raise UploadError(422, "body", "multipart/form-data without a boundary")
     declared = request.headers.get("content-length")
     if declared and declared.isdigit() and int(declared) > limit + FORM_OVERHEAD:
-        raise UploadError(status.HTTP_413_REQUEST_ENTITY_TOO_LARGE, "bundle",
+        raise UploadError(413, "bundle",
                           f"upload of {declared} bytes is over the limit of {limit} bytes")
     reader = _FormReader(folder, limit)
     try:

@@ -19,7 +19,6 @@ The store stays the truth for outputs; this is a cache of it plus what is live.
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -28,7 +27,7 @@ from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
 from services.pipeline.graph import TaskKey
-from services.pipeline.state import TaskRecord
+from services.pipeline.state import TaskRecord, now
 
 PREFIX = "pathfarm"
 JOBS = f"{PREFIX}:jobs"
@@ -268,10 +267,12 @@ class Ledger:
             return Verdict(status, publish=tuple(map(TaskKey.parse, reply[1:])))
         return Verdict(status, TaskRecord.model_validate_json(reply[1]) if len(reply) > 1 else None)
 
-    def finish(self, job_id: str, gen: str, key: TaskKey, seconds: float | None, dependents: tuple[TaskKey, ...]) -> Verdict:
+    def finish(self, job_id: str, gen: str, key: TaskKey, seconds: float | None, dependents: tuple[TaskKey, ...],
+               finished: float | None = None) -> Verdict:
+        """`seconds` None: the outputs were there already, nothing ran."""
         reply = self._scripts["finish"](keys=[job_key(job_id), tasks_key(job_id), remaining_key(job_id)],
-                                        args=[gen, str(key), _now(), seconds or 0.0, int(seconds is not None),
-                                              *map(str, dependents)])
+                                        args=[gen, str(key), repr(finished) if finished is not None else _now(),
+                                              seconds or 0.0, int(seconds is not None), *map(str, dependents)])
         if reply[0] == "stale":
             return Verdict("stale")
         return Verdict(reply[0], TaskRecord.model_validate_json(reply[1]), tuple(map(TaskKey.parse, reply[2:])))
@@ -333,5 +334,4 @@ class Ledger:
 
 
 def _now() -> str:
-    # repr keeps every digit; Lua's tonumber reads it as a double
-    return repr(time.time())
+    return repr(now())

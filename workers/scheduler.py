@@ -21,6 +21,7 @@ from workers.ledger import Ledger, connect
 log = logging.getLogger("pathfarm.scheduler")
 RECONCILE_LOCK = "pathfarm:reconcile"
 STALE_READY_S = 30.0  # publishing takes milliseconds; a claim this old lost its publisher
+CONFIRM_FORGOTTEN_S = 5.0  # a job its creator is submitting right now shows in Redis by then
 
 _ledger: Ledger | None = None
 _ledger_lock = threading.Lock()
@@ -124,30 +125,44 @@ def watch(job: Job, interval_s: float = 0.25) -> Iterator[dict]:
         time.sleep(interval_s)
 
 
+def _finished_on_disk(job: Job) -> bool:
+    if job.layout.report.exists() or job.cancelled:  # the cheap answers first
+        return True
+    graph = StageGraph.for_spec(job.spec)
+    return job_state(graph, rebuild_records(job.layout, graph), False) in TERMINAL_JOB_STATES
+
+
 def reconcile_all(store: Path | None = None) -> list[str]:
     """Repair what a dead process left undone, under a Redis lock (one at a time):
     resubmit every unfinished job of the store that Redis knows nothing of (Redis
     lost its data, or the API died between creating and submitting a job), and
     publish stages claimed `ready` long ago whose publisher died before sending them.
+    A job is taken as forgotten only when Redis still lacks it CONFIRM_FORGOTTEN_S
+    after first seen so: a job being created has its files a moment before its state.
     Returns the ids of the jobs it touched."""
     client = ledger().redis
-    if not client.set(RECONCILE_LOCK, "1", nx=True, ex=60):
+    if not client.set(RECONCILE_LOCK, "1", nx=True, ex=120):
         return []
     touched = []
     try:
+        forgotten = []
         for job in iter_jobs(store):
             live = ledger().read(job.id)
-            if live is not None:
-                meta, records = live
-                stale = [key for key, record in records.items()
-                         if record.state == "ready" and record.ready_at is not None and now() - record.ready_at > STALE_READY_S]
-                if stale and meta.get("cancelled") != "1":
-                    log.warning("publishing %s of job %s, claimed but never sent", ", ".join(map(str, stale)), job.id)
-                    publish(job.id, meta["root"], job.spec.priority, meta["gen"], stale)
-                    touched.append(job.id)
+            if live is None:
+                if not _finished_on_disk(job):
+                    forgotten.append(job)
                 continue
-            graph = StageGraph.for_spec(job.spec)
-            if job_state(graph, rebuild_records(job.layout, graph), job.cancelled) in TERMINAL_JOB_STATES:
+            meta, records = live
+            stale = [key for key, record in records.items()
+                     if record.state == "ready" and record.ready_at is not None and now() - record.ready_at > STALE_READY_S]
+            if stale and meta.get("cancelled") != "1":
+                log.warning("publishing %s of job %s, claimed but never sent", ", ".join(map(str, stale)), job.id)
+                publish(job.id, meta["root"], job.spec.priority, meta["gen"], stale)
+                touched.append(job.id)
+        if forgotten:
+            time.sleep(CONFIRM_FORGOTTEN_S)
+        for job in forgotten:
+            if ledger().read(job.id) is not None or not job.layout.meta.exists():
                 continue
             log.warning("rebuilding job %s from the store", job.id)
             submit(job)

@@ -18,7 +18,7 @@ from celery.signals import worker_ready
 from services.pipeline.graph import StageGraph, TaskKey, is_done
 from services.pipeline.runner import describe, execute
 from services.pipeline.spec import JobSpec
-from services.pipeline.state import save_record
+from services.pipeline.state import load_record, now, save_record
 from services.settings import get_settings
 from services.store.layout import JobLayout
 from workers import scheduler
@@ -64,11 +64,17 @@ def run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str:
                 ledger.count(key.stage, "retried")
                 raise task.retry(countdown=settings.retry_backoff_s * 2 ** (attempt - 1), max_retries=None)
             return failure.status
-    finished = ledger.finish(job_id, gen, key, seconds, dependents)
+    # The store first: once the outputs are there, the record saying so must be too,
+    # whatever kills this process next (a cancel's SIGKILL, say).
+    done = verdict.record.model_copy(update={"state": "done", "finished": now(), "error": None})
+    if seconds is not None:
+        done.seconds, done.runs = seconds, done.runs + 1
+    if seconds is not None or load_record(layout, key) is None:
+        save_record(layout, key, done)
+    finished = ledger.finish(job_id, gen, key, seconds, dependents, finished=done.finished)
     if finished.status == "stale":
         return "stale"
     if finished.status == "ok":
-        save_record(layout, key, finished.record)
         ledger.count(key.stage, "done")
         if seconds is not None:
             ledger.observe(key.stage, seconds)

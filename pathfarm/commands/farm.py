@@ -223,8 +223,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def serve(host: str = typer.Option("127.0.0.1", "--host"), port: int = typer.Option(8000, "--port"),
               workers: int = typer.Option(1, "--workers", min=1, help="uvicorn worker processes")):
         """The REST API (and the dashboard) on uvicorn."""
+        import logging
+
         import uvicorn
 
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
         uvicorn.run("api.app:create_app", factory=True, host=host, port=port, workers=workers,
                     log_level="info", access_log=False)
 

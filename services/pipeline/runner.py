@@ -89,7 +89,7 @@ def execute(layout: JobLayout, spec: JobSpec, key: TaskKey, attempt: int) -> flo
     header = f"=== {key} attempt {attempt} on {worker_name()} at {time.strftime('%Y-%m-%d %H:%M:%S')}"
     with captured_log(layout.log(key.stage, key.t), header):
         run_stage(layout, spec, key)
-        seconds = time.perf_counter() - started
+        seconds = round(time.perf_counter() - started, 6)
         logging.getLogger("pathfarm.pipeline").info("%s done in %.3f s", key, seconds)
     return seconds
 

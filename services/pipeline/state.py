@@ -139,4 +139,6 @@ def errors(records: Mapping[TaskKey, TaskRecord]) -> list[dict]:
 
 
 def now() -> float:
-    return time.time()
+    """Epoch seconds to the millisecond: a timestamp then reads back the same from
+    Redis' Lua (cjson keeps 14 significant digits) as from Python."""
+    return round(time.time(), 3)

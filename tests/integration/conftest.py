@@ -21,7 +21,9 @@ import redis
 ROOT = Path(__file__).resolve().parents[2]
 PATHFARM = [str(Path(sys.executable).with_name("pathfarm"))]  # the console script of this venv
 TOKENS = {"alice": "alice-token", "bob": "bob-token"}
-VISIBILITY_TIMEOUT_S = 12
+# Longer than the longest stage, a cold start included (numba compiling the filter took
+# 34 s on two loaded cores): a stage still running when it expires would run twice.
+VISIBILITY_TIMEOUT_S = 90
 TASK_ATTEMPTS = 3
 
 

@@ -59,6 +59,11 @@ def _refused(response, code: int, field: str, words: str):
     return body
 
 
+def _uploads_left(store) -> list:
+    uploads = store / ".uploads"
+    return list(uploads.iterdir()) if uploads.exists() else []
+
+
 def _jobs_on_disk(store) -> set[str]:
     return {p.name for p in store.iterdir() if not p.name.startswith(".")}
 
@@ -154,7 +159,7 @@ def test_hostile_or_broken_bundles_are_422(alice, store, name, make, words):
     before = _jobs_on_disk(store)
     _refused(_upload(alice, name, make()), 422, "bundle", words)
     assert _jobs_on_disk(store) == before
-    assert not any((store / ".uploads").iterdir())
+    assert _uploads_left(store) == []
 
 
 def test_a_good_bundle_is_accepted_copied_and_deletable(farm, alice, store):
@@ -190,5 +195,5 @@ def test_uploads_over_the_limit_are_413_and_leave_nothing(alice, store):
     streamed = alice.post("/jobs", content=chunks(), headers={"content-type": "multipart/form-data; boundary=xyzzy"})
     _refused(streamed, 413, "bundle", "limit")
     assert _jobs_on_disk(store) == before
-    assert not any((store / ".uploads").iterdir())
+    assert _uploads_left(store) == []
     _refused(alice.post("/jobs", files={"other": ("x.txt", b"x")}), 422, "bundle", "file field named bundle")

@@ -53,7 +53,7 @@ def test_sigkill_a_worker_mid_render_and_the_job_completes_with_each_frame_once(
     victim = farm.workers.owner_of(record["pid"])
     assert victim is not None
     farm.workers.kill(victim)  # main process and pool child, no goodbye
-    final = farm.wait(job_id, "done", timeout=150)
+    final = farm.wait(job_id, "done", timeout=300)  # the broker gives the message back after its visibility timeout
     records = farm.records(job_id)
     killed = records[name]
     assert killed["attempts"] == 2, killed
