@@ -238,11 +238,35 @@ def _temporal_verdict(results: list[SppResult]) -> list[str]:
     return [f"- temporal error below both OIDN variants at spp {wins or 'none'} of {[r.spp for r in results]}."]
 
 
+def warm_up(root: Path) -> None:
+    """Run flow, filter (temporal and spatial) and OIDN once on a tiny synthetic job,
+    so that no timing of the first spp pays for compiling or loading kernels."""
+    from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
+    from services.flow.stage import flow_pair
+    from services.quality.synthetic import SyntheticScene
+    from services.store.exr import write_exr
+
+    layout = JobLayout(root / "warm-up")
+    scene = SyntheticScene(16, 16)
+    for t in range(3):
+        write_exr(layout.render(t), *scene.noisy(t, 4))
+    spec = JobSpec(frames="0:3", spp=4)
+    for t in range(2):
+        flow_pair(layout, t)
+    filter_frame(layout, spec, 1)
+    spatial = spec.model_copy(update={"filter": FilterSpec(temporal=False)})
+    filter_inputs(read_filter_inputs(layout, spatial, 1), spatial)
+    noisy = read_exr(layout.render(1))[0]
+    oidn_denoise(noisy["color"], noisy["albedo"], noisy["normal"])
+    oidn_denoise(noisy["color"])
+
+
 def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
                  progress: Callable[[str], None] = lambda message: None) -> BenchmarkOutput:
     out = Path(out)
     root = out / "tradeoff-jobs"
     started = time.perf_counter()
+    warm_up(root)
     reference = render_reference(root, config, progress)
     results = [measure_spp(root, config, spp, reference, progress) for spp in sorted(config.spps)]
     add_equal_error(results)
