@@ -6,6 +6,8 @@
 # here then finds its work done and reaches no network).
 ARG BASE_IMAGE=python:3.11-slim-bookworm
 FROM ${BASE_IMAGE}
+# deploy/compose.sh removes superseded builds (dangling images) by this label only.
+LABEL pathfarm.image=app
 
 # Dr.Jit aborts inside Debian's LLVM 14/15, so libLLVM 19 (and libatomic) it is;
 # services/mitsuba_env.py points DRJIT_LIBLLVM_PATH at it. redis-server serves the

@@ -102,4 +102,8 @@ docker commit \
   "$builder" "$BASE_IMAGE" >&2
 docker rm "$builder" >/dev/null
 trap - EXIT
+# Base images of older dependency lists are superseded (one still in use stays).
+for old in $(docker images --format '{{.Repository}}:{{.Tag}}' pathfarm/base | grep -v -x -F "$BASE_IMAGE"); do
+  docker rmi "$old" >/dev/null 2>&1 || true
+done
 echo "$BASE_IMAGE"

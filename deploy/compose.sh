@@ -22,8 +22,20 @@ if ! docker image inspect "$BASE_IMAGE" >/dev/null 2>&1 && ! docker pull -q "$BA
 fi
 export BASE_IMAGE
 
+# A build leaves the image it replaced dangling: remove those, of pathfarm's image only.
+builds=false
+for arg in "$@"; do
+  case "$arg" in build|--build) builds=true ;; esac
+done
+prune_superseded() {
+  if $builds; then docker image prune -f --filter label=pathfarm.image=app >/dev/null 2>&1 || true; fi
+}
+
 if docker compose version >/dev/null 2>&1; then
-  exec docker compose "$@"
+  status=0
+  docker compose "$@" || status=$?
+  prune_superseded
+  exit $status
 fi
 
 compose=(docker-compose)
@@ -38,10 +50,12 @@ for arg in "$@"; do
   [ "$arg" = "up" ] && up=true
   args+=("$arg")
 done
-if ! $wait_healthy; then
-  exec "${compose[@]}" "${args[@]}"
+status=0
+"${compose[@]}" "${args[@]}" || status=$?
+prune_superseded
+if ! $wait_healthy || [ $status -ne 0 ]; then
+  exit $status
 fi
-"${compose[@]}" "${args[@]}"
 
 # The options before `up` (-p NAME, -f FILE, ...) select the project whose containers
 # are waited for.
@@ -55,9 +69,9 @@ while :; do
   pending=""
   for id in $("${compose[@]}" "${project_options[@]}" ps -q); do
     state=$(docker inspect -f '{{.Name}} {{.State.Status}} {{if .State.Health}}{{.State.Health.Status}}{{else}}none{{end}}' "$id")
-    read -r name status health <<<"$state"
-    if [ "$status" != running ]; then
-      echo "compose.sh: container ${name#/} is $status" >&2
+    read -r name running health <<<"$state"
+    if [ "$running" != running ]; then
+      echo "compose.sh: container ${name#/} is $running" >&2
       exit 1
     fi
     [ "$health" = healthy ] || [ "$health" = none ] || pending="$pending ${name#/}"

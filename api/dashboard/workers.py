@@ -25,7 +25,7 @@ from workers import scheduler
 from workers.celery_app import TASK_NAMES, app
 
 SEEN_WINDOW_S = 60.0
-INSPECT_TIMEOUT_S = 0.5
+INSPECT_TIMEOUT_S = 1.0
 ASK_EVERY_S = 2.0
 # A busy worker may miss one answer; one that missed a few in a row is not answering.
 ANSWERING_WITHIN_S = 3 * ASK_EVERY_S

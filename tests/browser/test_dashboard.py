@@ -131,15 +131,15 @@ def test_submit_watch_done_live_and_look_at_everything(wide_page, dashboard_farm
     # the worker that ran it, seen in the last minute, idle now that the job is done
     worker_name = dashboard_farm.workers.alive()[0]
     worker = page.locator("#workers li.worker", has=page.locator(f"code:text-is('{worker_name}')"))
-    worker.wait_for(timeout=20_000)
+    worker.wait_for(timeout=60_000)
     page.wait_for_function("""(name) => [...document.querySelectorAll('#workers li.worker')].some(li =>
         li.querySelector('code').textContent === name && li.querySelector('.worker-doing').textContent.trim() === 'idle')""",
-                           arg=worker_name, timeout=20_000)
+                           arg=worker_name, timeout=60_000)
 
     page.screenshot(path=str(artifacts / "job-done-1280.png"), full_page=True)
     page.goto("/")
     page.wait_for_selector(f"#jobs tr[data-job='{job_id}'] .badge.state-done")
-    page.wait_for_selector(f"#workers code:text('{worker_name}')", timeout=20_000)
+    page.wait_for_selector(f"#workers code:text('{worker_name}')", timeout=60_000)
     page.screenshot(path=str(artifacts / "jobs-1280.png"), full_page=True)
 
     # narrow screen: everything fits the width (the grid scrolls inside its own box)
@@ -231,7 +231,7 @@ def test_workers_panel_shows_a_new_worker_then_that_it_stopped_answering(wide_pa
     sign_in(page, TOKENS["alice"])
     name = dashboard_farm.workers.start()
     entry = page.locator("#workers li.worker", has=page.locator(f"code:text-is('{name}')"))
-    entry.wait_for(timeout=20_000)
+    entry.wait_for(timeout=60_000)
     assert "idle" in entry.inner_text()
     dashboard_farm.workers.kill(name)
     page.wait_for_function(

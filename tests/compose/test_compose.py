@@ -9,11 +9,9 @@ cannot collide with a farm already running here. Skipped (with the reason printe
 where no Docker engine answers."""
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import subprocess
-import time
 import uuid
 from pathlib import Path
 
@@ -54,7 +52,9 @@ def engine_problem() -> str | None:
 class ComposeFarm:
     def __init__(self, project: str, port: int, logs: Path):
         self.project, self.port, self.logs = project, port, logs
-        self.env = {**os.environ, "API_PORT": str(port), "PATHFARM_VISIBILITY_TIMEOUT_S": str(VISIBILITY_TIMEOUT_S)}
+        self.flower_port = free_port()
+        self.env = {**os.environ, "API_PORT": str(port), "FLOWER_PORT": str(self.flower_port),
+                    "PATHFARM_VISIBILITY_TIMEOUT_S": str(VISIBILITY_TIMEOUT_S)}
         self.url = f"http://127.0.0.1:{port}"
         self.client = httpx.Client(base_url=f"{self.url}/api/v1", headers={"Authorization": f"Bearer {DEV_TOKEN}"},
                                    timeout=15)
@@ -166,6 +166,21 @@ def test_up_waits_for_healthy_services(farm):
     aof = subprocess.run(["docker", "exec", redis_container, "redis-cli", "config", "get", "appendonly"],
                          capture_output=True, text=True, check=True).stdout.split()
     assert aof == ["appendonly", "yes"]
+
+
+def test_flower_comes_up_behind_its_profile(farm):
+    assert farm.containers("flower") == []  # not without the profile
+    farm.compose("--profile", "flower", "up", "-d", "--no-recreate", "flower", timeout=300)
+
+    def flower_answers():
+        try:
+            return httpx.get(f"http://127.0.0.1:{farm.flower_port}/", timeout=5).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    wait_until(flower_answers, 90, interval=0.5, what="flower's web UI")
+    farm.compose("--profile", "flower", "rm", "-s", "-f", "flower", timeout=120)
+    assert farm.containers("flower") == []
 
 
 def test_job_completes_when_a_worker_is_killed_mid_job(farm):
