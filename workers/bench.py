@@ -47,8 +47,8 @@ TARGETS = {"wall_ratio": 1.10, "dispatch_p99_ms": 50.0, "poll_p99_ms": 20.0}
 class FarmBenchConfig:
     scene: str = "builtin:cornell-glass"
     frames: str = "0:8"
-    spp: int = 4
-    resolution: tuple[int, int] = (64, 48)
+    spp: int = 8
+    resolution: tuple[int, int] = (128, 96)  # stages of a few hundred ms, not all overhead
     workers: int = 2
     repeats: int = 3
     pollers: int = 50
