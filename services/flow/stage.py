@@ -41,9 +41,16 @@ def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams 
     layers, attributes = {}, {}
     flowed = frame_t.flowed_components()
     started = time.perf_counter()
-    for c in flowed:
-        image_t, var_t = frame_t.filtered_signal(c)
-        image_t1, var_t1 = frame_t1.filtered_signal(c)
+    # When the renderer gave every component its own motion, the file holds the flow of
+    # the full image instead, under `color`: no component reads it, but every pair
+    # keeps its file (the stage graph waits for it) with a true motion estimate in it.
+    for c in flowed or ["color"]:
+        if c == "color":
+            image_t, var_t = frame_t.layers["color"], None
+            image_t1, var_t1 = frame_t1.layers["color"], None
+        else:
+            image_t, var_t = frame_t.filtered_signal(c)
+            image_t1, var_t1 = frame_t1.filtered_signal(c)
         component_params = replace(params, smoothness=smoothness_for(c, frame_t, params))
         result = flow_between(image_t, image_t1, var_t, var_t1, component_params)
         layers[f"{c}.flow_fwd"] = result.forward
@@ -65,8 +72,6 @@ def flow_pair(layout: JobLayout, t: int, params: FlowParams = FlowParams()) -> P
     frame_t1 = RenderFrame.read(layout.render(t + 1))
     layers, attributes = flow_frames(frame_t, frame_t1, params)
     attributes.update({"frame": str(t), "frame_next": str(t + 1)})
-    if not layers:
-        raise ValueError(f"{layout.render(t)} has no component to flow")
     out = layout.flow(t)
     write_exr(out, layers, attributes)
     return out

@@ -104,8 +104,8 @@ class SyntheticScene:
 
     def __post_init__(self):
         unknown = [c for c in self.diffuse if c not in self.components]
-        if unknown or self.components[-1] != "residual":
-            raise ValueError(f"components {self.components} must end with residual and include diffuse {self.diffuse}")
+        if unknown or ("residual" in self.components and self.components[-1] != "residual"):
+            raise ValueError(f"components {self.components} must include diffuse {self.diffuse}, residual last")
         # Irradiance is smooth lighting, albedo the texture, as in a real render.
         self._signal = {c: self._texture(10 + i, 2.0 if c in self.diffuse else 3.0)
                         for i, c in enumerate(self.components)}

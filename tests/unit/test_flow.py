@@ -135,3 +135,14 @@ def test_flow_pair_names_a_missing_frame(tmp_path):
     _write_render(layout, SyntheticScene(16, 16), 0)
     with pytest.raises(FileNotFoundError, match="0001.exr"):
         flow_pair(layout, 0)
+
+
+def test_a_pair_whose_components_all_have_render_motion_still_gets_its_file(tmp_path):
+    layout = JobLayout(tmp_path)
+    scene = SyntheticScene(32, 40, components=("reflection", "emission"), diffuse=(), with_motion=True)
+    for t in (0, 1):
+        layers, attributes = scene.noisy(t, 256)
+        write_exr(layout.render(t), layers, attributes)
+    layers, attributes = read_exr(flow_pair(layout, 0))
+    assert attributes["flowed_components"] == ""
+    assert set(layers) == {"color.flow_fwd", "color.flow_bwd", "color.flow_fwd_valid", "color.flow_bwd_valid"}
