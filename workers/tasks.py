@@ -13,7 +13,10 @@ import socket
 import threading
 from pathlib import Path
 
+import redis
+from celery.exceptions import Reject
 from celery.signals import worker_ready
+from kombu.exceptions import OperationalError
 
 from services.pipeline.graph import StageGraph, TaskKey, is_done
 from services.pipeline.runner import describe, execute
@@ -29,6 +32,17 @@ TASK_OPTIONS = dict(bind=True, acks_late=True, reject_on_worker_lost=True, max_r
 
 
 def run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str:
+    """Run the stage under the ledger's rules. If Redis stays away longer than the
+    client rides out, the message goes back to its queue (Reject, requeue) instead
+    of being acknowledged as failed: the stage is then simply delivered again."""
+    try:
+        return _run_stage_task(task, job_id, root, key, gen)
+    except (redis.RedisError, OperationalError) as error:
+        log.warning("%s of job %s: Redis unavailable (%s); requeueing", key, job_id, error)
+        raise Reject(str(error), requeue=True) from None
+
+
+def _run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str:
     """Returns what happened (for the worker's log): ran, skipped, failed, or why not."""
     settings = get_settings()
     layout = JobLayout(Path(root))
