@@ -112,6 +112,10 @@ def test_submit_watch_done_live_and_look_at_everything(wide_page, dashboard_farm
     page.wait_for_function("() => { const i = document.querySelector('#animation img.contact');"
                            " return i && i.complete && i.naturalWidth > 0; }", timeout=30_000)
     assert page.locator("#animation video").count() == 1  # the host worker has ffmpeg
+    page.wait_for_function("() => { const v = document.querySelector('#animation video');"
+                           " return v.readyState >= 1 || v.error !== null; }", timeout=30_000)
+    video = page.eval_on_selector("#animation video", "v => [v.error && v.error.message, v.videoWidth, v.duration]")
+    assert video[0] is None and video[1] == 32 and video[2] > 0, video  # the MP4 plays in Chromium
 
     report = page.locator("#report")
     assert "Components modelled" in report.inner_text()
