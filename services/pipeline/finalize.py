@@ -28,8 +28,14 @@ from services.store.layout import JobLayout
 LABEL_HEIGHT = 16
 
 
-def _label(tile: np.ndarray, text: str) -> np.ndarray:
+def _label(tile: np.ndarray, t: int) -> np.ndarray:
+    """A band above the tile naming the frame; just the number where "frame N" would
+    not fit (tiny renders)."""
     band = np.full((LABEL_HEIGHT, tile.shape[1], 3), 32, np.uint8)
+    text = f"frame {t}"
+    (width, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+    if width + 6 > tile.shape[1]:
+        text = str(t)
     cv2.putText(band, text, (3, LABEL_HEIGHT - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (230, 230, 230), 1, cv2.LINE_AA)
     return np.vstack([band, tile])
 
@@ -41,7 +47,7 @@ def contact_sheet(previews: list[tuple[int, Path]], out: Path) -> tuple[int, int
         image = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if image is None:
             raise ValueError(f"preview {path} is not a readable PNG")
-        tiles.append(_label(image, f"frame {t}"))
+        tiles.append(_label(image, t))
     height = max(tile.shape[0] for tile in tiles)
     width = max(tile.shape[1] for tile in tiles)
     cols = math.ceil(math.sqrt(len(tiles)))
