@@ -128,7 +128,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
         depth = mi.UInt32(0)
         β = mi.Spectrum(1)
         η = mi.Float(1)
-        active = mi.Bool(active)
+        active = mi.Bool(active) & (self.max_depth != 0)  # max_depth 0 renders black, as in `path`
         state = mi.UInt32(start)                     # automaton state after E
         L_c = [mi.Spectrum(0) for _ in range(n_components)]  # radiance per component
 
@@ -153,6 +153,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
             skip = pi.is_valid() & (pi.shape.emitter() != None) & active  # noqa: E711 (Dr.Jit pointer test)
             si_skip = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, skip)
             pi[skip] = self.skip_area_emitters(scene, si_skip.spawn_ray(ray.d), True, skip)
+            path_length[skip] = si_skip.t  # the depth feature counts from the camera
 
         while dr.hint(active, max_iterations=self.max_depth, label="pathfarm FSM path tracer"):
             si = pi.compute_surface_interaction(ray, ray_flags=mi.RayFlags.All)
@@ -229,6 +230,8 @@ class FSMIntegrator(mi.SamplingIntegrator):
             prev_si = dr.detach(si, True)
             prev_bsdf_pdf = bsdf_sample.pdf
             prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+            # `path` counts the vertex before its roulette test (prb_basic after it)
+            depth[si.is_valid()] += 1
 
             # -------------------- Stopping criterion ---------------------
             β_max = dr.max(β)
@@ -242,7 +245,6 @@ class FSMIntegrator(mi.SamplingIntegrator):
 
             # ----------------- Find the next interaction -----------------
             pi = scene.ray_intersect_preliminary(ray, coherent=False, active=active_next)
-            depth[si.is_valid()] += 1
             active = active_next
 
         # ----------------------------- AOVs -----------------------------

@@ -62,6 +62,22 @@ def test_same_seed_gives_mitsubas_path_image(case):
     assert differing < 0.03, f"{name}: {differing:.1%} of pixels differ from `path`"
 
 
+@pytest.mark.parametrize("name", ["diffuse", "glass", "mixed"])
+def test_same_seed_with_paths_past_the_roulette_depth(name):
+    """max_depth 12, rr_depth 5: Russian roulette decides most path lengths, so the
+    vertex count it tests must be `path`'s to the vertex."""
+    scene = cornell(*SCENES[name])
+    ours = render(scene, fsm_integrator(scene, max_depth=12), 4, seed=11)[..., :3]
+    theirs = render(scene, mi.load_dict({"type": "path", "max_depth": 12}), 4, seed=11)
+    differing = np.mean(np.abs(ours - theirs).max(axis=-1) > 1e-4)
+    assert differing < 0.03, f"{name}: {differing:.1%} of pixels differ from `path`"
+
+
+def test_max_depth_zero_renders_black_as_path_does():
+    scene = cornell(*SCENES["diffuse"])
+    assert render(scene, fsm_integrator(scene, max_depth=0), 2, seed=1).max() == 0.0
+
+
 def assert_statistically_equal(name, scene, fsm, path, seeds=8, spp=16):
     """Independent seeds: per-pixel means agree within their standard errors and the
     noise levels match."""
