@@ -71,9 +71,12 @@ def scene_argument(layout: JobLayout, spec: JobSpec) -> str:
 
 
 def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:
-    """Load, analyse and configure (cached per scene, resolution and components)."""
+    """Load, analyse and configure, cached per everything of the spec that the
+    prepared scene depends on: two jobs of one scene with other animations or frame
+    ranges must not share an analysis (it decides which motion is computed)."""
     components = tuple((c.name, c.expression) for c in spec.components) if spec.components else None
-    key = (scene, spec.resolution, spec.max_depth, components)
+    animation = spec.animation.model_dump_json() if spec.animation else None
+    key = (scene, spec.resolution, spec.max_depth, components, animation, len(spec.frame_range) > 1)
     if key in _cache:
         _cache.move_to_end(key)
         return _cache[key]

@@ -118,3 +118,18 @@ def test_motion_layers_follow_the_job_frames(glass_frame, tmp_path):
     single = make_job(tmp_path, "builtin:cornell-glass", spp=2, frames="0:1")
     single_layers, _ = read_exr(render_frame(single.layout, single.spec, 0))
     assert not any("motion" in name for name in single_layers)
+
+
+def test_jobs_of_one_scene_with_other_animations_do_not_share_a_prepared_scene():
+    from services.render.stage import prepare_scene
+    from services.scene.animation import AnimationSpec
+
+    still = JobSpec(scene="builtin:diffuse-box", resolution=TINY, frames="0:1",
+                    animation=AnimationSpec(frames=1, tracks=[]))
+    moving_animation = AnimationSpec.model_validate({"frames": 4, "tracks": [
+        {"target": "sensor", "keys": [{"frame": 0, "translate": [0, 0, 0]}, {"frame": 3, "translate": [0.2, 0, 0]}]}]})
+    moving = JobSpec(scene="builtin:diffuse-box", resolution=TINY, frames="0:4", animation=moving_animation)
+    first, second = prepare_scene("builtin:diffuse-box", still), prepare_scene("builtin:diffuse-box", moving)
+    assert first is not second
+    assert not first.analysis.needs_motion and second.analysis.needs_motion
+    assert second.animation == moving_animation
