@@ -644,14 +644,6 @@ class _WalkState:
             budget=mi.UInt32(budget) + dr.zeros(mi.UInt32, dr.width(where)))
 
 
-def _solve_2x2(j00, j01, j10, j11, c: mi.Point2f) -> tuple[mi.Point2f, mi.Bool]:
-    """J^-1 c by Cramer's rule, and whether J is invertible."""
-    det = j00 * j11 - j01 * j10
-    ok = (det != 0) & dr.isfinite(det)
-    inv_det = dr.select(ok, dr.rcp(det), 0)
-    return mi.Point2f((j11 * c.x - j01 * c.y) * inv_det, (j00 * c.y - j10 * c.x) * inv_det), ok
-
-
 def _newton_iteration(scene, shapes, camera: PinholeCamera, problem: _WalkProblem, s: _WalkState) -> _WalkState:
     """One damped Newton step of every walking lane.
 

@@ -116,7 +116,8 @@ def variance_of_mean(mean: np.ndarray, second_moment: np.ndarray, spp: int) -> n
     """Unbiased variance of the pixel mean from the per-pixel sample moments.
 
     With one sample a pixel has no sample variance; the spread of its 3x3
-    neighbourhood stands in for it, which is what a denoiser at 1 spp can know."""
+    neighbourhood stands in for it, which is what a denoiser at 1 spp can know of a
+    colour layer's noise (it also counts edges and texture as noise)."""
     if spp > 1:
         return np.maximum(second_moment - mean * mean, 0.0) / (spp - 1)
     local_mean = cv2.blur(mean, (3, 3), borderType=cv2.BORDER_REFLECT)
@@ -144,7 +145,13 @@ def frame_layers(aovs: dict[str, np.ndarray], plan: RenderPlan, spp: int,
             layers[c + ".irradiance.var"] = var / (albedo * albedo)
     for name, _ in FEATURES:
         layers[name] = aovs[name]
-        layers[name + ".var"] = variance_of_mean(aovs[name], aovs[name + SECOND_MOMENT], spp)
+        if spp > 1:
+            layers[name + ".var"] = variance_of_mean(aovs[name], aovs[name + SECOND_MOMENT], spp)
+        else:
+            # A feature's spread over its neighbours is its edges, not noise; with no
+            # sample variance to know, the feature counts as exact (seed-notes §4
+            # assumes features noise-free; the filter prefilters them anyway).
+            layers[name + ".var"] = np.zeros_like(aovs[name])
     return layers, written
 
 
