@@ -28,6 +28,10 @@ from services.settings import get_settings
 BUILTIN_PREFIX = "builtin:"
 MAX_ZIP_ENTRIES = 10_000
 MAX_INCLUDE_DEPTH = 16
+# Includes can fan out (each file including the next several times): bound the total
+# work, not only the nesting, or 17 files of a few bytes take hours to flatten.
+MAX_INCLUDE_LOADS = 256
+MAX_SCENE_ELEMENTS = 1_000_000
 
 # Tags of Mitsuba 3's scene format; a plugin tag's `type` must name a plugin of that kind.
 PLUGIN_TAGS = {
@@ -230,6 +234,8 @@ class _Checker:
         self.origins: dict[int, str] = {}
         self.files: list[Path] = []
         self._plugin_manager = None
+        self.loads = 0
+        self.elements = 0
 
     def label(self, path: Path) -> str:
         try:
@@ -303,7 +309,13 @@ class _Checker:
         """Parse `path`, inline its includes and check every reference, recursively."""
         if depth > MAX_INCLUDE_DEPTH:
             raise SceneError(f"{self.label(path)}: includes nest deeper than {MAX_INCLUDE_DEPTH} (a cycle?)")
+        self.loads += 1
+        if self.loads > MAX_INCLUDE_LOADS:
+            raise SceneError(f"{self.label(path)}: the scene includes files more than {MAX_INCLUDE_LOADS} times in all")
         root = _parse_with_lines(path, self.label(path), self.origins)
+        self.elements += sum(1 for _ in root.iter())
+        if self.elements > MAX_SCENE_ELEMENTS:
+            raise SceneError(f"{self.label(path)}: the scene has more than {MAX_SCENE_ELEMENTS} elements with its includes")
         for element in root.findall("default"):
             name, value = element.get("name"), element.get("value")
             if not name or value is None:

@@ -201,6 +201,19 @@ def test_includes_are_followed_and_checked(tmp_path):
         check_references(write_scene(bundle, '<include filename="loop.xml"/>'))
 
 
+def test_includes_that_fan_out_are_bounded(tmp_path):
+    """Each level including the next three times: 3^9 loads from ten tiny files,
+    refused at the 257th load instead of flattened."""
+    bundle = tmp_path / "bundle"
+    (bundle / "parts").mkdir(parents=True)
+    for level in range(9):
+        body = "".join(f'<include filename="level{level + 1}.xml"/>' for _ in range(3))
+        (bundle / "parts" / f"level{level}.xml").write_text(f'<scene version="3.0.0">{body}</scene>')
+    (bundle / "parts" / "level9.xml").write_text('<scene version="3.0.0"/>')
+    with pytest.raises(SceneError, match="includes files more than 256 times"):
+        check_references(write_scene(bundle, '<include filename="parts/level0.xml"/>'))
+
+
 def test_malformed_xml_names_line_and_column(tmp_path):
     path = tmp_path / "scene.xml"
     path.write_text('<scene version="3.0.0">\n  <shape type="sphere">\n    <float name="radius" value="1">\n  </shape>\n</scene>\n')
