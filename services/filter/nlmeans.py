@@ -33,9 +33,12 @@ from numba import njit, prange
 # Δ² and Φ² above this are "no resemblance at all"; the cap keeps inf and NaN (from
 # absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
 _DISTANCE_CAP = np.float32(1e4)
-# Tiles small enough that one offset's inputs for a tile stay in L2: streaming whole
-# rows of 18 planes per offset from L3 made the filter memory bound.
-_TILE_ROWS = 64
+# Tiles of 16 full-width rows: small enough that a tile's inputs (with halo) stay in
+# L2 for all its offsets, and many enough that the threads share them evenly (12
+# tiles of 64 rows left one of two cores half idle at 720 rows: 2.0 s against 1.45 s).
+# Full width, because each row slice in the loops costs reference counting that
+# 128-column tiles paid for more than their arithmetic.
+_TILE_ROWS = 16
 _TILE_COLUMNS = 1280
 
 
