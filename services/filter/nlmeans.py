@@ -354,7 +354,7 @@ def _planar_padded(arrays: list[np.ndarray], pad: int, summed: bool = False) -> 
         plane = 0
         for array in frame_arrays:
             count = 1 if summed else array.shape[-1]
-            _pack_into(out[s, plane:plane + count], np.ascontiguousarray(array, np.float32), pad, summed)
+            _pack_into(out[s, plane:plane + count], np.asarray(array, np.float32), pad, summed)  # views packed as they are
             plane += count
     return out
 
