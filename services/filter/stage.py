@@ -10,6 +10,7 @@ window and the timings) go into the EXR attributes under `filter.`.
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +22,11 @@ from services.filter.features import available_features, depth_scale, prefiltere
 from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, joint_nlmeans
 from services.filter.window import PreparedFrame, centre_frame, motion_to_neighbour, warped_frame
 from services.pipeline.spec import JobSpec
-from services.store.exr import read_exr, sanitize, write_exr
+from services.store.exr import read_exr, sanitize, split_timings, write_exr
 from services.store.layout import JobLayout
 from services.store.png import write_png
+
+log = logging.getLogger(__name__)
 
 
 def _sanitized(layers: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
@@ -162,7 +165,9 @@ def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams
     layers, attributes = filter_inputs(inputs, spec, params)
     out = layout.filtered(t)
     color = layers.pop("color")
-    write_exr(out, {"color": color, **layers}, attributes)
+    stored, timings = split_timings(attributes)
+    log.info("filter %d: %s", t, ", ".join(f"{k} {v} s" for k, v in timings.items()))
+    write_exr(out, {"color": color, **layers}, stored)
     write_png(layout.preview(t), color)
     write_png(layout.noisy_preview(t), inputs.renders[t].layers["color"])
     return out

@@ -8,14 +8,17 @@ t+1), and their forward-backward consistency masks `c.flow_fwd_valid`,
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import replace
 from pathlib import Path
 
 from services.flow.estimate import CAUSTIC_SMOOTHNESS, FlowParams, flow_between
 from services.flow.inputs import RenderFrame
-from services.store.exr import write_exr
+from services.store.exr import split_timings, write_exr
 from services.store.layout import JobLayout
+
+log = logging.getLogger(__name__)
 
 CAUSTIC_CARRIER = "diffuse_indirect"
 SPECULAR_COMPONENTS = ("reflection", "transmission")
@@ -72,6 +75,8 @@ def flow_pair(layout: JobLayout, t: int, params: FlowParams = FlowParams()) -> P
     frame_t1 = RenderFrame.read(layout.render(t + 1))
     layers, attributes = flow_frames(frame_t, frame_t1, params)
     attributes.update({"frame": str(t), "frame_next": str(t + 1)})
+    stored, timings = split_timings(attributes)
+    log.info("flow %d -> %d: %s", t, t + 1, ", ".join(f"{k} {v} s" for k, v in timings.items()))
     out = layout.flow(t)
-    write_exr(out, layers, attributes)
+    write_exr(out, layers, stored)
     return out

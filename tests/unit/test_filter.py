@@ -11,6 +11,7 @@ from services.filter.nlmeans import exp_neg_parts, feature_gradient_norm
 from services.flow import flow_pair
 from services.flow.warp import warp, warp_with_variance
 from services.pipeline.spec import FilterSpec, JobSpec
+from services.quality.metrics import rel_mse
 from services.quality.synthetic import SyntheticScene
 from services.store.exr import read_exr, write_exr
 from services.store.layout import JobLayout
@@ -186,10 +187,6 @@ def _job(tmp_path, scene: SyntheticScene, frames: int, spp: int, filter_spec: Fi
     return layout, spec
 
 
-def rel_mse(x, reference):
-    return float(np.mean((x - reference) ** 2 / (reference ** 2 + 1e-2)))
-
-
 def test_filter_frame_writes_outputs_and_cuts_the_error(tmp_path):
     scene = SyntheticScene(48, 64)
     layout, spec = _job(tmp_path, scene, 3, spp=16)
@@ -207,7 +204,10 @@ def test_filter_frame_writes_outputs_and_cuts_the_error(tmp_path):
         assert attributes[f"filter.{c}.window"] == "1,0:flow,2:flow"
         assert attributes[f"filter.{c}.radius"] == "5"
     assert attributes["filter.nonfinite_inputs"] == "0"
-    assert float(attributes["filter.seconds"]) > 0
+    assert not [k for k in attributes if k.endswith("seconds")]  # timings go to the task log
+    first = path.read_bytes()
+    filter_frame(layout, spec, 1)
+    assert path.read_bytes() == first  # same inputs, same bytes
     assert read_png(layout.preview(1)).shape == (48, 64, 3)
     assert read_png(layout.noisy_preview(1)).shape == (48, 64, 3)
 
