@@ -129,9 +129,10 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
     spatial_spec = JobSpec(frames="0:3", spp=spp, filter=FilterSpec(temporal=False))
 
     stage_timing, _ = timed(lambda: filter_frame(layout, spec, 1, params), repeats)
-    filtered, attributes = read_exr(layout.filtered(1))
+    filtered, _ = read_exr(layout.filtered(1))
     inputs = read_filter_inputs(layout, spec, 1)
-    compute_timing, _ = timed(lambda: filter_inputs(inputs, spec, params), repeats)
+    # the timings come with the attributes filter_inputs returns (the file holds none)
+    compute_timing, (_, attributes) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
     spatial_inputs = read_filter_inputs(layout, spatial_spec, 1)
     spatial_timing, (spatial_layers, _) = timed(lambda: filter_inputs(spatial_inputs, spatial_spec, params), repeats)
     albedo, normal = noisy_layers["albedo"], noisy_layers["normal"]
@@ -152,15 +153,15 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
          "cpu_s": oidn_aux_timing["cpu_s"], "relmse": rel_mse(oidn_aux_color, reference["color"])},
     ]
     components = attributes["components"].split(",")
-    breakdown = {"read_s": float(attributes["filter.read_seconds"]),
+    breakdown = {"read_s": inputs.read_seconds,
                  "prefilter_s": float(attributes["filter.prefilter_seconds"]),
                  **{f"{c}_s": float(attributes[f"filter.{c}.seconds"]) for c in components}}
     met = compute_timing["best_s"] < FILTER_TARGET_S
     notes = (f"{width}x{height}, {len(components)} components ({', '.join(components)}), frames 0-2 at {spp} spp, "
              f"frame 1 filtered; {os.cpu_count()} cores, load average at start {load}; best of {repeats} warm runs, "
              f"CPU seconds of that run beside it. Flow per pair (all flowed components, with EXR io): {flow_s:.2f} s.\n"
-             f"Target: filter compute < {FILTER_TARGET_S:g} s ({'met' if met else 'NOT met'}). Breakdown of the last "
-             f"stage run (s): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in breakdown.items()) + ".")
+             f"Target: filter compute < {FILTER_TARGET_S:g} s ({'met' if met else 'NOT met'}). Breakdown (s; reading "
+             f"from the files, then the last compute run): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in breakdown.items()) + ".")
     result = {"width": width, "height": height, "spp": spp, "components": components, "load_average": load,
               "params": asdict(params), "flow_seconds_per_pair": flow_s, "target_s": FILTER_TARGET_S, "met": met,
               "breakdown": breakdown, "rows": rows}
