@@ -1,0 +1,60 @@
+"""The one EXR writer and reader every stage uses."""
+from __future__ import annotations
+
+import stat
+
+import numpy as np
+import pytest
+
+from services.store.exr import channel_letters, read_exr, split_timings, write_exr
+
+
+def test_round_trip_with_design_channel_names(tmp_path):
+    rng = np.random.default_rng(0)
+    layers = {
+        "color": rng.random((3, 5, 3), dtype=np.float32),
+        "diffuse_direct.irradiance.var": rng.random((3, 5, 3), dtype=np.float32),
+        "reflection.motion": rng.random((3, 5, 2), dtype=np.float32),
+        "normal": rng.random((3, 5, 3), dtype=np.float32),
+        "depth": rng.random((3, 5, 1), dtype=np.float32),
+        "visibility.var": rng.random((3, 5, 1), dtype=np.float32),
+    }
+    path = tmp_path / "frame.exr"
+    assert write_exr(path, layers, {"components": "diffuse_direct,reflection"}) == 0
+    back, attributes = read_exr(path)
+    assert set(back) == set(layers)
+    for name, layer in layers.items():
+        np.testing.assert_array_equal(back[name], layer)
+    assert attributes == {"components": "diffuse_direct,reflection", "nonfinite": "0"}
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+def test_non_finite_values_are_replaced_and_counted(tmp_path):
+    color = np.ones((2, 2, 3), np.float32)
+    color[0, 0, 0], color[1, 1, 2] = np.nan, np.inf
+    path = tmp_path / "frame.exr"
+    assert write_exr(path, {"color": color}) == 2
+    back, attributes = read_exr(path)
+    assert np.isfinite(back["color"]).all() and back["color"][0, 0, 0] == 0
+    assert attributes["nonfinite"] == "2"
+
+
+def test_channel_letters_follow_the_layer_name():
+    assert channel_letters("color", 3) == "RGB"
+    assert channel_letters("transmission.motion_prev", 2) == "XY"
+    assert channel_letters("position.var", 3) == "XYZ"
+    assert channel_letters("depth.var", 1) == "Z"
+    assert channel_letters("emission.motion_valid", 1) == "Y"
+    with pytest.raises(ValueError, match="expected 3"):
+        channel_letters("normal", 2)
+
+
+def test_layers_of_different_sizes_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="differ in size"):
+        write_exr(tmp_path / "x.exr", {"color": np.zeros((2, 2, 3)), "depth": np.zeros((3, 2, 1))})
+
+
+def test_timings_are_split_from_what_is_stored():
+    stored, timings = split_timings({"frame": "3", "flow_seconds": "0.2", "filter.reflection.seconds": "1.5"})
+    assert stored == {"frame": "3"}
+    assert timings == {"flow_seconds": "0.2", "filter.reflection.seconds": "1.5"}
