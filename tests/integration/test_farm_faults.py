@@ -15,21 +15,12 @@ from services.pipeline.graph import StageGraph, TaskKey
 from services.pipeline.spec import JobSpec
 from services.pipeline.state import load_record
 from services.store.exr import read_exr
+from tests.integration.conftest import wait_until
 
 pytestmark = pytest.mark.integration
 
 # Renders long enough (a few hundred ms) to be caught running.
 SLOW = {"spp": 32, "resolution": [64, 48]}
-
-
-def _wait_for(predicate, timeout: float, what: str, interval: float = 0.01):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def _every_output_finite(farm, job_id: str, frames: range) -> None:
@@ -49,7 +40,8 @@ def _runs_on_disk(farm, job_id: str, frames: str) -> dict[str, int]:
 
 def test_sigkill_a_worker_mid_render_and_the_job_completes_with_each_frame_once(farm):
     job_id = farm.submit(frames="0:6", **SLOW)
-    name, record = _wait_for(lambda: (farm.running(job_id) or [None])[0], 60, "a render to start")
+    name, record = wait_until(lambda: (farm.running(job_id) or [None])[0], 60, interval=0.01,
+                              what="a render to start")
     victim = farm.workers.owner_of(record["pid"])
     assert victim is not None
     farm.workers.kill(victim)  # main process and pool child, no goodbye
@@ -66,8 +58,8 @@ def test_sigkill_a_worker_mid_render_and_the_job_completes_with_each_frame_once(
 
 def test_restart_redis_mid_job_and_the_job_completes(farm, api_server):
     job_id = farm.submit(frames="0:6", **SLOW)
-    _wait_for(lambda: sum(r["state"] == "done" for r in farm.records(job_id).values()) >= 2, 60, "two stages done",
-              interval=0.05)
+    wait_until(lambda: sum(r["state"] == "done" for r in farm.records(job_id).values()) >= 2, 60, interval=0.05,
+               what="two stages done")
     farm.redis_server.stop()
     health = httpx.get(f"{api_server.url}/healthz", timeout=10)
     assert health.status_code == 503 and health.json()["redis"].startswith("unreachable")
@@ -82,8 +74,8 @@ def test_restart_redis_mid_job_and_the_job_completes(farm, api_server):
 
 def test_cancel_mid_job_stops_queued_and_running_work(farm, alice):
     job_id = farm.submit(frames="0:8", **SLOW)
-    _wait_for(lambda: farm.running(job_id) and any(r["state"] == "done" for r in farm.records(job_id).values()),
-              60, "a render running after another finished")
+    wait_until(lambda: farm.running(job_id) and any(r["state"] == "done" for r in farm.records(job_id).values()),
+               60, interval=0.01, what="a render running after another finished")
     response = alice.post(f"/jobs/{job_id}/cancel")
     assert response.status_code == 200 and response.json()["state"] == "cancelled"
     layout = farm.layout(job_id)
@@ -147,7 +139,7 @@ def test_a_poisoned_frame_fails_alone_after_its_bounded_attempts(farm):
             killed.append(record["pid"])
         return False
 
-    _wait_for(poison, 120, "render:2 to fail")
+    wait_until(poison, 120, interval=0.01, what="render:2 to fail")
     final = farm.wait(job_id, "failed", timeout=120)
     record = farm.records(job_id)["render:2"]
     assert len(killed) == 3 and record["attempts"] == 3
@@ -169,8 +161,8 @@ def test_a_poisoned_frame_fails_alone_after_its_bounded_attempts(farm):
 def test_redis_losing_its_data_loses_no_finished_work(farm):
     job_id = farm.submit(frames="0:6", **SLOW)
     layout = farm.layout(job_id)
-    _wait_for(lambda: len(list(layout.render(0).parent.glob("0*.exr"))) >= 3, 60, "three renders on disk",
-              interval=0.05)
+    wait_until(lambda: len(list(layout.render(0).parent.glob("0*.exr"))) >= 3, 60, interval=0.05,
+               what="three renders on disk")
     finished = {path: path.stat().st_mtime_ns for path in layout.render(0).parent.glob("0*.exr")}
     farm.redis_server.client().flushall()  # the ledger, the queues, everything
     assert farm.status(job_id)["live"] is False  # the API answers from the store meanwhile
