@@ -33,13 +33,15 @@ from numba import njit, prange
 # Δ² and Φ² above this are "no resemblance at all"; the cap keeps inf and NaN (from
 # absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
 _DISTANCE_CAP = np.float32(1e4)
-# Tiles of 16 full-width rows: small enough that a tile's inputs (with halo) stay in
-# L2 for all its offsets, and many enough that the threads share them evenly (12
-# tiles of 64 rows left one of two cores half idle at 720 rows: 2.0 s against 1.45 s).
-# Full width, because each row slice in the loops costs reference counting that
-# 128-column tiles paid for more than their arithmetic.
+# Tiles of 16 rows: many enough that the threads share them evenly (12 tiles of 64
+# rows left one of two cores half idle at 720 rows: 2.0 s against 1.45 s).
+# 320 columns, because a tile's inputs and halo for frame t and frame s (37 planes of
+# 32 x 330 floats, 1.6 MB) must stay in a core's 2 MB L2 for all (2r+1)² offsets:
+# full-width tiles (6 MB) streamed them from L3 at every offset, 1.5x the CPU time
+# of these (1280x720, 3 frames, 4 features). Narrower tiles (128 columns) pay more
+# for the reference counting of each row slice in the loops than they save.
 _TILE_ROWS = 16
-_TILE_COLUMNS = 1280
+_TILE_COLUMNS = 320
 
 
 @dataclass(frozen=True)
