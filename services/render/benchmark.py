@@ -19,7 +19,7 @@ from services.pipeline.spec import JobSpec
 from services.scene.builtin import builtin_scene
 from services.quality.tables import BenchmarkOutput, write_benchmark
 from services.render.motion import motion_cost
-from services.render.stage import MOTION_SPP, _cache, motion_requests, prepare_scene, render_aovs
+from services.render.stage import MOTION_SPP, forget_prepared_scenes, motion_requests, prepare_scene, render_aovs
 
 mi = mitsuba()
 
@@ -68,7 +68,7 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
     n_frames = min(frames, animation.frames) if animation is not None else 1
     spec = JobSpec(scene=scene if animation is not None else None, spp=spp, resolution=resolution,
                    animation=animation, frames=f"0:{n_frames}")
-    _cache.clear()  # the first frame must pay for loading and compiling
+    forget_prepared_scenes()  # the first frame must pay for loading and compiling
     started = time.perf_counter()
     prepared = prepare_scene(scene, spec)
 

@@ -60,6 +60,11 @@ class PreparedScene:
 _cache: OrderedDict[tuple, PreparedScene] = OrderedDict()
 
 
+def forget_prepared_scenes() -> None:
+    """Drop every cached scene, so the next frame pays for loading and compiling."""
+    _cache.clear()
+
+
 def scene_argument(layout: JobLayout, spec: JobSpec) -> str:
     """The SCENE a job renders: its builtin, or the one .xml at the root of its bundle."""
     if spec.scene and spec.scene.startswith("builtin:"):
