@@ -90,7 +90,9 @@ def test_submit_cli_follows_the_event_stream_to_the_result(api_server, two_worke
 
 
 def test_sse_stream_reports_changes_and_ends(farm, alice):
-    job_id = farm.submit(frames="0:2")
+    # Stages of a few hundred ms each, so the stream (polled every 0.25 s) sees the job
+    # part-way: a tiny job could finish between two polls.
+    job_id = farm.submit(frames="0:3", spp=32, resolution=[64, 48])
     states, last = [], None
     with alice.stream("GET", f"/jobs/{job_id}/events", timeout=120) as stream:
         assert stream.status_code == 200
