@@ -22,6 +22,11 @@ Layout: every image is channel-planar (frame, channel, row, column) and padded b
 r + f pixels on each side (edge replicated) so that no index is ever clamped inside
 the loops; a `valid` plane per frame is 0 in the pad and wherever the frame's
 motion is unknown or occluded, so such q contribute nothing.
+
+Components are sparse in real scenes (emission is the lamps, transmission the glass,
+reflection the metal), so a tile whose window holds nothing but zeros is not
+filtered at all, and a frame none of whose candidates may contribute to a tile is
+skipped for it; both give the same result, bit for bit, as filtering.
 """
 from __future__ import annotations
 
@@ -149,6 +154,9 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
         # the TLB; the copies are contiguous and stay in L2 for all (2r+1)² offsets.
         y_end = y_begin + rows + 2 * pad
         x_end = x_begin + cols + 2 * pad
+        if not np.any(values[:, :, y_begin:y_end, x_begin:x_end]) and not (
+                want_variance and np.any(variances[:, :, y_begin:y_end, x_begin:x_end])):
+            continue  # every candidate is 0, so is the weighted mean: out stays 0, exactly
         p_values = values[0, :, y_begin:y_end, x_begin:x_end].copy()
         p_variances = variances[0, :, y_begin:y_end, x_begin:x_end].copy()
         p_features = features[0, :, y_begin:y_end, x_begin:x_end].copy()
@@ -159,6 +167,8 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
             q_features = features[s, :, y_begin:y_end, x_begin:x_end].copy()
             q_feature_variances = feature_variances[s, :, y_begin:y_end, x_begin:x_end].copy()
             q_valid = valid[s, y_begin:y_end, x_begin:x_end].copy()
+            if not np.any(q_valid):
+                continue  # no candidate of frame s may contribute to this tile
             for dy in range(-r, r + 1):
                 for dx in range(-r, r + 1):
                     # Δ² for every pixel pair (p + n, q + n) the tile's patches touch.

@@ -96,6 +96,21 @@ def test_kernel_matches_the_equations(r, f, frames, names):
     np.testing.assert_allclose(filtered, expected, rtol=2e-4, atol=2e-5)
 
 
+def test_sparse_component_matches_the_equations_where_tiles_are_skipped():
+    """A component that is 0 but for a blob in the top rows, and a neighbour whose
+    motion is valid only there: the kernel skips the lower tiles (16 rows each) for
+    both reasons and must still agree with the equations everywhere."""
+    rng = np.random.default_rng(7)
+    window = random_window(rng, 40, 12, 2)
+    for frame in window:
+        frame.value[6:] = 0.0
+    window[1].valid[10:] = 0.0
+    filtered, _ = joint_nlmeans(window, 2, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    expected = reference_nlmeans(window, 2, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    np.testing.assert_allclose(filtered, expected, rtol=2e-4, atol=2e-5)
+    assert np.all(filtered[12:] == 0.0) and np.any(filtered[:6])
+
+
 def test_output_variance_is_that_of_a_weighted_mean():
     rng = np.random.default_rng(1)
     window = random_window(rng, 24, 24, 1)
