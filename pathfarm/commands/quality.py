@@ -26,12 +26,18 @@ def bench_filter(
     height: int = typer.Option(720, "--height", min=1),
     spp: int = typer.Option(16, "--spp", min=1),
     repeats: int = typer.Option(2, "--repeats", min=1, help="warm repeats; the best is reported"),
+    scene: str = typer.Option(None, "--scene",
+                              help="also filter frame 1 of this SCENE (builtin:NAME, .xml or .zip) rendered at the same size"),
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """Seconds per frame (all default components, 3 frames) against OIDN, with relMSE."""
+    from pathfarm.commands.options import fail
     from services.quality.bench import run_filter_benchmark
 
-    result = run_filter_benchmark(out, width=width, height=height, spp=spp, repeats=repeats)
+    try:
+        result = run_filter_benchmark(out, width=width, height=height, spp=spp, repeats=repeats, rendered_scene=scene)
+    except ValueError as error:
+        raise fail(str(error)) from None
     typer.echo(result.markdown)
     typer.echo(f"wrote {result.json_path} and {result.markdown_path}")
 

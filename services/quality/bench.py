@@ -114,12 +114,55 @@ def _synthetic_job(root: Path, scene: SyntheticScene, frames: int, spp: int) -> 
     return layout, (time.perf_counter() - started) / max(frames - 1, 1)
 
 
+def _rendered_job(root: Path, scene: str, width: int, height: int, spp: int) -> tuple[JobLayout, JobSpec, float]:
+    """Frames 0-2 of `scene` rendered and flowed by the stages; returns (layout, spec,
+    flow seconds per pair). Renders already on disk (an earlier run) are reused."""
+    from services.pipeline.jobs import create_job
+    from services.render.stage import render_frame
+
+    spec = JobSpec(frames="0:3", spp=spp, resolution=(width, height))
+    job = create_job(spec, scene, root=root, job_id=root.name)
+    for t in job.spec.frame_range:
+        if not job.layout.render(t).exists():
+            render_frame(job.layout, job.spec, t)
+    started = time.perf_counter()
+    for t in (0, 1):
+        flow_pair(job.layout, t)
+    return job.layout, job.spec, (time.perf_counter() - started) / 2
+
+
+def _scene_rows(scene: str, job: tuple[JobLayout, JobSpec, float], params: NLMeansParams,
+                repeats: int) -> tuple[list[dict], dict]:
+    """The filter on frame 1 of a rendered scene, whose components are sparse where the
+    synthetic ones are dense everywhere; no reference, so no relMSE."""
+    layout, spec, flow_s = job
+    width, height = spec.resolution
+    stage_timing, _ = timed(lambda: filter_frame(layout, spec, 1, params), repeats)
+    inputs = read_filter_inputs(layout, spec, 1)
+    compute_timing, (_, attributes) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
+    name = f"{scene} ({width}x{height}, {spec.spp} spp)"
+    rows = [{"method": f"{name}: stage (read + filter + write)", "seconds": stage_timing["best_s"],
+             "cpu_s": stage_timing["cpu_s"], "relmse": None},
+            {"method": f"{name}: filter compute only", "seconds": compute_timing["best_s"],
+             "cpu_s": compute_timing["cpu_s"], "relmse": None}]
+    components = attributes["components"].split(",")
+    breakdown = {"flow_per_pair_s": flow_s, "read_s": inputs.read_seconds,
+                 "prefilter_s": float(attributes["filter.prefilter_seconds"]),
+                 **{f"{c}_s": float(attributes[f"filter.{c}.seconds"]) for c in components}}
+    return rows, {"scene": scene, "components": components, "met": compute_timing["best_s"] < FILTER_TARGET_S,
+                  "breakdown": breakdown}
+
+
 def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: int = 16,
-                         repeats: int = 2) -> BenchmarkOutput:
+                         repeats: int = 2, rendered_scene: str | None = None) -> BenchmarkOutput:
     """Frame 1 of a 3-frame synthetic job with all default components: the filter
-    (from files, and its compute alone), spatial-only NL-means, and OIDN."""
+    (from files, and its compute alone), spatial-only NL-means, and OIDN; with
+    `rendered_scene`, also frame 1 of that scene rendered at the same size and spp."""
     params = NLMeansParams()
     load = _load()
+    # The scene is rendered first, so that a scene that cannot be is named at once.
+    scene_job = None if rendered_scene is None else _rendered_job(
+        Path(out) / "bench-filter-scene", rendered_scene, width, height, spp)
     scene = SyntheticScene(height, width)
     layout, flow_s = _synthetic_job(Path(out) / "bench-filter-job", scene, 3, spp)
     reference = scene.clean(1)
@@ -165,4 +208,12 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
     result = {"width": width, "height": height, "spp": spp, "components": components, "load_average": load,
               "params": asdict(params), "flow_seconds_per_pair": flow_s, "target_s": FILTER_TARGET_S, "met": met,
               "breakdown": breakdown, "rows": rows}
+    if rendered_scene is not None:
+        scene_rows, result["scene"] = _scene_rows(rendered_scene, scene_job, params, repeats)
+        rows += scene_rows
+        scene_result = result["scene"]
+        notes += (f"\n{rendered_scene}: {len(scene_result['components'])} components "
+                  f"({', '.join(scene_result['components'])}); target {'met' if scene_result['met'] else 'NOT met'}; "
+                  f"breakdown (s): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in scene_result["breakdown"].items())
+                  + ".")
     return write_benchmark(out, "filter", result, rows, "Filter: seconds per frame and relMSE", notes=notes)

@@ -32,7 +32,7 @@ def markdown_table(rows: list[dict], columns: list[str] | None = None) -> str:
     def cell(value) -> str:
         if isinstance(value, float):
             return f"{value:.4g}"
-        return str(value)
+        return "—" if value is None else str(value)
 
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(cell(row.get(c, "")) for c in columns) + " |" for row in rows]

@@ -44,3 +44,17 @@ def test_bench_commands_are_registered(tmp_path):
     assert (tmp_path / "bench-flow.json").exists() and (tmp_path / "bench-flow.md").exists()
     outcome = runner.invoke(app, ["bench", "tradeoff", "--reference-factor", "4", "--out", str(tmp_path)])
     assert outcome.exit_code != 0
+
+
+def test_filter_benchmark_on_a_rendered_scene(tmp_path):
+    result = run_filter_benchmark(tmp_path, width=40, height=30, spp=2, repeats=1,
+                                  rendered_scene="builtin:cornell-glass")
+    data = json.loads(result.json_path.read_text())
+    scene_rows = [row for row in data["rows"] if row["method"].startswith("builtin:cornell-glass")]
+    assert len(scene_rows) == 2 and all(row["seconds"] > 0 and row["relmse"] is None for row in scene_rows)
+    assert "transmission" in data["scene"]["components"] and data["scene"]["breakdown"]["flow_per_pair_s"] > 0
+    assert "| — |" in result.markdown
+    outcome = CliRunner().invoke(app, ["bench", "filter", "--width", "40", "--height", "30", "--scene",
+                                       "builtin:nope", "--out", str(tmp_path / "bad")])
+    assert outcome.exit_code == 2 and "unknown built-in scene 'builtin:nope'" in outcome.output
+    assert not (tmp_path / "bad" / "bench-filter.json").exists()
