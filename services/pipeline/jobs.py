@@ -161,6 +161,10 @@ def create_job(
     layout = JobLayout(Path(root) if root is not None else store_root() / job_id)
     if layout.meta.exists():
         existing = load_job(layout.root)
+        held_scene = json.loads(layout.meta.read_text())["scene"]
+        if held_scene != _scene_label(scene):
+            raise JobError("out", f"{layout.root} already holds job {existing.id} of scene {held_scene}, "
+                                  f"not {_scene_label(scene)}; use a new folder or delete that one")
         if existing.spec.model_dump(exclude={"scene", "animation", "max_depth"}) == spec.model_dump(
                 exclude={"scene", "animation", "max_depth"}):
             return existing
@@ -173,8 +177,7 @@ def create_job(
         label = str(scene) if str(scene).startswith(BUILTIN_PREFIX) else None
         completed = _complete_spec(spec, source, label)
         write_bytes_atomic(layout.spec, completed.model_dump_json(indent=2).encode())
-        meta = {"id": job_id, "owner": owner, "created": time.time(),
-                "scene": label or Path(str(scene)).name}
+        meta = {"id": job_id, "owner": owner, "created": time.time(), "scene": _scene_label(scene)}
         write_bytes_atomic(layout.meta, json.dumps(meta, indent=2).encode())
     except SceneError as error:
         _discard(layout, created_root)
@@ -183,6 +186,11 @@ def create_job(
         _discard(layout, created_root)
         raise
     return Job(job_id, layout, completed, owner, meta["created"])
+
+
+def _scene_label(scene: str | Path) -> str:
+    """How a job names its scene: builtin:NAME, or the bundle's file name."""
+    return str(scene) if str(scene).startswith(BUILTIN_PREFIX) else Path(str(scene)).name
 
 
 def _discard(layout: JobLayout, created_root: bool) -> None:

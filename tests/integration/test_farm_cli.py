@@ -47,6 +47,8 @@ def test_run_in_process_then_resume(pathfarm_cli, tmp_path):
 
     other = _run(pathfarm_cli, *TINY[:3], "--spp", "4", "--width", "32", "--height", "24", "--out", str(out))
     assert other.returncode == 2 and "another spec" in other.stderr
+    other_scene = _run(pathfarm_cli, "builtin:studio", *TINY[1:], "--out", str(out))
+    assert other_scene.returncode == 2 and "of scene builtin:cornell-glass, not builtin:studio" in other_scene.stderr
 
 
 def test_run_without_a_filter_has_no_flow(pathfarm_cli, tmp_path):
