@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +20,7 @@ import numpy as np
 from services.flow.inputs import RenderFrame
 from services.filter.features import available_features, depth_scale, prefiltered_features
 from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, joint_nlmeans
+from services.filter.variance import centre_variance, pooled_variance, without_fireflies
 from services.filter.window import PreparedFrame, centre_frame, motion_to_neighbour, warped_frame
 from services.pipeline.spec import JobSpec
 from services.store.exr import read_exr, sanitize, split_timings, write_exr
@@ -61,12 +62,32 @@ def window_frames(spec: JobSpec, t: int) -> list[int]:
     return [t] + [s for s in (t - 1, t + 1) if s in spec.frame_range]
 
 
+def _with_signal(frame: PreparedFrame, component: str, value: np.ndarray, variance: np.ndarray) -> PreparedFrame:
+    """The frame with another value and variance for `component`'s filtered signal
+    (its irradiance if diffuse: RenderFrame.filtered_signal), so that the warp of the
+    neighbour carries those."""
+    render = frame.render
+    name = f"{component}.irradiance" if render.is_diffuse(component) else component
+    return replace(frame, render=replace(render, layers={**render.layers, name: value, f"{name}.var": variance}))
+
+
 def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
                      flows: dict[str, dict[str, np.ndarray] | None], feature_names: list[str],
                      params: NLMeansParams) -> tuple[np.ndarray, list[str], int]:
-    """One component of frame t, filtered; returns (component, window description, r)."""
+    """One component of frame t, filtered; returns (component, window description, r).
+
+    Candidates are judged by their pooled variance, a centre by its own where that is
+    larger (`variance.py`: fireflies are rejected as candidates and replaced as
+    centres). The kernel reads both roles of frame t from one frame of the window, so
+    frame t comes twice: as window[0], the centres, with valid 0 so that none of its
+    pixels is a candidate, and again as the candidates of frame t."""
     centre = frames[t]
-    window = [centre_frame(component, centre, feature_names)]
+    value, variance = centre.render.filtered_signal(component)
+    pooled = pooled_variance(value, variance)
+    candidates = centre_frame(component, centre, feature_names)
+    candidates.variance = pooled
+    centres = replace(candidates, variance=centre_variance(variance, pooled), valid=np.zeros_like(candidates.valid))
+    window = [centres, candidates]
     described = [f"{t}"]
     for direction, s in (("prev", t - 1), ("next", t + 1)):
         if s not in frames:
@@ -75,10 +96,13 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         if motion is None:
             described.append(f"{s}:no motion")
             continue
-        window.append(warped_frame(component, frames[s], motion, feature_names))
+        neighbour_value, neighbour_variance = frames[s].render.filtered_signal(component)
+        neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance)
+        neighbour = _with_signal(frames[s], component, without_fireflies(neighbour_value, neighbour_pooled),
+                                 neighbour_pooled)
+        window.append(warped_frame(component, neighbour, motion, feature_names))
         described.append(f"{s}:{motion.source}")
-    value = window[0].value
-    radius = params.radius if len(window) > 1 else params.spatial_radius
+    radius = params.radius if len(window) > 2 else params.spatial_radius
     if not any(np.any(frame.value) for frame in window):
         filtered = np.zeros_like(value)  # the weighted mean of zeros, exactly
     else:

@@ -127,11 +127,14 @@ def test_black_stays_exactly_black(tmp_path):
     assert not np.any(read_exr(layout.flow(0))[0]["residual.flow_fwd"])
 
 
-def test_fireflies_stay_finite_and_keep_their_energy(tmp_path):
-    """A 1e6 sample whose variance says it is one sample among few is statistically
-    compatible with its neighbours, so the variance-normalised distance lets it be
-    shared among them: the energy stays (the estimate stays unbiased), nothing
-    overflows, and no value exceeds the firefly."""
+def test_fireflies_stay_finite_and_are_not_spread(tmp_path):
+    """A 1e6 sample among pixels of 0.2 ± 0.07 is far outside the noise pooled around
+    it (filter/variance.py): no neighbour takes it as a candidate, in its own frame or
+    warped from the next, and as a centre it is mostly replaced by its neighbours'
+    mean. Nothing overflows, no value exceeds the firefly, its energy is removed
+    rather than shared out over its neighbours (a bias the README reports), and the
+    rest of the frame keeps its level. (With each pixel's own variance, each
+    firefly was spread over ~100 pixels.)"""
     frames = []
     rng = np.random.default_rng(7)
     for t in range(3):
@@ -146,8 +149,11 @@ def test_fireflies_stay_finite_and_keep_their_energy(tmp_path):
     assert_sound(results, 32, 32)
     for t, (layers, _) in enumerate(results):
         filtered, noisy = layers["reflection"], frames[t][0]["reflection"]
-        assert 0.5 < filtered.mean() / noisy.mean() < 2.0
+        hot = noisy.max(axis=-1) == 1e6
         assert filtered.max() <= 1e6
+        assert filtered.mean() < 0.05 * noisy.mean()
+        assert np.all(filtered[hot] < 0.1 * 1e6)
+        assert np.abs(filtered[~hot] - 0.2).max() < 0.1  # not one neighbour lit up
         assert np.isfinite(layers["color"]).all()
 
 

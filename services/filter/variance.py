@@ -1,0 +1,174 @@
+"""The variances the joint NL-means compares pixels with (seed-notes §4), made robust
+to fireflies.
+
+A pixel's sample variance of the mean is unbiased but, at a few spp, nearly useless
+as a per-pixel number: from 2 samples it has one degree of freedom, and a pixel with
+one caustic sample X among n has Var ≈ (X/n)², exactly its own excess over its
+neighbours. Used for a candidate q, that variance makes Δ² ≈ 1/k_c² at the firefly
+and d_c² ≈ 0.1 over the patch, so every neighbour accepts it (w ≈ 0.9) and the
+firefly is spread over the window instead of removed.
+
+So the filter uses two variances, as RKZ12/RMZ13 smooth theirs:
+
+- pooled: the sample variance averaged over a neighbourhood (Gaussian, σ = 5 px),
+  weighted by how alike the pixels' brightness is (a 3x3 median of the luminance, so
+  that fireflies do not steer it, compared in log space), so it does not leak across
+  the edge of a light or a shadow, and with pixels far brighter than their own
+  median weighed down (OUTLIER_RANGE). This estimates what the noise of a pixel
+  there is, from ~80 pixels' samples instead of one pixel's. A candidate is judged
+  by it: a firefly is then many pooled standard deviations away from its neighbours
+  and gets almost no weight.
+- for the centre p, its own sample variance where that is larger than the pooled
+  one: a firefly as centre says of itself that it is mostly noise, so it accepts its
+  neighbours and is replaced by their mean.
+
+Fireflies of the neighbouring frames are replaced by their median before the warp
+(`without_fireflies`). The energy of the rejected fireflies is lost: a bias, darker by a few percent where
+caustic fireflies carry real light (README, "bench tradeoff"). Putting it back as a
+smooth gain (the noisy image's local mean over the filtered one's) measured worse.
+
+The pooling is separable (rows, then columns), an approximation of the 2D bilateral
+that measured the same relMSE (cornell-glass, 2-256 spp) at a tenth of the taps.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numba import njit, prange
+
+POOL_SIGMA = 5.0  # px; 2.5 to 7 measured within 5% of each other at 16 spp
+POOL_RADIUS = 10  # 2σ
+# Weight exp(−(Δ log L)² / (2 h²)): h = 1 pools pixels within a factor ~e of each
+# other's brightness and stops at a light's edge (0 against 17) or a deep shadow.
+POOL_RANGE = 1.0
+# A pixel orders of magnitude brighter than its own 3x3 median is no sample of its
+# neighbours' noise: its tap weighs exp(−(Δ log L)² / (2 · 4²)) more, 0.6 at 55x,
+# 1e-3 at 1e5x. Without this a 1e6 firefly among 0.2s inflated the pooled variance
+# of every pixel within 10 px, their patches then matched anything (Δ² < 0 at each
+# pixel cancels the firefly's) and it spread over 500 pixels; excluded outright
+# (4 → 1) the caustic samples that make up the indirect light were judged as noise
+# too, 10% of it was lost and relMSE at 16 spp doubled.
+OUTLIER_RANGE = 4.0
+NEIGHBOUR_FIREFLY_SIGMAS = 10.0  # see without_fireflies; 5 and 20 measured the same
+# The log guide's floor, relative to the frame's mean luminance: without it, noise
+# among near-black pixels would be large differences in log space.
+GUIDE_FLOOR = 1e-3
+_TABLE_SIZE = 1024
+_TABLE_END = 16.0  # exp(−16) ≈ 1e-7: beyond that a tap weighs nothing
+_FLOAT32_MAX = np.float32(np.finfo(np.float32).max)
+
+
+def _range_table() -> np.ndarray:
+    """exp(−s) sampled on [0, _TABLE_END): the range weight by table lookup, since a
+    scalar exp per tap was most of the pooling's time."""
+    table = np.exp(-np.arange(_TABLE_SIZE) * (_TABLE_END / _TABLE_SIZE)).astype(np.float32)
+    table[-1] = 0.0  # where every position from _TABLE_END on lands
+    return table
+
+
+_RANGE_TABLE = _range_table()
+
+
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _pool_columns(signal, guide, penalty, spatial, table, guide_scale):
+    """One separable pass down the columns of a channel-planar signal (C, H, W):
+    out(y, x) = Σ_k w_k s(y+k, x) / Σ_k w_k, w_k = spatial_k · exp(−(g(y+k, x) −
+    g(y, x))² / (2h²) − penalty(y+k, x)), g the guide, both terms in units of the
+    table's step (guide_scale folds 1/(2h²) in); the table's last entry is 0. The pass
+    along rows is this one on transposed arrays: along a row, the shifted reads kept
+    the loops from vectorising (2.5x the time, transposes included). Taps outside
+    the image are left out, which the normalisation allows; where every tap weighs
+    nothing the pixel keeps its own value."""
+    channels, height, width = signal.shape
+    radius = spatial.shape[0] // 2
+    last = np.float32(table.shape[0] - 1)
+    out = np.empty_like(signal)
+    for y in prange(height):
+        numerator = np.zeros((channels, width), np.float32)
+        denominator = np.zeros(width, np.float32)
+        w = np.empty(width, np.float32)
+        guide_p = guide[y]
+        for row in range(max(0, y - radius), min(height, y + radius + 1)):
+            spatial_k = spatial[row - y + radius]
+            guide_q = guide[row]
+            penalty_q = penalty[row]
+            for x in range(width):
+                d = guide_q[x] - guide_p[x]
+                position = d * d * guide_scale + penalty_q[x]
+                # NaN fails the test and weighs nothing, like a distance beyond the table.
+                w[x] = spatial_k * table[np.int32(position) if position < last else np.int32(last)]
+            for x in range(width):
+                denominator[x] += w[x]
+            for c in range(channels):
+                plane = signal[c, row]
+                acc = numerator[c]
+                for x in range(width):
+                    acc[x] += w[x] * plane[x]
+        for c in range(channels):
+            for x in range(width):
+                out[c, y, x] = numerator[c, x] / denominator[x] if denominator[x] > 0 else signal[c, y, x]
+    return out
+
+
+def _luminance(value: np.ndarray) -> np.ndarray:
+    """The mean of the channels (H, W), summed in float64 so that huge values do not
+    overflow."""
+    luminance = np.maximum(np.asarray(value, np.float32), 0).mean(axis=-1, dtype=np.float64)
+    return np.ascontiguousarray(np.minimum(luminance, _FLOAT32_MAX), np.float32)
+
+
+def _log_brightness(value: np.ndarray, median: bool) -> np.ndarray:
+    """log(L + floor), L the luminance or its 3x3 median, which ignores one firefly
+    among nine pixels."""
+    luminance = _luminance(value)
+    floor = max(GUIDE_FLOOR * float(luminance.mean(dtype=np.float64)), float(np.finfo(np.float32).tiny))
+    if median and min(luminance.shape) >= 3:
+        luminance = cv2.medianBlur(luminance, 3)
+    return np.log(luminance + floor).astype(np.float32)
+
+
+def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL_SIGMA,
+                    radius: int = POOL_RADIUS, range_sigma: float = POOL_RANGE) -> np.ndarray:
+    """The per-pixel variance (H, W, C) averaged over pixels of like brightness
+    around each pixel (see the module's docstring); same shape, ≥ 0, finite."""
+    variance = np.ascontiguousarray(np.maximum(np.asarray(variance, np.float32), 0))
+    if not np.any(variance):
+        return variance
+    guide = _log_brightness(value, median=True)
+    offsets = np.arange(-radius, radius + 1)
+    spatial = np.exp(-offsets * offsets / (2.0 * sigma * sigma)).astype(np.float32)
+    step = _TABLE_SIZE / _TABLE_END
+    guide_scale = np.float32(step / (2.0 * range_sigma * range_sigma))
+    above = _log_brightness(value, median=False) - guide
+    penalty = (above * above * np.float32(step / (2.0 * OUTLIER_RANGE * OUTLIER_RANGE))).astype(np.float32)
+    transposed = lambda a: np.ascontiguousarray(np.swapaxes(a, -1, -2))
+    # Along rows first, with the outliers weighed down; after that pass no tap is one
+    # pixel, so the pass down the columns weighs by the guide alone.
+    rows = _pool_columns(transposed(np.moveaxis(variance, -1, 0)), transposed(guide), transposed(penalty),
+                         spatial, _RANGE_TABLE, guide_scale)
+    columns = _pool_columns(transposed(rows), guide, np.zeros_like(penalty), spatial, _RANGE_TABLE, guide_scale)
+    return np.minimum(np.ascontiguousarray(np.moveaxis(columns, 0, -1)), _FLOAT32_MAX)
+
+
+def centre_variance(variance: np.ndarray, pooled: np.ndarray) -> np.ndarray:
+    """What frame t's pixel p says of its own noise as the centre of a patch."""
+    return np.maximum(np.maximum(variance, 0), pooled)
+
+
+def without_fireflies(value: np.ndarray, pooled: np.ndarray, kappa: float = NEIGHBOUR_FIREFLY_SIGMAS) -> np.ndarray:
+    """A neighbouring frame's signal, fireflies replaced by their 3x3 median: pixels
+    whose brightness lies more than κ pooled standard deviations above it. Frame t's
+    kernel would give such a pixel no weight as a candidate (Δ² ≈ κ²/(2 k_c²) ≈ 250
+    there, d_c² ≈ 5 over the patch), but only while it stays one pixel: the bilinear
+    warp to frame t splits it over up to four pixels, a fraction of it each, which
+    then pass. Only candidates are changed so: neighbours are never centres."""
+    value = np.asarray(value, np.float32)
+    luminance = _luminance(value)
+    if min(luminance.shape) < 3:
+        return value
+    median = cv2.medianBlur(luminance, 3)
+    firefly = luminance - median > kappa * np.sqrt(pooled.mean(axis=-1))
+    if not np.any(firefly):
+        return value
+    scale = np.where(firefly, median / np.where(firefly, luminance, 1.0), 1.0).astype(np.float32)
+    return value * scale[..., None]

@@ -1,0 +1,91 @@
+"""The variances the filter compares pixels with (filter/variance.py): the pooled
+variance of candidates, the centre's, and the neighbours' fireflies."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.filter.variance import centre_variance, pooled_variance, without_fireflies
+
+
+def test_a_constant_variance_pools_to_itself():
+    rng = np.random.default_rng(0)
+    value = rng.uniform(0.0, 5.0, (30, 40, 3)).astype(np.float32)  # any brightness, any edges
+    variance = np.full_like(value, 0.02)
+    np.testing.assert_allclose(pooled_variance(value, variance), variance, rtol=1e-5)
+
+
+def test_pooling_steadies_a_two_sample_variance():
+    """From 2 samples a pixel's variance has one degree of freedom (relative spread
+    sqrt(2)); pooled over ~80 pixels it is within a few percent of the truth."""
+    rng = np.random.default_rng(1)
+    samples = 0.5 + 0.1 * rng.standard_normal((2, 64, 64, 3))
+    value = samples.mean(axis=0).astype(np.float32)
+    variance = (samples.var(axis=0, ddof=1) / 2).astype(np.float32)
+    truth = 0.1 ** 2 / 2
+    inner = (slice(10, -10), slice(10, -10))
+    assert np.std(variance[inner] / truth) > 1.0
+    pooled = pooled_variance(value, variance)
+    assert np.abs(pooled[inner] / truth - 1).max() < 0.35
+    assert abs(pooled[inner].mean() / truth - 1) < 0.05
+
+
+def test_no_variance_leaks_off_the_edge_of_a_light():
+    """Zero outside a light, 17 inside, the noise only on its edge pixels. Pooled
+    blindly, the edge's noise would reach 10 px into the dark, where every patch
+    would then match every other (Δ² < 0 at each pixel): the light's edge would be
+    blurred out."""
+    value = np.zeros((20, 40, 3), np.float32)
+    value[:, 20:] = 17.0
+    variance = np.zeros_like(value)
+    value[:, 19] = 8.0
+    variance[:, 19] = 4.8
+    pooled = pooled_variance(value, variance)
+    assert pooled[:, :17].max() < 1e-3 * 4.8
+    assert pooled[:, 19].min() > 0.1 * 4.8
+
+
+def test_a_firefly_is_judged_by_its_neighbours_noise():
+    rng = np.random.default_rng(2)
+    value = (0.2 + 0.07 * rng.standard_normal((32, 32, 3))).astype(np.float32)
+    variance = np.full_like(value, 0.005)
+    value[16, 16], variance[16, 16] = 1e6, 1e12
+    pooled = pooled_variance(value, variance)
+    assert pooled[16, 16].max() < 1e-3 * 1e12  # far outside it: rejected as a candidate
+    assert centre_variance(variance, pooled)[16, 16].min() == 1e12  # as a centre: replaced
+    assert np.allclose(pooled[:, :4], 0.005, rtol=0.05)  # 12 px away nothing changes
+
+
+def test_caustic_samples_count_as_noise_where_they_are_common():
+    """One pixel in 20 with a sample 30x the rest: that is the noise there, and the
+    pooled variance must keep it (left out, the indirect light loses its caustics)."""
+    rng = np.random.default_rng(3)
+    value = np.full((48, 48, 3), 0.1, np.float32)
+    variance = np.full_like(value, 1e-4)
+    hits = rng.uniform(size=(48, 48)) < 0.05
+    value[hits], variance[hits] = 3.0, 9.0
+    expected = variance.mean()
+    inner = (slice(12, -12), slice(12, -12))
+    assert pooled_variance(value, variance)[inner].mean() > 0.5 * expected
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (2, 3, 3), (3, 2, 1)])
+def test_tiny_images_and_extreme_values_stay_finite(shape):
+    value = np.full(shape, 3e38, np.float32)
+    variance = np.full(shape, np.finfo(np.float32).max, np.float32)
+    pooled = pooled_variance(value, variance)
+    assert pooled.shape == shape and np.isfinite(pooled).all() and (pooled > 0).all()
+    assert np.array_equal(pooled_variance(np.zeros(shape, np.float32), np.zeros(shape, np.float32)),
+                          np.zeros(shape, np.float32))
+
+
+def test_a_neighbours_firefly_becomes_its_median_and_nothing_else_changes():
+    rng = np.random.default_rng(4)
+    value = (0.2 + 0.07 * rng.standard_normal((24, 24, 3))).astype(np.float32)
+    variance = np.full_like(value, 0.005)
+    assert np.array_equal(without_fireflies(value, pooled_variance(value, variance)), value)
+    value[5, 7], variance[5, 7] = 1e6, 1e12
+    cleaned = without_fireflies(value, pooled_variance(value, variance))
+    assert 0.0 < cleaned[5, 7].mean() < 0.5
+    cleaned[5, 7] = value[5, 7]
+    assert np.array_equal(cleaned, value)
