@@ -1,0 +1,40 @@
+"""The features' prefilter (filter/features.py) when the render gives them no
+variance (1 spp): isolated jumps, as behind glass, are noise; straight edges are not."""
+from __future__ import annotations
+
+import numpy as np
+
+from services.filter import NLMeansParams
+from services.filter.features import one_sample_variance, prefiltered_features
+
+
+def depth_with_an_edge_and_jumps():
+    """Depth 4 left, 6 right; a few isolated pixels at 0.5, as where one path was
+    reflected off glass instead of refracted."""
+    depth = np.where(np.arange(24) < 12, 4.0, 6.0).astype(np.float32)[None, :, None].repeat(16, 0)
+    jumps = [(3, 4), (8, 18), (12, 6)]
+    for y, x in jumps:
+        depth[y, x] = 0.5
+    return depth, jumps
+
+
+def test_one_sample_variance_sees_jumps_not_edges():
+    depth, jumps = depth_with_an_edge_and_jumps()
+    variance = one_sample_variance(depth)
+    for y, x in jumps:
+        assert variance[y, x, 0] > 1.0
+    variance[tuple(np.array(jumps).T)] = 0
+    assert not np.any(variance)  # both sides of the edge, and the jumps' neighbours
+    assert not np.any(one_sample_variance(np.ones((2, 5, 3), np.float32)))
+
+
+def test_a_feature_without_variance_loses_its_jumps_and_keeps_its_edge():
+    depth, jumps = depth_with_an_edge_and_jumps()
+    layers = {"depth": depth, "depth.var": np.zeros_like(depth)}
+    features, _ = prefiltered_features(layers, ["depth"], NLMeansParams(), 1.0)
+    filtered = features["depth"][..., 0]
+    for y, x in jumps:  # the 3x3 prefilter keeps 1/9 of the jump at most
+        side = 4.0 if x < 12 else 6.0
+        assert abs(filtered[y, x] - side) < 0.2 * abs(0.5 - side)
+    np.testing.assert_array_equal(filtered[:, 11], 4.0)
+    np.testing.assert_array_equal(filtered[:, 12], 6.0)
