@@ -23,13 +23,13 @@ takes 8 bits, sees a clipped copy; the refinement works on the float image.
 from __future__ import annotations
 
 import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from numba import njit, prange
-
-from services.flow.warp import warp
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)  # Rec. 709
 DEFAULT_SMOOTHNESS = 0.75
@@ -42,15 +42,24 @@ DIS_MIN_SIDE = 16
 class FlowParams:
     smoothness: float = DEFAULT_SMOOTHNESS  # λ
     epsilon: float = 0.001  # ε of the robust penaliser Ψ
-    # One fixed-point pass of five SOR sweeps at full resolution: on the 512x512 bench
-    # pair it takes DIS's 0.086 px to 0.068 px in ~7 ms; a second pass (0.058 px)
-    # costs another ~4 ms, over the 25 ms per pair budget on two cores.
+    # One fixed-point pass at full resolution with three SOR sweeps. Most of the
+    # refinement's cost is its per-pass set-up (warp, eight derivative images): at
+    # 512x512 on one core it takes 9.7 ms with one sweep, 10.7 with three, 11.4 with
+    # five, 14.2 with a second pass. On the bench pair (after DIS, 0.043 px) three
+    # sweeps give 0.037 px, five 0.035, a second pass 0.034: not worth their time
+    # against the 25 ms budget for both directions, masks and grey on two cores.
     fixed_point_iterations: int = 1
-    sor_iterations: int = 5
+    sor_iterations: int = 3
     # DIS's ultrafast preset stops at 1/4 resolution (finest scale 2), which misses
     # small moving objects: a 30x36 px square moving 6 px came out 0.6 px slow.
     # Stopping at 1/2 resolution recovers it to 0.07 px for ~4 ms more at 512x512.
     dis_finest_scale: int = 1
+    # Patches every 5 px instead of the preset's 4: 36% fewer patches, DIS 9.4 -> 6.6 ms
+    # at 512x512 on one core. After the refinement the bench pair moves from 0.034 to
+    # 0.037 px and the noisy one from 0.058 to 0.064 px; a 30x36 px square moving 6 px
+    # in a 512 px frame came out 0.03 px off instead of 0.15 (0.07 instead of 0.03 in
+    # the 96 px occlusion test). Stride 6 (5.5 ms) missed that square by 0.25 px.
+    dis_patch_stride: int = 5
     # Noise left in the grey image (in grey levels of 0..255) after pre-smoothing. The
     # cap is low on purpose: on noisy synthetic pairs a Gaussian of 1-1.5 px lowered
     # the endpoint error by up to ~10%, wider ones erased texture and raised it.
@@ -74,7 +83,22 @@ class FlowResult:
 
 
 def luminance(image: np.ndarray) -> np.ndarray:
-    return np.maximum(np.asarray(image, np.float32)[..., :3] @ LUMINANCE, 0.0)
+    # cv2.transform: one pass, ~25% faster than numpy's matmul over the channel axis.
+    lum = cv2.transform(np.ascontiguousarray(np.asarray(image, np.float32)[..., :3]), LUMINANCE[None, :])
+    return np.maximum(lum, 0.0, out=lum)
+
+
+def _sample_step(size: int) -> int:
+    """Stride giving ~2^15 evenly spaced pixels of a frame (2^16 for a pair): robust
+    statistics from them are as good as from all pixels, at a fraction of the cost."""
+    return max(1, size >> 15)
+
+
+def _ranked(sample: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
+    """Order statistics by nearest rank. A full sort of 2^16 values (SIMD) is ~5x
+    faster here than np.percentile's or np.median's partition."""
+    ordered = np.sort(sample)
+    return [float(ordered[int(round(f * (ordered.size - 1)))]) for f in fractions]
 
 
 def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
@@ -83,25 +107,31 @@ def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
     """Both frames as float32 grey on a common 0..255 scale of log luminance, and the
     median per-pixel noise of that grey (in grey levels) from the variance layers."""
     lum_t, lum_t1 = luminance(image_t), luminance(image_t1)
-    mean = float(np.mean(lum_t) + np.mean(lum_t1)) / 2
+    mean = (float(np.mean(lum_t)) + float(np.mean(lum_t1))) / 2
     # The offset keeps log finite at black pixels and stops the noise of near-black
-    # pixels from dominating: 0.1% of the mean is below anything visible.
+    # pixels from dominating: 0.1% of the mean is below anything visible. Added in
+    # place (the luminance arrays are ours; float32 stays float32 with a Python float).
     offset = 1e-3 * mean + 1e-12
-    log_t, log_t1 = np.log(lum_t + offset), np.log(lum_t1 + offset)
-    # The robust range from at most ~2^16 evenly spaced pixels: as good as all of them.
-    both = np.concatenate([log_t.ravel(), log_t1.ravel()])
-    lo, hi = np.percentile(both[:: max(1, both.size >> 16)], [0.1, 99.9])
+    lifted_t, lifted_t1 = np.add(lum_t, offset, out=lum_t), np.add(lum_t1, offset, out=lum_t1)
+    log_t, log_t1 = np.log(lifted_t), np.log(lifted_t1)
+    step = _sample_step(log_t.size)
+    lo, hi = _ranked(np.concatenate([log_t.ravel()[::step], log_t1.ravel()[::step]]), (0.001, 0.999))
     if not hi - lo > 1e-6:
         return np.zeros_like(log_t), np.zeros_like(log_t1), 0.0
     scale = 255.0 / (hi - lo)
-    grey_t = ((log_t - lo) * scale).astype(np.float32)
-    grey_t1 = ((log_t1 - lo) * scale).astype(np.float32)
+    # (log - lo) * scale, in place in the log arrays.
+    grey_t = np.multiply(np.subtract(log_t, lo, out=log_t), scale, out=log_t)
+    grey_t1 = np.multiply(np.subtract(log_t1, lo, out=log_t1), scale, out=log_t1)
     noise = 0.0
     if var_t is not None and var_t1 is not None:
         # d log(L + o) = dL / (L + o); var L = Σ w_i² var_i for independent channels.
-        sigma = [np.sqrt(np.maximum(np.asarray(v, np.float32)[..., :3], 0) @ (LUMINANCE ** 2)) / (lum + offset)
-                 for v, lum in ((var_t, lum_t), (var_t1, lum_t1))]
-        noise = float(np.median(np.concatenate([s.ravel() for s in sigma])[:: max(1, both.size >> 16)])) * scale
+        # Only the sampled pixels enter the median, so only they are converted.
+        sigma = []
+        for var, lifted in ((var_t, lifted_t), (var_t1, lifted_t1)):
+            var = np.asarray(var, np.float32)
+            picked = var.reshape(-1, var.shape[-1])[::step, :3]
+            sigma.append(np.sqrt(np.maximum(picked, 0) @ (LUMINANCE ** 2)) / lifted.ravel()[::step])
+        noise = _ranked(np.concatenate(sigma), (0.5,))[0] * scale
     return grey_t, grey_t1, noise
 
 
@@ -120,26 +150,63 @@ def _blur(grey: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.GaussianBlur(grey, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REPLICATE)
 
 
-def estimate_flow(grey_0: np.ndarray, grey_1: np.ndarray, params: FlowParams = FlowParams()) -> np.ndarray:
-    """Motion v with grey_1(x + v(x)) ≈ grey_0(x), (H, W, 2) float32, x right, y down."""
-    height, width = grey_0.shape
-    if min(height, width) >= DIS_MIN_SIDE:
+def _dis_input(grey: np.ndarray) -> np.ndarray:
+    """The 8-bit copy DIS takes: rounded and clipped to 0..255, NaN to 0."""
+    return _round_to_bytes(np.ascontiguousarray(grey, np.float32))
+
+
+@njit(cache=True)
+def _round_to_bytes(grey):
+    # One pass instead of numpy's three (rint, clip, astype): 0.3 -> 0.1 ms a pair at 512x512.
+    flat = grey.ravel()
+    out = np.empty(flat.size, np.uint8)
+    for i in range(flat.size):
+        value = np.rint(flat[i])
+        out[i] = np.uint8(min(value if value >= 0 else np.float32(0), np.float32(255)))
+    return out.reshape(grey.shape)
+
+
+_SOLVERS = threading.local()
+
+
+def _solvers() -> tuple[cv2.DISOpticalFlow, cv2.VariationalRefinement]:
+    """This thread's DIS and refinement objects. They keep their work buffers between
+    calls, ~140 bytes a pixel (38 MB at 512x512, 115 MB at 1280x720); made afresh for
+    every solve, the page faults on new buffers doubled the refinement's time. They
+    are not thread-safe, so each thread has its own pair, sized to the last image."""
+    if not hasattr(_SOLVERS, "pair"):
         dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        dis.setVariationalRefinementIterations(0)  # refined once, at full size, with the paper's energy
+        refine = cv2.VariationalRefinement_create()
+        refine.setDelta(1.0)
+        refine.setGamma(0.0)
+        _SOLVERS.pair = dis, refine
+    return _SOLVERS.pair
+
+
+def estimate_flow(grey_0: np.ndarray, grey_1: np.ndarray, params: FlowParams = FlowParams(),
+                  dis_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Motion v with grey_1(x + v(x)) ≈ grey_0(x), (H, W, 2) float32, x right, y down.
+    `dis_inputs` are the 8-bit copies of the two greys, when the caller has them."""
+    height, width = grey_0.shape
+    dis, refine = _solvers()
+    if min(height, width) >= DIS_MIN_SIDE:
         dis.setFinestScale(params.dis_finest_scale)
-        dis.setVariationalRefinementIterations(0)  # refined once, below, with the paper's energy
-        to_8bit = lambda g: np.clip(np.rint(g), 0, 255).astype(np.uint8)
-        flow = dis.calc(to_8bit(grey_0), to_8bit(grey_1), None)
+        dis.setPatchStride(params.dis_patch_stride)
+        bytes_0, bytes_1 = dis_inputs or (_dis_input(grey_0), _dis_input(grey_1))
+        flow = dis.calc(bytes_0, bytes_1, None)
     else:
         flow = np.zeros((height, width, 2), np.float32)
-    refine = cv2.VariationalRefinement_create()
-    refine.setDelta(1.0)
-    refine.setGamma(0.0)
     refine.setAlpha(params.smoothness)
     refine.setEpsilon(params.epsilon)
     refine.setFixedPointIterations(params.fixed_point_iterations)
     refine.setSorIterations(params.sor_iterations)
     flow = refine.calc(np.ascontiguousarray(grey_0), np.ascontiguousarray(grey_1), flow)
-    return np.nan_to_num(flow, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+    # A flat or degenerate image can leave NaN in the solve; checking is 10x cheaper
+    # than an unconditional nan_to_num copy.
+    if not np.isfinite(flow).all():
+        flow = np.nan_to_num(flow, nan=0.0, posinf=0.0, neginf=0.0)
+    return flow
 
 
 def consistency_mask(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
@@ -148,21 +215,60 @@ def consistency_mask(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
     Occluded and disoccluded pixels fail it, as do targets outside the image. (Their
     second test, on the flow gradient, rejected ~10% of a static, noise-free
     background and far more at low spp, so it is left out.)"""
-    back, inside = warp(flow_ba, flow_ab)
-    return _consistent(np.ascontiguousarray(flow_ab, np.float32), back, inside)
+    flow_ab = np.ascontiguousarray(flow_ab, np.float32)
+    flow_ba = np.ascontiguousarray(flow_ba, np.float32)
+    # The bilinear taps need two pixels a side; a replicated edge samples the same values.
+    short = [(0, max(0, 2 - n)) for n in flow_ba.shape[:2]]
+    if short[0][1] or short[1][1]:
+        flow_ba = np.pad(flow_ba, short + [(0, 0)], mode="edge")
+    return _round_trip(flow_ab, flow_ba)
 
 
 @njit(parallel=True, fastmath=False, cache=True)
-def _consistent(flow_ab, back, inside):
-    height, width = inside.shape
-    valid = np.zeros((height, width), np.float32)
+def _round_trip(flow_ab, flow_ba):
+    # v_ba is sampled bilinearly in this loop (border replicated, as flow/warp.py
+    # does) instead of warped first: one pass in float32 over flat indices, without
+    # branches (`&`, clamps). Both masks of a 512x512 pair: 1.5 ms on two cores (2.3 ms
+    # CPU) against 5.3 ms (10.6 ms CPU) for warp() then a test. A target outside the
+    # image is sampled at the border and rejected.
+    height, width = flow_ab.shape[:2]
+    sample_width = flow_ba.shape[1]
+    max_x0, max_y0 = sample_width - 2, flow_ba.shape[0] - 2
+    last_x, last_y = np.float32(width - 1), np.float32(height - 1)
+    a, b = flow_ab.ravel(), flow_ba.ravel()
+    valid = np.empty(height * width, np.float32)
     for y in prange(height):
         for x in range(width):
-            ux, uy, bx, by = flow_ab[y, x, 0], flow_ab[y, x, 1], back[y, x, 0], back[y, x, 1]
-            loop = (ux + bx) ** 2 + (uy + by) ** 2
-            if inside[y, x] and loop < 0.01 * (ux * ux + uy * uy + bx * bx + by * by) + 0.5:
-                valid[y, x] = 1.0
-    return valid
+            i = 2 * (y * width + x)
+            ux, uy = a[i], a[i + 1]
+            tx, ty = np.float32(x) + ux, np.float32(y) + uy
+            inside = (tx >= 0) & (tx <= last_x) & (ty >= 0) & (ty <= last_y)
+            # Clamped so that every tap lies inside; NaN fails `x >= 0` and so becomes 0.
+            tx = min(tx if tx >= 0 else np.float32(0), last_x)
+            ty = min(ty if ty >= 0 else np.float32(0), last_y)
+            x0, y0 = min(int(tx), max_x0), min(int(ty), max_y0)
+            wx, wy = tx - np.float32(x0), ty - np.float32(y0)
+            top = 2 * (y0 * sample_width + x0)
+            bottom = top + 2 * sample_width
+            top_x = b[top] + wx * (b[top + 2] - b[top])
+            top_y = b[top + 1] + wx * (b[top + 3] - b[top + 1])
+            bottom_x = b[bottom] + wx * (b[bottom + 2] - b[bottom])
+            bottom_y = b[bottom + 1] + wx * (b[bottom + 3] - b[bottom + 1])
+            bx, by = top_x + wy * (bottom_x - top_x), top_y + wy * (bottom_y - top_y)
+            ex, ey = ux + bx, uy + by
+            tolerance = np.float32(0.01) * (ux * ux + uy * uy + bx * bx + by * by) + np.float32(0.5)
+            valid[y * width + x] = np.float32(inside & (ex * ex + ey * ey < tolerance))
+    return valid.reshape(height, width)
+
+
+# The backward flow runs here while the calling thread computes the forward one: DIS
+# and the refinement release the GIL, and the two solves are independent, ~17 ms each
+# on one core at 512x512. (Handing shorter steps, such as one frame's grey, to this
+# thread cost as much in wake-up latency as it saved.) One worker: concurrent pairs
+# queue behind it. OpenCV's own threads stay as configured: a parallel region entered
+# while another thread is in one runs serially, so the two solves do not fight over
+# OpenCV's pool, and setting the process-wide thread count here would reach other code.
+_BACKWARD_PASS = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flow-backward")
 
 
 def flow_between(image_t: np.ndarray, image_t1: np.ndarray,
@@ -174,7 +280,9 @@ def flow_between(image_t: np.ndarray, image_t1: np.ndarray,
     grey_t, grey_t1, noise = log_grey(image_t, image_t1, var_t, var_t1)
     sigma = presmooth_sigma(noise, params)
     grey_t, grey_t1 = _blur(grey_t, sigma), _blur(grey_t1, sigma)
-    forward = estimate_flow(grey_t, grey_t1, params)
-    backward = estimate_flow(grey_t1, grey_t, params)
+    bytes_t, bytes_t1 = _dis_input(grey_t), _dis_input(grey_t1)
+    backward_job = _BACKWARD_PASS.submit(estimate_flow, grey_t1, grey_t, params, (bytes_t1, bytes_t))
+    forward = estimate_flow(grey_t, grey_t1, params, (bytes_t, bytes_t1))
+    backward = backward_job.result()
     return FlowResult(forward, backward, consistency_mask(forward, backward),
                       consistency_mask(backward, forward), sigma)

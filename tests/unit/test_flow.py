@@ -2,11 +2,14 @@
 HDR handling, tiny images, and the flow/TTTT.exr layout."""
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 
 from services.flow import FlowParams, flow_between, flow_pair
-from services.flow.estimate import log_grey, presmooth_sigma
+from services.flow.estimate import consistency_mask, log_grey, presmooth_sigma
+from services.flow.warp import warp
 from services.quality.synthetic import MovingTexture, SyntheticScene, endpoint_error
 from services.store.exr import read_exr, write_exr
 from services.store.layout import JobLayout
@@ -72,6 +75,43 @@ def test_noise_sets_presmoothing_and_flow_stays_close():
     result = flow_between(*noisy, *variance)
     assert result.presmooth_sigma > 0
     assert endpoint_error(result.forward, texture.forward_motion(), BORDER) < 0.15
+
+
+def _round_trip_through_warp(flow_ab, flow_ba):
+    back, inside = warp(flow_ba, flow_ab)
+    loop = ((flow_ab + back) ** 2).sum(-1)
+    size = (flow_ab ** 2).sum(-1) + (back ** 2).sum(-1)
+    return (inside & (loop < 0.01 * size + 0.5)).astype(np.float32)
+
+
+@pytest.mark.parametrize("height,width", [(1, 1), (1, 5), (3, 2), (40, 50)])
+def test_consistency_mask_is_the_round_trip_through_warp(height, width):
+    rng = np.random.default_rng(height * 100 + width)
+    # Motion of about a pixel (some targets leave the image), backward flows off by
+    # about the tolerance, so both outcomes are common.
+    forward = (rng.normal(0, 0.4, (height, width, 2)) + [1.0, -0.6]).astype(np.float32)
+    backward = -forward + rng.normal(0, 0.5, (height, width, 2)).astype(np.float32)
+    forward.ravel()[rng.integers(0, forward.size, 2)] = np.nan  # a broken solve fails, never crashes
+    backward.ravel()[rng.integers(0, backward.size, 2)] = np.inf
+    for flow_ab, flow_ba in ((forward, backward), (backward, forward)):
+        mask = consistency_mask(flow_ab, flow_ba)
+        assert mask.shape == (height, width) and mask.dtype == np.float32
+        np.testing.assert_array_equal(mask, _round_trip_through_warp(flow_ab, flow_ba))
+    if height * width > 100:
+        assert 0.2 < consistency_mask(forward, backward).mean() < 0.9
+
+
+def test_pairs_flowed_from_two_threads_match_pairs_flowed_one_by_one():
+    # Each thread keeps its own OpenCV solvers and the backward flows share one helper
+    # thread: neither may leak between pairs of different sizes.
+    textures = [MovingTexture(96, 128), MovingTexture(80, 64, shift=(1.2, -0.4), rotation_deg=0.0)]
+    pairs = [(t.frame(0), t.frame(1)) for t in textures]
+    alone = [flow_between(*pair) for pair in pairs]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        together = list(pool.map(lambda pair: flow_between(*pair), pairs * 2))
+    for first, second in zip(alone * 2, together):
+        for field in ("forward", "backward", "forward_valid", "backward_valid"):
+            np.testing.assert_array_equal(getattr(first, field), getattr(second, field))
 
 
 @pytest.mark.parametrize("height,width", [(1, 1), (2, 3), (3, 2), (9, 40)])
