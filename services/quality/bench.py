@@ -89,16 +89,35 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15) -> Benchma
                  "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
                  "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
                  "valid_fraction": float(result.forward_valid.mean())})
+    # Where a pair's time goes, each part timed alone on the first pair: the grey
+    # conversion, one direction's solve (DIS + refinement; the pair runs the two on
+    # two threads), both occlusion masks.
+    import cv2
+    from services.flow.estimate import consistency_mask, estimate_flow, log_grey
+    texture = cases[next(iter(cases))]
+    frames = (texture.frame(0), texture.frame(1))
+    grey_timing, (grey_t, grey_t1, _) = timed(lambda: log_grey(*frames), repeats)
+    solve_timing, forward = timed(lambda: estimate_flow(grey_t, grey_t1, params), repeats)
+    backward = estimate_flow(grey_t1, grey_t, params)
+    mask_timing, _ = timed(lambda: (consistency_mask(forward, backward), consistency_mask(backward, forward)), repeats)
+    breakdown = {part: {"ms": 1e3 * timing["best_s"], "cpu_ms": 1e3 * timing["cpu_s"]}
+                 for part, timing in (("grey", grey_timing), ("one_direction", solve_timing), ("masks", mask_timing))}
+    load_end = _load()
     first = rows[0]
     met = {"time": first["ms_per_pair"] < FLOW_TARGET_MS,
            "epe": max(first["epe_fwd_px"], first["epe_bwd_px"]) < FLOW_TARGET_EPE}
     notes = (f"{size}x{size}, a pair = forward + backward flow + both occlusion masks + the grey conversion; "
-             f"best of {repeats} warm runs (median and CPU beside it); load average at start {load}.\n"
+             f"best of {repeats} warm runs (median and CPU beside it); {os.cpu_count()} cores, OpenCV threads "
+             f"{cv2.getNumThreads()}; load average {load} at start, {load_end} at the end.\n"
              f"Targets: < {FLOW_TARGET_MS:g} ms per pair ({'met' if met['time'] else 'NOT met'}), "
              f"EPE < {FLOW_TARGET_EPE:g} px ({'met' if met['epe'] else 'NOT met'}) on the first pair. The default "
              f"stops DIS at 1/2 resolution (dis_finest_scale=1): at 1/4 (last row) it is faster but a 30x36 px "
-             f"square moving 6 px came out 0.6 px slow instead of 0.07 px.")
-    result_json = {"size": size, "repeats": repeats, "load_average": load, "params": asdict(params),
+             f"square moving 6 px came out 0.6 px slow instead of 0.07 px.\n"
+             f"Parts of the first pair, each alone (ms, CPU ms): "
+             + ", ".join(f"{part.replace('_', ' ')} {t['ms']:.2f} ({t['cpu_ms']:.2f})" for part, t in breakdown.items())
+             + ".")
+    result_json = {"size": size, "repeats": repeats, "load_average": load, "load_average_end": load_end,
+                   "opencv_threads": cv2.getNumThreads(), "params": asdict(params), "breakdown": breakdown,
                    "targets": {"ms_per_pair": FLOW_TARGET_MS, "epe_px": FLOW_TARGET_EPE}, "met": met, "rows": rows}
     return write_benchmark(out, "flow", result_json, rows, "Flow: time per pair and endpoint error", notes=notes)
 
