@@ -11,21 +11,27 @@ firefly is spread over the window instead of removed.
 So the filter uses two variances, as RKZ12/RMZ13 smooth theirs:
 
 - pooled: the sample variance averaged over a neighbourhood (Gaussian, σ = 5 px),
-  weighted by how alike the pixels' brightness is (a 3x3 median of the luminance, so
-  that fireflies do not steer it, compared in log space), so it does not leak across
-  the edge of a light or a shadow, and with pixels far brighter than their own
-  median weighed down (OUTLIER_RANGE). This estimates what the noise of a pixel
-  there is, from ~80 pixels' samples instead of one pixel's. A candidate is judged
-  by it: a firefly is then many pooled standard deviations away from its neighbours
-  and gets almost no weight.
+  weighted by how alike the pixels' brightness is (the 3x3 median of the luminance,
+  which fireflies do not move, compared in log space), so that it does not leak
+  across the edge of a light or a shadow, and with pixels far brighter than their
+  own median weighed down (OUTLIER_RANGE). What is averaged is the variance relative
+  to the square of each pixel's brightness, scaled back by the pixel's own: Monte
+  Carlo noise grows with the signal, and a dark pixel beside brighter ones keeps a
+  darker pixel's noise. (The variance averaged as it is cost 15% relMSE on the
+  synthetic frames of `bench filter`, whose variance is exact and ∝ value²; on
+  cornell-glass it was 15% better at 2 and 8 spp, within 5% elsewhere.)
+  This estimates what the noise of a pixel there is, from ~80 pixels' samples
+  instead of one pixel's. A candidate is judged by it: a firefly is then many pooled
+  standard deviations away from its neighbours and gets almost no weight.
 - for the centre p, its own sample variance where that is larger than the pooled
   one: a firefly as centre says of itself that it is mostly noise, so it accepts its
   neighbours and is replaced by their mean.
 
 Fireflies of the neighbouring frames are replaced by their median before the warp
-(`without_fireflies`). The energy of the rejected fireflies is lost: a bias, darker by a few percent where
-caustic fireflies carry real light (README, "bench tradeoff"). Putting it back as a
-smooth gain (the noisy image's local mean over the filtered one's) measured worse.
+(`without_fireflies`). The energy of the rejected fireflies is lost: a bias, darker
+by a few percent where caustic fireflies carry real light (README, "bench
+tradeoff"). Putting it back as a smooth gain (the noisy image's local mean over the
+filtered one's) measured worse.
 
 The pooling is separable (rows, then columns), an approximation of the 2D bilateral
 that measured the same relMSE (cornell-glass, 2-256 spp) at a tenth of the taps.
@@ -117,37 +123,37 @@ def _luminance(value: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.minimum(luminance, _FLOAT32_MAX), np.float32)
 
 
-def _log_brightness(value: np.ndarray, median: bool) -> np.ndarray:
-    """log(L + floor), L the luminance or its 3x3 median, which ignores one firefly
-    among nine pixels."""
-    luminance = _luminance(value)
-    floor = max(GUIDE_FLOOR * float(luminance.mean(dtype=np.float64)), float(np.finfo(np.float32).tiny))
-    if median and min(luminance.shape) >= 3:
-        luminance = cv2.medianBlur(luminance, 3)
-    return np.log(luminance + floor).astype(np.float32)
-
-
 def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL_SIGMA,
                     radius: int = POOL_RADIUS, range_sigma: float = POOL_RANGE) -> np.ndarray:
-    """The per-pixel variance (H, W, C) averaged over pixels of like brightness
-    around each pixel (see the module's docstring); same shape, ≥ 0, finite."""
+    """The per-pixel variance (H, W, C) pooled over pixels of like brightness around
+    each pixel (see the module's docstring); same shape, ≥ 0, finite."""
     variance = np.ascontiguousarray(np.maximum(np.asarray(variance, np.float32), 0))
     if not np.any(variance):
         return variance
-    guide = _log_brightness(value, median=True)
+    luminance = _luminance(value)
+    median = cv2.medianBlur(luminance, 3) if min(luminance.shape) >= 3 else luminance
+    # The floor from the median too: one 1e6 firefly would otherwise raise the mean,
+    # and with it the floor, above every other pixel.
+    floor = max(GUIDE_FLOOR * float(median.mean(dtype=np.float64)), float(np.finfo(np.float32).tiny))
+    guide = np.log(median + np.float32(floor)).astype(np.float32)
+    above = np.log(luminance + np.float32(floor)).astype(np.float32) - guide
     offsets = np.arange(-radius, radius + 1)
     spatial = np.exp(-offsets * offsets / (2.0 * sigma * sigma)).astype(np.float32)
     step = _TABLE_SIZE / _TABLE_END
     guide_scale = np.float32(step / (2.0 * range_sigma * range_sigma))
-    above = _log_brightness(value, median=False) - guide
     penalty = (above * above * np.float32(step / (2.0 * OUTLIER_RANGE * OUTLIER_RANGE))).astype(np.float32)
+    # Relative to the square of each pixel's brightness (exp(2 g) = (median + floor)²)
+    # while pooled, in float64, where huge and tiny values meet.
+    brightness2 = np.exp(2.0 * guide.astype(np.float64))[..., None]
+    relative = (variance / brightness2).astype(np.float32)
     transposed = lambda a: np.ascontiguousarray(np.swapaxes(a, -1, -2))
     # Along rows first, with the outliers weighed down; after that pass no tap is one
     # pixel, so the pass down the columns weighs by the guide alone.
-    rows = _pool_columns(transposed(np.moveaxis(variance, -1, 0)), transposed(guide), transposed(penalty),
+    rows = _pool_columns(transposed(np.moveaxis(relative, -1, 0)), transposed(guide), transposed(penalty),
                          spatial, _RANGE_TABLE, guide_scale)
     columns = _pool_columns(transposed(rows), guide, np.zeros_like(penalty), spatial, _RANGE_TABLE, guide_scale)
-    return np.minimum(np.ascontiguousarray(np.moveaxis(columns, 0, -1)), _FLOAT32_MAX)
+    pooled = np.moveaxis(columns, 0, -1) * brightness2
+    return np.ascontiguousarray(np.minimum(pooled, _FLOAT32_MAX), np.float32)
 
 
 def centre_variance(variance: np.ndarray, pooled: np.ndarray) -> np.ndarray:

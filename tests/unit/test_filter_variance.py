@@ -8,11 +8,16 @@ import pytest
 from services.filter.variance import centre_variance, pooled_variance, without_fireflies
 
 
-def test_a_constant_variance_pools_to_itself():
-    rng = np.random.default_rng(0)
-    value = rng.uniform(0.0, 5.0, (30, 40, 3)).astype(np.float32)  # any brightness, any edges
-    variance = np.full_like(value, 0.02)
-    np.testing.assert_allclose(pooled_variance(value, variance), variance, rtol=1e-5)
+def test_noise_in_proportion_to_the_signal_pools_to_itself():
+    """Brightness ramps and steps (a 3x3 median keeps both): a pixel's variance is
+    averaged relative to its brightness², so a relative noise that is the same
+    everywhere comes back unchanged, bright pixels beside dark ones included."""
+    ramp = np.linspace(0.5, 3.0, 40, dtype=np.float32)[None, :].repeat(30, 0)
+    ramp[:, 25:] *= 4.0
+    value = np.repeat(ramp[..., None], 3, axis=2)
+    floor = 1e-3 * value.mean()
+    variance = 0.02 * (value + floor) ** 2
+    np.testing.assert_allclose(pooled_variance(value, variance), variance, rtol=1e-4)
 
 
 def test_pooling_steadies_a_two_sample_variance():
@@ -26,7 +31,7 @@ def test_pooling_steadies_a_two_sample_variance():
     inner = (slice(10, -10), slice(10, -10))
     assert np.std(variance[inner] / truth) > 1.0
     pooled = pooled_variance(value, variance)
-    assert np.abs(pooled[inner] / truth - 1).max() < 0.35
+    assert np.std(pooled[inner] / truth) < 0.1
     assert abs(pooled[inner].mean() / truth - 1) < 0.05
 
 
@@ -53,7 +58,8 @@ def test_a_firefly_is_judged_by_its_neighbours_noise():
     pooled = pooled_variance(value, variance)
     assert pooled[16, 16].max() < 1e-3 * 1e12  # far outside it: rejected as a candidate
     assert centre_variance(variance, pooled)[16, 16].min() == 1e12  # as a centre: replaced
-    assert np.allclose(pooled[:, :4], 0.005, rtol=0.05)  # 12 px away nothing changes
+    value[16, 16], variance[16, 16] = 0.2, 0.005
+    np.testing.assert_allclose(pooled[:, :4], pooled_variance(value, variance)[:, :4], rtol=1e-5)  # 12 px away
 
 
 def test_caustic_samples_count_as_noise_where_they_are_common():
