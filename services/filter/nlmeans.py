@@ -127,8 +127,8 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
     eps = np.float32(epsilon)
     patch_norm = np.float32(1.0 / (channels * (2 * f + 1) ** 2))
     cap = _DISTANCE_CAP
-    out = np.zeros((channels, height, width), np.float32)
-    out_variance = np.zeros((channels, height, width) if want_variance else (channels, 1, 1), np.float32)
+    out = np.zeros((height, width, channels), np.float32)
+    out_variance = np.zeros((height, width, channels) if want_variance else (1, 1, channels), np.float32)
     tiles_y = (height + _TILE_ROWS - 1) // _TILE_ROWS
     tiles_x = (width + _TILE_COLUMNS - 1) // _TILE_COLUMNS
     for tile in prange(tiles_y * tiles_x):
@@ -315,9 +315,9 @@ def _joint_nlmeans(values, variances, valid, features, feature_variances, group_
                 # The centre pixel has weight 1 (d_c² ≤ 0, Φ² ≤ 0), so this is ≥ 1.
                 norm_x = denominator[ly, x]
                 for i in range(channels):
-                    out[i, y_begin + ly, x_begin + x] = numerator[i, ly, x] / norm_x
+                    out[y_begin + ly, x_begin + x, i] = numerator[i, ly, x] / norm_x
                     if want_variance:
-                        out_variance[i, y_begin + ly, x_begin + x] = numerator_var[i, ly, x] / (norm_x * norm_x)
+                        out_variance[y_begin + ly, x_begin + x, i] = numerator_var[i, ly, x] / (norm_x * norm_x)
     return out, out_variance
 
 
@@ -362,11 +362,19 @@ def _planar_padded(arrays: list[np.ndarray], pad: int, summed: bool = False) -> 
     height, width = arrays[0][0].shape[:2]
     planes = sum(1 if summed else a.shape[-1] for a in arrays[0])
     out = np.empty((len(arrays), planes, height + 2 * pad, width + 2 * pad), np.float32)
+    # Frames of a window share arrays (frame t's features, or frame t as centres and
+    # as candidates): those planes are copied, not packed again.
+    packed: dict[int, np.ndarray] = {}
     for s, frame_arrays in enumerate(arrays):
         plane = 0
         for array in frame_arrays:
             count = 1 if summed else array.shape[-1]
-            _pack_into(out[s, plane:plane + count], np.asarray(array, np.float32), pad, summed)  # views packed as they are
+            target = out[s, plane:plane + count]
+            if id(array) in packed:
+                target[...] = packed[id(array)]
+            else:
+                _pack_into(target, np.asarray(array, np.float32), pad, summed)  # views packed as they are
+                packed[id(array)] = target
             plane += count
     return out
 
@@ -418,5 +426,4 @@ def joint_nlmeans(window: list[WindowFrame], radius: int, patch: int, k_c: float
     out, out_variance = _joint_nlmeans(values, variances, valid, features, feature_variances, group_start,
                                        inv_feature_norm, height, width, pad, radius, patch,
                                        np.float32(k_c), np.float32(epsilon), want_variance)
-    filtered = np.ascontiguousarray(np.moveaxis(out, 0, -1))
-    return filtered, (np.ascontiguousarray(np.moveaxis(out_variance, 0, -1)) if want_variance else None)
+    return out, (out_variance if want_variance else None)

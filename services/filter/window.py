@@ -76,16 +76,15 @@ def centre_frame(component: str, frame: PreparedFrame, feature_names: list[str])
 
 
 def warped_frame(component: str, neighbour: PreparedFrame, motion: Motion, feature_names: list[str]) -> WindowFrame:
-    """The neighbour as seen from frame t: every layer sampled at p + motion(p)."""
+    """The neighbour as seen from frame t: every layer sampled at p + motion(p).
+    Each layer is warped on its own: stacking them into one array first, to share the
+    bilinear taps, copied more than the taps cost (12 stacks of 11 channels took 0.8 s
+    of a 1280x720 frame's filter)."""
     value, variance = neighbour.render.filtered_signal(component)
-    # One pass for every layer: the bilinear taps are computed once per pixel.
-    values = [value] + [neighbour.features[n] for n in feature_names]
-    variances = [variance] + [neighbour.feature_variances[n] for n in feature_names]
-    warped, warped_variance, inside = warp_with_variance(np.concatenate(values, axis=-1),
-                                                         np.concatenate(variances, axis=-1), motion.vectors)
-    bounds = np.cumsum([0] + [a.shape[-1] for a in values])
-    split = lambda stacked, i: stacked[..., bounds[i]:bounds[i + 1]]
-    features = {n: split(warped, i + 1) for i, n in enumerate(feature_names)}
-    feature_variances = {n: split(warped_variance, i + 1) for i, n in enumerate(feature_names)}
+    warped_value, warped_variance, inside = warp_with_variance(value, variance, motion.vectors)
+    features, feature_variances = {}, {}
+    for n in feature_names:
+        features[n], feature_variances[n], _ = warp_with_variance(neighbour.features[n], neighbour.feature_variances[n],
+                                                                  motion.vectors)
     valid = ((motion.valid > 0) & inside).astype(np.float32)
-    return WindowFrame(split(warped, 0), split(warped_variance, 0), valid, features, feature_variances)
+    return WindowFrame(warped_value, warped_variance, valid, features, feature_variances)
