@@ -23,6 +23,7 @@ takes 8 bits, sees a clipped copy; the refinement works on the float image.
 from __future__ import annotations
 
 import math
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -269,6 +270,16 @@ def _round_trip(flow_ab, flow_ba):
 # while another thread is in one runs serially, so the two solves do not fight over
 # OpenCV's pool, and setting the process-wide thread count here would reach other code.
 _BACKWARD_PASS = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flow-backward")
+
+
+def _new_backward_pass() -> None:
+    # A forked child has no copy of the worker thread, yet the inherited executor
+    # believes it has an idle one and would queue every backward solve forever.
+    global _BACKWARD_PASS
+    _BACKWARD_PASS = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flow-backward")
+
+
+os.register_at_fork(after_in_child=_new_backward_pass)
 
 
 def flow_between(image_t: np.ndarray, image_t1: np.ndarray,

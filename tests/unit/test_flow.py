@@ -2,6 +2,7 @@
 HDR handling, tiny images, and the flow/TTTT.exr layout."""
 from __future__ import annotations
 
+import multiprocessing
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -112,6 +113,27 @@ def test_pairs_flowed_from_two_threads_match_pairs_flowed_one_by_one():
     for first, second in zip(alone * 2, together):
         for field in ("forward", "backward", "forward_valid", "backward_valid"):
             np.testing.assert_array_equal(getattr(first, field), getattr(second, field))
+
+
+def test_a_process_forked_after_a_pair_can_still_flow_pairs():
+    # The backward flow runs on a helper thread, which a forked child (a prefork
+    # worker) does not inherit.
+    texture = MovingTexture(48, 64)
+    pair = (texture.frame(0), texture.frame(1))
+    parent = flow_between(*pair)
+
+    def child():
+        again = flow_between(*pair)
+        raise SystemExit(0 if np.array_equal(again.backward, parent.backward) else 3)
+
+    process = multiprocessing.get_context("fork").Process(target=child)
+    process.start()
+    process.join(60)
+    hung = process.is_alive()
+    if hung:
+        process.kill()
+        process.join()
+    assert not hung and process.exitcode == 0
 
 
 @pytest.mark.parametrize("height,width", [(1, 1), (2, 3), (3, 2), (9, 40)])
