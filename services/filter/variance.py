@@ -133,8 +133,10 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     luminance = _luminance(value)
     median = cv2.medianBlur(luminance, 3) if min(luminance.shape) >= 3 else luminance
     # The floor from the median too: one 1e6 firefly would otherwise raise the mean,
-    # and with it the floor, above every other pixel.
-    floor = max(GUIDE_FLOOR * float(median.mean(dtype=np.float64)), float(np.finfo(np.float32).tiny))
+    # and with it the floor, above every other pixel; from the luminance where every
+    # median is 0 (a component of isolated samples).
+    level = float(median.mean(dtype=np.float64)) or float(luminance.mean(dtype=np.float64))
+    floor = max(GUIDE_FLOOR * level, float(np.finfo(np.float32).tiny))
     guide = np.log(median + np.float32(floor)).astype(np.float32)
     above = np.log(luminance + np.float32(floor)).astype(np.float32) - guide
     offsets = np.arange(-radius, radius + 1)
@@ -145,7 +147,8 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     # Relative to the square of each pixel's brightness (exp(2 g) = (median + floor)²)
     # while pooled, in float64, where huge and tiny values meet.
     brightness2 = np.exp(2.0 * guide.astype(np.float64))[..., None]
-    relative = (variance / brightness2).astype(np.float32)
+    # Bounded so that no sum of taps overflows: an inf times a weight of 0 is NaN.
+    relative = np.minimum(variance / brightness2, _FLOAT32_MAX / (2 * radius + 2)).astype(np.float32)
     transposed = lambda a: np.ascontiguousarray(np.swapaxes(a, -1, -2))
     # Along rows first, with the outliers weighed down; after that pass no tap is one
     # pixel, so the pass down the columns weighs by the guide alone.

@@ -85,6 +85,18 @@ def test_tiny_images_and_extreme_values_stay_finite(shape):
                           np.zeros(shape, np.float32))
 
 
+def test_isolated_samples_among_zeros_pool_to_finite_values():
+    """A component of a few samples among zeros (the light seen through glass at
+    1 spp): every 3x3 median is 0, and the brightness floor must still be one."""
+    for shape in ((18, 24, 3), (2, 3, 3)):
+        value = np.zeros(shape, np.float32)
+        variance = np.zeros(shape, np.float32)
+        value[0, 0], variance[0, 0] = 17.0, 32.0
+        value[-1, -1], variance[-1, -1] = 3e-30, 1e-38
+        pooled = pooled_variance(value, variance)
+        assert np.isfinite(pooled).all() and pooled[0, 0].min() > 0
+
+
 def test_a_neighbours_firefly_becomes_its_median_and_nothing_else_changes():
     rng = np.random.default_rng(4)
     value = (0.2 + 0.07 * rng.standard_normal((24, 24, 3))).astype(np.float32)
