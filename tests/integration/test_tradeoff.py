@@ -25,13 +25,13 @@ def test_tradeoff_on_a_tiny_cornell_glass(tmp_path):
             assert math.isfinite(r["relmse"][method]) and r["relmse"][method] >= 0
             assert math.isfinite(r["temporal"][method])
         assert r["render_s"] > 0 and r["flow_s"] > 0 and r["filter_s"] > 0 and r["oidn_aux_s"] > 0
-    # At 1-2 spp this scene is mostly caustic fireflies, which NL-means shares out
-    # (their variance says they are compatible) rather than removes; from 4 spp on it
-    # helps, in space and in time.
-    last = results[-1]
-    assert last["relmse"]["nlmeans"] < last["relmse"]["noisy"]
-    assert last["temporal"]["nlmeans"] < last["temporal"]["noisy"]
-    assert results[0]["relmse"]["noisy"] > last["relmse"]["noisy"]
+    # At 1-2 spp this scene is mostly caustic fireflies; judged by the pooled variance
+    # (filter/variance.py) they are removed, not shared out, so the filter helps at
+    # every spp, in space and in time.
+    for r in results:
+        assert r["relmse"]["nlmeans"] < r["relmse"]["noisy"], r["spp"]
+        assert r["temporal"]["nlmeans"] < r["temporal"]["noisy"], r["spp"]
+    assert results[0]["relmse"]["noisy"] > results[-1]["relmse"]["noisy"]
     assert "| spp |" in result.markdown and "equal-error" in result.markdown
     for name in data["plots"]:
         image = read_png(tmp_path / name)
