@@ -56,10 +56,10 @@ class FlowParams:
     # Stopping at 1/2 resolution recovers it to 0.07 px for ~4 ms more at 512x512.
     dis_finest_scale: int = 1
     # Patches every 5 px instead of the preset's 4: 36% fewer patches, DIS 9.4 -> 6.6 ms
-    # at 512x512 on one core. After the refinement the bench pair moves from 0.034 to
-    # 0.037 px and the noisy one from 0.058 to 0.064 px; a 30x36 px square moving 6 px
-    # in a 512 px frame came out 0.03 px off instead of 0.15 (0.07 instead of 0.03 in
-    # the 96 px occlusion test). Stride 6 (5.5 ms) missed that square by 0.25 px.
+    # at 512x512 on one core. After the refinement (three sweeps) the bench pair moves
+    # from 0.034 to 0.037 px and the noisy one from 0.058 to 0.064 px; a 30x36 px square
+    # moving 6 px in a 512 px frame came out 0.02 px off instead of 0.16 (0.08 instead
+    # of 0.03 in the 96 px occlusion test). Stride 6 (5.5 ms) missed it by 0.25 px.
     dis_patch_stride: int = 5
     # Noise left in the grey image (in grey levels of 0..255) after pre-smoothing. The
     # cap is low on purpose: on noisy synthetic pairs a Gaussian of 1-1.5 px lowered
@@ -262,23 +262,25 @@ def _round_trip(flow_ab, flow_ba):
     return valid.reshape(height, width)
 
 
-# The backward flow runs here while the calling thread computes the forward one: DIS
-# and the refinement release the GIL, and the two solves are independent, ~17 ms each
-# on one core at 512x512. (Handing shorter steps, such as one frame's grey, to this
-# thread cost as much in wake-up latency as it saved.) One worker: concurrent pairs
-# queue behind it. OpenCV's own threads stay as configured: a parallel region entered
-# while another thread is in one runs serially, so the two solves do not fight over
-# OpenCV's pool, and setting the process-wide thread count here would reach other code.
-_BACKWARD_PASS = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flow-backward")
+# The backward flow runs on this executor's one thread while the calling thread
+# computes the forward one: DIS and the refinement release the GIL, and the two solves
+# are independent, ~17 ms each on one core at 512x512. (Handing shorter steps, such as
+# one frame's grey, to this thread cost as much in wake-up latency as it saved.)
+# Concurrent pairs queue behind the one worker. OpenCV's thread count stays as it is:
+# a parallel region entered while another thread is inside one runs serially, so the
+# solves do not fight over OpenCV's pool, and one OpenCV thread per solve measured no
+# faster while changing a setting of the whole process.
+_BACKWARD_PASS: ThreadPoolExecutor
 
 
 def _new_backward_pass() -> None:
-    # A forked child has no copy of the worker thread, yet the inherited executor
-    # believes it has an idle one and would queue every backward solve forever.
+    # Also after a fork: the child has no copy of the worker thread, yet an inherited
+    # executor believes it has an idle one and would queue every backward solve forever.
     global _BACKWARD_PASS
     _BACKWARD_PASS = ThreadPoolExecutor(max_workers=1, thread_name_prefix="flow-backward")
 
 
+_new_backward_pass()
 os.register_at_fork(after_in_child=_new_backward_pass)
 
 
