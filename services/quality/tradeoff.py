@@ -212,7 +212,8 @@ def _row(r: SppResult) -> dict:
     }
 
 
-def _verdicts(results: list[SppResult]) -> list[str]:
+def _verdicts(results: list[SppResult], reference_floor: float) -> list[str]:
+    """Issue 4's targets as measured, each with the spp where it holds."""
     lines = []
     at16 = next((r for r in results if r.spp == 16), None)
     if at16 is not None:
@@ -223,13 +224,18 @@ def _verdicts(results: list[SppResult]) -> list[str]:
         lines.append("- equal-error ratio: undefined, the noisy input's relMSE does not fall with spp here "
                      "(too few pixels or too noisy a reference to measure it).")
         return lines + _temporal_verdict(results)
-    best = max(results, key=lambda r: r.equal_error_spp["nlmeans"] / r.spp)
-    ratio = best.equal_error_spp["nlmeans"] / best.spp
-    lines.append(f"- equal-error ratio: best {ratio:.1f}x at {best.spp} spp (target 10x: "
-                 f"{'met' if ratio >= 10 else 'NOT met'}); " + ", ".join(
-                     f"{r.spp}: {r.equal_error_spp['nlmeans'] / r.spp:.1f}x"
-                     + ("*" if r.equal_error_extrapolated["nlmeans"] else "") for r in results)
-                 + " (* extrapolated beyond the measured spp).")
+    ratio = lambda r: r.equal_error_spp["nlmeans"] / r.spp
+    met = [r.spp for r in results if ratio(r) >= 10]
+    best = max(results, key=ratio)
+    lines.append(f"- equal-error ratio: at least 10x at spp {met or 'none'} of {[r.spp for r in results]} (target 10x: "
+                 f"{'met there' if met else 'NOT met'}; best {ratio(best):.1f}x at {best.spp} spp); " + ", ".join(
+                     f"{r.spp}: {ratio(r):.1f}x" + ("*" if r.equal_error_extrapolated["nlmeans"] else "")
+                     for r in results) + " (* extrapolated beyond the measured spp).")
+    top = results[-1]
+    lines.append(f"- the reference's own relMSE, about {reference_floor:.2g}, is "
+                 f"{100 * reference_floor / top.relmse['nlmeans']:.0f}% of the filtered relMSE at {top.spp} spp "
+                 f"and {100 * reference_floor / top.relmse['noisy']:.0f}% of the noisy one's: near the largest spp the "
+                 "measured ratios understate the filter's.")
     return lines + _temporal_verdict(results)
 
 
@@ -280,11 +286,11 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
         f"{reference_floor:.2g}. relMSE is the mean over the frames; the temporal error is the relMSE of "
         "frame-to-frame differences; eq_spp_x is the equal-error spp over the spp used. Times are seconds per "
         "frame (flow: the pairs' total over the frames).",
-        "", *_verdicts(results), "", "Plots: " + ", ".join(p.name for p in plots)])
+        "", *_verdicts(results, reference_floor), "", "Plots: " + ", ".join(p.name for p in plots)])
     payload = {"config": {**asdict(config), "reference_spp": config.reference_spp},
                "reference_relmse_estimate": reference_floor,
                "results": [asdict(r) for r in results], "plots": [p.name for p in plots],
-               "verdicts": _verdicts(results), "wall_s": time.perf_counter() - started}
+               "verdicts": _verdicts(results, reference_floor), "wall_s": time.perf_counter() - started}
     return write_benchmark(out, "tradeoff", payload, rows, "Speed/accuracy trade", notes=notes)
 
 
