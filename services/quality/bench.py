@@ -14,11 +14,12 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from services.filter.nlmeans import NLMeansParams
 from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
-from services.flow.estimate import FlowParams, flow_between
+from services.flow.estimate import FlowParams, consistency_mask, estimate_flow, flow_between, log_grey
 from services.flow.stage import flow_pair
 from services.pipeline.spec import FilterSpec, JobSpec
 from services.quality.metrics import rel_mse
@@ -92,8 +93,6 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15) -> Benchma
     # Where a pair's time goes, each part timed alone on the first pair: the grey
     # conversion, one direction's solve (DIS + refinement; the pair runs the two on
     # two threads), both occlusion masks.
-    import cv2
-    from services.flow.estimate import consistency_mask, estimate_flow, log_grey
     texture = cases[next(iter(cases))]
     frames = (texture.frame(0), texture.frame(1))
     grey_timing, (grey_t, grey_t1, _) = timed(lambda: log_grey(*frames), repeats)
