@@ -116,47 +116,79 @@ def _pool_columns(signal, guide, penalty, spatial, table, guide_scale):
     return out
 
 
-def _luminance(value: np.ndarray) -> np.ndarray:
-    """The mean of the channels (H, W), summed in float64 so that huge values do not
-    overflow."""
-    luminance = np.maximum(np.asarray(value, np.float32), 0).mean(axis=-1, dtype=np.float64)
-    return np.ascontiguousarray(np.minimum(luminance, _FLOAT32_MAX), np.float32)
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _luminance(value):
+    """The mean of the channels (H, W) of max(value, 0), summed in float64 so that
+    huge values do not overflow."""
+    height, width, channels = value.shape
+    out = np.empty((height, width), np.float32)
+    for y in prange(height):
+        for x in range(width):
+            total = 0.0
+            for c in range(channels):
+                total += max(np.float64(value[y, x, c]), 0.0)
+            out[y, x] = min(total / channels, _FLOAT32_MAX)
+    return out
+
+
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _relative_transposed(variance, guide, bound):
+    """max(variance, 0) / exp(2 g), channel-planar and transposed (C, W, H) for the
+    pass along rows; in float64, where huge variances meet tiny brightness, and
+    bounded so that no sum of taps overflows (an inf times a weight of 0 is NaN)."""
+    height, width, channels = variance.shape
+    out = np.empty((channels, width, height), np.float32)
+    for x in prange(width):
+        for y in range(height):
+            inverse = np.exp(-2.0 * np.float64(guide[y, x]))
+            for c in range(channels):
+                out[c, x, y] = min(max(np.float64(variance[y, x, c]), 0.0) * inverse, bound)
+    return out
+
+
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _scaled_back(planar, guide):
+    """(C, H, W) × exp(2 g) -> (H, W, C), at most the largest float32."""
+    channels, height, width = planar.shape
+    out = np.empty((height, width, channels), np.float32)
+    for y in prange(height):
+        for x in range(width):
+            scale = np.exp(2.0 * np.float64(guide[y, x]))
+            for c in range(channels):
+                out[y, x, c] = min(np.float64(planar[c, y, x]) * scale, _FLOAT32_MAX)
+    return out
 
 
 def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL_SIGMA,
                     radius: int = POOL_RADIUS, range_sigma: float = POOL_RANGE) -> np.ndarray:
     """The per-pixel variance (H, W, C) pooled over pixels of like brightness around
     each pixel (see the module's docstring); same shape, ≥ 0, finite."""
-    variance = np.ascontiguousarray(np.maximum(np.asarray(variance, np.float32), 0))
-    if not np.any(variance):
-        return variance
-    luminance = _luminance(value)
+    variance = np.asarray(variance, np.float32)
+    if not np.any(variance > 0):
+        return np.zeros_like(variance)
+    luminance = _luminance(np.asarray(value, np.float32))
     median = cv2.medianBlur(luminance, 3) if min(luminance.shape) >= 3 else luminance
     # The floor from the median too: one 1e6 firefly would otherwise raise the mean,
     # and with it the floor, above every other pixel; from the luminance where every
     # median is 0 (a component of isolated samples).
     level = float(median.mean(dtype=np.float64)) or float(luminance.mean(dtype=np.float64))
-    floor = max(GUIDE_FLOOR * level, float(np.finfo(np.float32).tiny))
-    guide = np.log(median + np.float32(floor)).astype(np.float32)
-    above = np.log(luminance + np.float32(floor)).astype(np.float32) - guide
+    floor = np.float32(max(GUIDE_FLOOR * level, float(np.finfo(np.float32).tiny)))
+    guide = np.log(median + floor)
+    above = np.log(luminance + floor) - guide
     offsets = np.arange(-radius, radius + 1)
     spatial = np.exp(-offsets * offsets / (2.0 * sigma * sigma)).astype(np.float32)
     step = _TABLE_SIZE / _TABLE_END
     guide_scale = np.float32(step / (2.0 * range_sigma * range_sigma))
-    penalty = (above * above * np.float32(step / (2.0 * OUTLIER_RANGE * OUTLIER_RANGE))).astype(np.float32)
-    # Relative to the square of each pixel's brightness (exp(2 g) = (median + floor)²)
-    # while pooled, in float64, where huge and tiny values meet.
-    brightness2 = np.exp(2.0 * guide.astype(np.float64))[..., None]
-    # Bounded so that no sum of taps overflows: an inf times a weight of 0 is NaN.
-    relative = np.minimum(variance / brightness2, _FLOAT32_MAX / (2 * radius + 2)).astype(np.float32)
-    transposed = lambda a: np.ascontiguousarray(np.swapaxes(a, -1, -2))
-    # Along rows first, with the outliers weighed down; after that pass no tap is one
-    # pixel, so the pass down the columns weighs by the guide alone.
-    rows = _pool_columns(transposed(np.moveaxis(relative, -1, 0)), transposed(guide), transposed(penalty),
+    penalty = above * above * np.float32(step / (2.0 * OUTLIER_RANGE * OUTLIER_RANGE))
+    # Pooled relative to the square of each pixel's brightness, exp(2 g) = (median +
+    # floor)², along rows first with the outliers weighed down; after that pass no
+    # tap is one pixel, so the pass down the columns weighs by the guide alone.
+    relative = _relative_transposed(variance, guide, _FLOAT32_MAX / np.float32(2 * radius + 2))
+    rows = _pool_columns(relative, np.ascontiguousarray(guide.T), np.ascontiguousarray(penalty.T),
                          spatial, _RANGE_TABLE, guide_scale)
-    columns = _pool_columns(transposed(rows), guide, np.zeros_like(penalty), spatial, _RANGE_TABLE, guide_scale)
-    pooled = np.moveaxis(columns, 0, -1) * brightness2
-    return np.ascontiguousarray(np.minimum(pooled, _FLOAT32_MAX), np.float32)
+    columns = _pool_columns(np.ascontiguousarray(np.swapaxes(rows, -1, -2)), guide, np.zeros_like(penalty),
+                            spatial, _RANGE_TABLE, guide_scale)
+    return _scaled_back(columns, guide)
 
 
 def centre_variance(variance: np.ndarray, pooled: np.ndarray) -> np.ndarray:
