@@ -157,6 +157,29 @@ def test_fireflies_stay_finite_and_are_not_spread(tmp_path):
         assert np.isfinite(layers["color"]).all()
 
 
+def test_a_tiny_steady_lamp_keeps_its_brightness(tmp_path):
+    """A 2x2 lamp of 1e6 that every sample sees (low variance, in every frame) is
+    signal, not a firefly: rejecting outliers must not put it out or spread it."""
+    frames = []
+    for t in range(3):
+        layers, attributes = contract_frame(32, 32, value=0.2, variance=0.005, t=t)
+        layers["reflection"][15:17, 15:17] = 1e6
+        layers["reflection.var"][15:17, 15:17] = 1e6 * 1e-3
+        layers["color"] = np.sum([layers[c] for c in COMPONENTS], axis=0)
+        frames.append((layers, attributes))
+    _, results = run_job(tmp_path, frames)
+    assert_sound(results, 32, 32)
+    for layers, _ in results:
+        lamp = layers["reflection"][15:17, 15:17]
+        np.testing.assert_allclose(lamp, 1e6, rtol=1e-3)
+        around = layers["reflection"].copy()
+        around[15:17, 15:17] = 0.2
+        # A millionth of the lamp would add 1 to a neighbour. (Patches that hold the
+        # lamp find no like patch, so its neighbours stay nearly as noisy as the input,
+        # ±0.07: NL-means' rare-patch effect.)
+        assert around.max() < 0.6 and around.min() > -0.3
+
+
 def test_nonfinite_inputs_are_replaced_and_counted(tmp_path):
     frames = []
     injected = 0
