@@ -62,15 +62,6 @@ def window_frames(spec: JobSpec, t: int) -> list[int]:
     return [t] + [s for s in (t - 1, t + 1) if s in spec.frame_range]
 
 
-def _with_signal(frame: PreparedFrame, component: str, value: np.ndarray, variance: np.ndarray) -> PreparedFrame:
-    """The frame with another value and variance for `component`'s filtered signal
-    (its irradiance if diffuse: RenderFrame.filtered_signal), so that the warp of the
-    neighbour carries those."""
-    render = frame.render
-    name = f"{component}.irradiance" if render.is_diffuse(component) else component
-    return replace(frame, render=replace(render, layers={**render.layers, name: value, f"{name}.var": variance}))
-
-
 def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
                      flows: dict[str, dict[str, np.ndarray] | None], feature_names: list[str],
                      params: NLMeansParams) -> tuple[np.ndarray, list[str], int]:
@@ -84,8 +75,7 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
     centre = frames[t]
     value, variance = centre.render.filtered_signal(component)
     pooled = pooled_variance(value, variance)
-    candidates = centre_frame(component, centre, feature_names)
-    candidates.variance = pooled
+    candidates = centre_frame(value, pooled, centre, feature_names)
     centres = replace(candidates, variance=centre_variance(variance, pooled), valid=np.zeros_like(candidates.valid))
     window = [centres, candidates]
     described = [f"{t}"]
@@ -98,9 +88,8 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
             continue
         neighbour_value, neighbour_variance = frames[s].render.filtered_signal(component)
         neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance)
-        neighbour = _with_signal(frames[s], component, without_fireflies(neighbour_value, neighbour_pooled),
-                                 neighbour_pooled)
-        window.append(warped_frame(component, neighbour, motion, feature_names))
+        window.append(warped_frame(without_fireflies(neighbour_value, neighbour_pooled), neighbour_pooled,
+                                   frames[s], motion, feature_names))
         described.append(f"{s}:{motion.source}")
     radius = params.radius if len(window) > 2 else params.spatial_radius
     if not any(np.any(frame.value) for frame in window):

@@ -67,20 +67,22 @@ def motion_to_neighbour(component: str, centre: RenderFrame, direction: str,
     return from_render or from_flow
 
 
-def centre_frame(component: str, frame: PreparedFrame, feature_names: list[str]) -> WindowFrame:
-    value, variance = frame.render.filtered_signal(component)
+def centre_frame(value: np.ndarray, variance: np.ndarray, frame: PreparedFrame, feature_names: list[str]
+                 ) -> WindowFrame:
+    """Frame t as a frame of the window: the signal to filter (a component's
+    `RenderFrame.filtered_signal`, or a variance made from it) with the frame's features."""
     return WindowFrame(value, variance, np.ones(value.shape[:2], np.float32),
                        {n: frame.features[n] for n in feature_names},
                        {n: frame.feature_variances[n] for n in feature_names},
                        {n: frame.feature_gradients[n] for n in feature_names})
 
 
-def warped_frame(component: str, neighbour: PreparedFrame, motion: Motion, feature_names: list[str]) -> WindowFrame:
-    """The neighbour as seen from frame t: every layer sampled at p + motion(p).
-    Each layer is warped on its own: stacking them into one array first, to share the
+def warped_frame(value: np.ndarray, variance: np.ndarray, neighbour: PreparedFrame, motion: Motion,
+                 feature_names: list[str]) -> WindowFrame:
+    """The neighbour as seen from frame t: its signal (value, variance) and every
+    feature layer sampled at p + motion(p). Each layer is warped on its own: stacking them into one array first, to share the
     bilinear taps, copied more than the taps cost (12 stacks of 11 channels took 0.8 s
     of a 1280x720 frame's filter)."""
-    value, variance = neighbour.render.filtered_signal(component)
     warped_value, warped_variance, inside = warp_with_variance(value, variance, motion.vectors)
     features, feature_variances = {}, {}
     for n in feature_names:
