@@ -121,15 +121,20 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15) -> Benchma
     return write_benchmark(out, "flow", result_json, rows, "Flow: time per pair and endpoint error", notes=notes)
 
 
+def _flow_pairs(layout: JobLayout, frames: int) -> float:
+    """The flow stage on every pair of frames 0..frames-1; wall seconds per pair."""
+    started = time.perf_counter()
+    for t in range(frames - 1):
+        flow_pair(layout, t)
+    return (time.perf_counter() - started) / max(frames - 1, 1)
+
+
 def _synthetic_job(root: Path, scene: SyntheticScene, frames: int, spp: int) -> tuple[JobLayout, float]:
     layout = JobLayout(root)
     for t in range(frames):
         layers, attributes = scene.noisy(t, spp)
         write_exr(layout.render(t), layers, attributes)
-    started = time.perf_counter()
-    for t in range(frames - 1):
-        flow_pair(layout, t)
-    return layout, (time.perf_counter() - started) / max(frames - 1, 1)
+    return layout, _flow_pairs(layout, frames)
 
 
 def _rendered_job(root: Path, scene: str, width: int, height: int, spp: int) -> tuple[JobLayout, JobSpec, float]:
@@ -143,10 +148,7 @@ def _rendered_job(root: Path, scene: str, width: int, height: int, spp: int) -> 
     for t in job.spec.frame_range:
         if not job.layout.render(t).exists():
             render_frame(job.layout, job.spec, t)
-    started = time.perf_counter()
-    for t in (0, 1):
-        flow_pair(job.layout, t)
-    return job.layout, job.spec, (time.perf_counter() - started) / 2
+    return job.layout, job.spec, _flow_pairs(job.layout, len(job.spec.frame_range))
 
 
 def _scene_rows(scene: str, job: tuple[JobLayout, JobSpec, float], params: NLMeansParams,
