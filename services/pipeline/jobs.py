@@ -159,12 +159,13 @@ def create_job(
 
     job_id = job_id or new_job_id()
     layout = JobLayout(Path(root) if root is not None else store_root() / job_id)
+    scene_label, builtin = _scene_label(scene), str(scene).startswith(BUILTIN_PREFIX)
     if layout.meta.exists():
         existing = load_job(layout.root)
         held_scene = json.loads(layout.meta.read_text())["scene"]
-        if held_scene != _scene_label(scene):
+        if held_scene != scene_label:
             raise JobError("out", f"{layout.root} already holds job {existing.id} of scene {held_scene}, "
-                                  f"not {_scene_label(scene)}; use a new folder or delete that one")
+                                  f"not {scene_label}; use a new folder or delete that one")
         if existing.spec.model_dump(exclude={"scene", "animation", "max_depth"}) == spec.model_dump(
                 exclude={"scene", "animation", "max_depth"}):
             return existing
@@ -174,14 +175,13 @@ def create_job(
     layout.root.mkdir(parents=True, exist_ok=True)
     try:
         source = _intake_scene(scene, layout)
-        label = str(scene) if str(scene).startswith(BUILTIN_PREFIX) else None
-        completed = _complete_spec(spec, source, label)
+        completed = _complete_spec(spec, source, scene_label if builtin else None)
         write_bytes_atomic(layout.spec, completed.model_dump_json(indent=2).encode())
-        meta = {"id": job_id, "owner": owner, "created": time.time(), "scene": _scene_label(scene)}
+        meta = {"id": job_id, "owner": owner, "created": time.time(), "scene": scene_label}
         write_bytes_atomic(layout.meta, json.dumps(meta, indent=2).encode())
     except SceneError as error:
         _discard(layout, created_root)
-        raise JobError("spec.scene" if str(scene).startswith(BUILTIN_PREFIX) else "bundle", str(error)) from None
+        raise JobError("spec.scene" if builtin else "bundle", str(error)) from None
     except BaseException:
         _discard(layout, created_root)
         raise
