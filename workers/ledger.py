@@ -271,7 +271,7 @@ class Ledger:
                finished: float | None = None) -> Verdict:
         """`seconds` None: the outputs were there already, nothing ran."""
         reply = self._scripts["finish"](keys=[job_key(job_id), tasks_key(job_id), remaining_key(job_id)],
-                                        args=[gen, str(key), repr(finished) if finished is not None else _now(),
+                                        args=[gen, str(key), _now(finished),
                                               seconds or 0.0, int(seconds is not None), *map(str, dependents)])
         if reply[0] == "stale":
             return Verdict("stale")
@@ -333,5 +333,5 @@ class Ledger:
         return {k: int(v) for k, v in tasks.items()}, {k: float(v) for k, v in durations.items()}
 
 
-def _now() -> str:
-    return repr(now())
+def _now(at: float | None = None) -> str:
+    return repr(now() if at is None else at)

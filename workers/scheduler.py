@@ -162,7 +162,7 @@ def reconcile_all(store: Path | None = None) -> list[str]:
         if forgotten:
             time.sleep(CONFIRM_FORGOTTEN_S)
         for job in forgotten:
-            if ledger().read(job.id) is not None or not job.layout.meta.exists():
+            if ledger().version(job.id) is not None or not job.layout.meta.exists():
                 continue
             log.warning("rebuilding job %s from the store", job.id)
             submit(job)
