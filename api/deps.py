@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import hmac
 from collections import OrderedDict
-from functools import lru_cache
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
 
 from services.pipeline.jobs import Job, find_job
-from services.settings import Settings, get_settings
+from services.settings import get_settings
 
 COOKIE_NAME = "pathfarm_token"
 CACHED_JOBS = 4096
@@ -20,18 +19,12 @@ bearer_scheme = HTTPBearer(auto_error=False, description="a token of PATHFARM_TO
 cookie_scheme = APIKeyCookie(name=COOKIE_NAME, auto_error=False, description="set by the dashboard's sign-in form")
 
 
-@lru_cache(maxsize=8)
-def _token_owners(tokens_setting: str) -> dict[str, str]:
-    # parsed once per setting (an @file is read at the first request, not at each)
-    return Settings.parse_tokens(tokens_setting)
-
-
 def owner_for_token(token: str | None) -> str | None:
     """The owner of `token`, compared in constant time against every configured token."""
     if not token:
         return None
     found = None
-    for known, owner in _token_owners(get_settings().tokens).items():
+    for known, owner in get_settings().token_owners.items():
         if hmac.compare_digest(known.encode(), token.encode()):
             found = owner
     return found

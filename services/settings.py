@@ -3,7 +3,7 @@ environment (prefix PATHFARM_) or a `.env` file; nothing else reads os.environ f
 configuration."""
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from pathlib import Path
 
 from pydantic import Field, field_validator
@@ -61,8 +61,9 @@ class Settings(BaseSettings):
             pairs[token] = owner
         return pairs
 
-    @property
+    @cached_property
     def token_owners(self) -> dict[str, str]:
+        # once per settings object: an @file is read at the first request, not at each
         return self.parse_tokens(self.tokens)
 
 

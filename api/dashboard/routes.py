@@ -23,18 +23,16 @@ from api.dashboard.workers import watch
 from api.deps import COOKIE_NAME, current_owner, owned_job, owner_for_token, owner_from_request
 from api.routes.jobs import job_status, links
 from services.pipeline.jobs import Job, find_job, iter_jobs
-from services.pipeline.state import JOB_STATES, TERMINAL_JOB_STATES
+from services.pipeline.state import ACTIVE_JOB_STATES, RETRYABLE_JOB_STATES
 from services.scene.builtin import builtin_names
 
 PACKAGE = Path(__file__).resolve().parent
 STATIC_TYPES = {"dashboard.css": "text/css; charset=utf-8", "dashboard.js": "text/javascript; charset=utf-8"}
 COOKIE_MAX_AGE_S = 30 * 24 * 3600
-ACTIVE_STATES = tuple(state for state in JOB_STATES if state not in TERMINAL_JOB_STATES)  # what cancel applies to
-RETRYABLE_STATES = ("failed", "cancelled")  # what the API's retry applies to
 
 templates = Jinja2Templates(directory=str(PACKAGE / "templates"))
 templates.env.filters.update(duration=present.duration, clock=present.clock_utc, iso=present.iso_utc)
-templates.env.globals.update(ago=present.ago, ACTIVE_STATES=ACTIVE_STATES, RETRYABLE_STATES=RETRYABLE_STATES)
+templates.env.globals.update(ago=present.ago, ACTIVE_STATES=ACTIVE_JOB_STATES, RETRYABLE_STATES=RETRYABLE_JOB_STATES)
 
 router = APIRouter(include_in_schema=False)
 

@@ -17,11 +17,12 @@ from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Res
 from pydantic import ValidationError
 
 from api.deps import current_owner, owned_job
+from api.live import LiveStatus
 from api.models import ErrorResponse, JobCreated, JobLinks, JobList, JobStatus, JobSummary
 from api.uploads import SPEC_FIELD_LIMIT, UploadError, read_form
 from services.pipeline.jobs import BUILTIN_PREFIX, Job, JobError, create_job, delete_job, iter_jobs, store_root
 from services.pipeline.spec import JobSpec
-from services.pipeline.state import TERMINAL_JOB_STATES
+from services.pipeline.state import ACTIVE_JOB_STATES, RETRYABLE_JOB_STATES, TERMINAL_JOB_STATES
 from services.settings import get_settings
 from workers import scheduler
 
@@ -170,12 +171,18 @@ def list_jobs(owner: str = Depends(current_owner)) -> JobList:
 async def get_job(request: Request, job: Job = Depends(owned_job)) -> Response:
     """State, per-frame per-stage state, progress, ETA, timings and errors."""
     live = request.app.state.live
-    version = await live.version(job.id)
+    body = await _status_body(live, job, await live.version(job.id))
+    return Response(body, media_type="application/json")
+
+
+async def _status_body(live: LiveStatus, job: Job, version: str | None) -> bytes:
+    """The job's status as JSON, built once per ledger version for every poller and
+    every event stream of the job."""
     body = live.cached(job.id, version)
     if body is None:
         body = (await run_in_threadpool(job_status, job)).model_dump_json().encode()
         live.remember(job.id, version, body)
-    return Response(body, media_type="application/json")
+    return body
 
 
 @router.get("/{job_id}/events", responses=ERRORS,
@@ -187,13 +194,14 @@ async def events(request: Request, job: Job = Depends(owned_job)):
         seen: object = object()
         beat = time.monotonic()
         while not await request.is_disconnected():
-            version = await request.app.state.live.version(job.id)
+            live = request.app.state.live
+            version = await live.version(job.id)
             if version != seen or version is None:
                 if not job.layout.meta.exists():
                     yield "event: end\ndata: {\"state\": \"deleted\"}\n\n"
                     return
                 seen = version
-                current = (await run_in_threadpool(job_status, job)).model_dump_json()
+                current = (await _status_body(live, job, version)).decode()
                 yield f"event: status\ndata: {current}\n\n"
                 if json.loads(current)["state"] in TERMINAL_JOB_STATES:
                     yield f"event: end\ndata: {current}\n\n"
@@ -259,7 +267,7 @@ def _conflict(job: Job, allowed: tuple[str, ...], action: str) -> JobStatus:
              responses={**ERRORS, 409: {"model": ErrorResponse, "description": "the job has ended"}})
 def cancel(job: Job = Depends(owned_job)) -> JobStatus:
     """Stop the job's queued and running stages; it becomes cancelled."""
-    _conflict(job, ("queued", "running"), "cancel")
+    _conflict(job, ACTIVE_JOB_STATES, "cancel")
     scheduler.cancel(job)
     return job_status(job)
 
@@ -268,7 +276,7 @@ def cancel(job: Job = Depends(owned_job)) -> JobStatus:
              responses={**ERRORS, 409: {"model": ErrorResponse, "description": "nothing to retry"}})
 def retry(job: Job = Depends(owned_job)) -> JobStatus:
     """Queue the failed stages (of a failed or cancelled job) again; done work stays."""
-    _conflict(job, ("failed", "cancelled"), "retry")
+    _conflict(job, RETRYABLE_JOB_STATES, "retry")
     scheduler.retry(job)
     return job_status(job)
 

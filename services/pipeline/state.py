@@ -25,6 +25,8 @@ TaskStateName = Literal["pending", "ready", "queued", "running", "done", "failed
 JobStateName = Literal["queued", "running", "done", "failed", "cancelled"]
 JOB_STATES: tuple[str, ...] = ("queued", "running", "done", "failed", "cancelled")
 TERMINAL_JOB_STATES = frozenset({"done", "failed", "cancelled"})
+ACTIVE_JOB_STATES = tuple(state for state in JOB_STATES if state not in TERMINAL_JOB_STATES)  # what cancel applies to
+RETRYABLE_JOB_STATES = ("failed", "cancelled")  # what retry applies to
 
 
 class TaskRecord(BaseModel):
