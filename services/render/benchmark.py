@@ -24,13 +24,6 @@ from services.render.stage import MOTION_SPP, forget_prepared_scenes, motion_req
 mi = mitsuba()
 
 
-def _timed(fn) -> float:
-    started = time.perf_counter()
-    fn()
-    dr.sync_thread()
-    return time.perf_counter() - started
-
-
 def _timed_both(fn) -> tuple[float, float]:
     """(wall seconds, CPU seconds of this process's threads). CPU time barely moves
     when other processes share the cores, so its ratio is the steadier figure."""
@@ -38,6 +31,10 @@ def _timed_both(fn) -> tuple[float, float]:
     fn()
     dr.sync_thread()
     return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def _timed(fn) -> float:
+    return _timed_both(fn)[0]
 
 
 def _motion_cost(prepared, n_frames: int) -> dict:
@@ -64,7 +61,7 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
                          frames: int = 4) -> BenchmarkOutput:
     animation = None
     if scene.startswith("builtin:"):
-        animation = builtin_scene(scene.removeprefix("builtin:"))[1]
+        animation = builtin_scene(scene)[1]
     n_frames = min(frames, animation.frames) if animation is not None else 1
     spec = JobSpec(scene=scene if animation is not None else None, spp=spp, resolution=resolution,
                    animation=animation, frames=f"0:{n_frames}")

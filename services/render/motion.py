@@ -115,10 +115,6 @@ def _opaque(value: float) -> mi.Float:
     return dr.opaque(mi.Float, float(value))
 
 
-def _norm(v):
-    return dr.sqrt(dr.squared_norm(v))
-
-
 # ---------------------------------------------------------------------------- camera
 
 
@@ -688,7 +684,7 @@ def _newton_iteration(scene, shapes, camera: PinholeCamera, problem: _WalkProble
     scale = dr.select(accept, dr.minimum(2 * tried, 1.0), shrunk)
     anchor, anchor_step = dr.select(accept, u, s.anchor), dr.select(accept, step, s.step)
     anchored = s.anchored | accept
-    pixels = lambda v: _norm(mi.Point2f(v.x * width, v.y * height))  # noqa: E731
+    pixels = lambda v: dr.norm(mi.Point2f(v.x * width, v.y * height))  # noqa: E731
 
     converged = accept & (pixels(step) < s.tolerance)
     footprint = dr.maximum(dr.sqrt(dr.square(jacobian[0]) + dr.square(jacobian[2])) / width,
@@ -831,7 +827,7 @@ def motion_layers(
     layers: dict[str, np.ndarray] = {}
     zero_motion = np.zeros((samples.height, samples.width, 2), np.float32)
     zero_valid = np.zeros((samples.height, samples.width, 1), np.float32)
-    scene_moved, last_walk = False, None
+    last_walk = None
     neighbours = ((t + 1, ".motion", ".motion_valid"), (t - 1, ".motion_prev", ".motion_prev_valid"))
     for neighbour, motion_name, valid_name in neighbours:
         if neighbour not in frames:
@@ -849,12 +845,11 @@ def motion_layers(
         if specular_components:
             clock = time.perf_counter()
             loaded.set_frame(animation, neighbour)
-            scene_moved = True
             by_kind, last_walk = specular_motion(scene, shapes, samples, chains, motion, camera, last_walk)
             for name, kind in specular_components.items():
                 layers[name + motion_name], layers[name + valid_name] = by_kind[kind]
             spent["specular_s"] += time.perf_counter() - clock
-    if scene_moved:
+    if specular_components:  # the walks moved the scene to a neighbour (one is in the job's frames)
         clock = time.perf_counter()
         loaded.set_frame(animation, t)
         spent["specular_s"] += time.perf_counter() - clock

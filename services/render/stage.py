@@ -80,8 +80,8 @@ def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:
     prepared scene depends on: two jobs of one scene with other animations or frame
     ranges must not share an analysis (it decides which motion is computed)."""
     components = tuple((c.name, c.expression) for c in spec.components) if spec.components else None
-    animation = spec.animation.model_dump_json() if spec.animation else None
-    key = (scene, spec.resolution, spec.max_depth, components, animation, len(spec.frame_range) > 1)
+    animation_key = spec.animation.model_dump_json() if spec.animation else None
+    key = (scene, spec.resolution, spec.max_depth, components, animation_key, len(spec.frame_range) > 1)
     if key in _cache:
         _cache.move_to_end(key)
         return _cache[key]
@@ -117,14 +117,20 @@ def frame_seed(job_id: str, t: int, purpose: str = "render") -> int:
     return int.from_bytes(digest[:4], "little")
 
 
-def variance_of_mean(mean: np.ndarray, second_moment: np.ndarray, spp: int) -> np.ndarray:
+def variance_of_mean(mean: np.ndarray, second_moment: np.ndarray, spp: int,
+                     neighbourhood_fallback: bool = True) -> np.ndarray:
     """Unbiased variance of the pixel mean from the per-pixel sample moments.
 
     With one sample a pixel has no sample variance; the spread of its 3x3
     neighbourhood stands in for it, which is what a denoiser at 1 spp can know of a
-    colour layer's noise (it also counts edges and texture as noise)."""
+    colour layer's noise (it also counts edges and texture as noise). Without
+    `neighbourhood_fallback` it is 0 then: a feature's spread over its neighbours is
+    its edges, not noise, so with no sample variance to know the feature counts as
+    exact (seed-notes §4 assumes features noise-free; the filter prefilters them)."""
     if spp > 1:
         return np.maximum(second_moment - mean * mean, 0.0) / (spp - 1)
+    if not neighbourhood_fallback:
+        return np.zeros_like(mean)
     local_mean = cv2.blur(mean, (3, 3), borderType=cv2.BORDER_REFLECT)
     local_second = cv2.blur(mean * mean, (3, 3), borderType=cv2.BORDER_REFLECT)
     spread = np.maximum(local_second - local_mean * local_mean, 0.0) * (9.0 / 8.0)
@@ -150,13 +156,8 @@ def frame_layers(aovs: dict[str, np.ndarray], plan: RenderPlan, spp: int,
             layers[c + ".irradiance.var"] = var / (albedo * albedo)
     for name, _ in FEATURES:
         layers[name] = aovs[name]
-        if spp > 1:
-            layers[name + ".var"] = variance_of_mean(aovs[name], aovs[name + SECOND_MOMENT], spp)
-        else:
-            # A feature's spread over its neighbours is its edges, not noise; with no
-            # sample variance to know, the feature counts as exact (seed-notes §4
-            # assumes features noise-free; the filter prefilters them anyway).
-            layers[name + ".var"] = np.zeros_like(aovs[name])
+        layers[name + ".var"] = variance_of_mean(aovs[name], aovs[name + SECOND_MOMENT], spp,
+                                                 neighbourhood_fallback=False)
     return layers, written
 
 
