@@ -7,7 +7,8 @@ import pytest
 from numba import njit
 
 from services.filter import NLMeansParams, WindowFrame, filter_frame, joint_nlmeans
-from services.filter.nlmeans import exp_neg_parts, feature_gradient_norm
+from services.filter.kernel import exp_neg_parts
+from services.filter.nlmeans import feature_gradient_norm
 from services.flow import flow_pair
 from services.flow.warp import warp, warp_with_variance
 from services.pipeline.spec import FilterSpec, JobSpec
