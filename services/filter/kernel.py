@@ -86,12 +86,21 @@ def _delta2(u_p, u_q, var_p, var_q, k_c2, eps):
     return max(-_DISTANCE_CAP, d) if d < _DISTANCE_CAP else _DISTANCE_CAP
 
 
+@njit(inline="always", cache=True)
+def _tile_planes(planes, y_begin, x_begin, rows, columns):
+    """planes[:, y_begin:+rows, x_begin:+columns] copied out as (P, rows · columns):
+    each plane of the tile one contiguous run, so that a loop over the whole tile is
+    one loop and not one per row."""
+    return planes[:, y_begin:y_begin + rows, x_begin:x_begin + columns].copy().reshape(
+        (planes.shape[0], rows * columns))
+
+
 # error_model="numpy": Python's error model checks every division for zero, which
 # stops LLVM from vectorising the inner loops (4x slower); here a zero denominator
 # cannot occur (ε > 0, the centre weight is 1).
 @njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
 def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, group_start, inv_feature_norm,
-                   height, width, pad, r, f, k_c, epsilon, want_variance):
+                         height, width, pad, r, f, k_c, epsilon, want_variance):
     frames, channels = values.shape[0], values.shape[1]
     groups = group_start.shape[0] - 1
     k_c2 = np.float32(k_c * k_c)
@@ -107,186 +116,186 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
         x_begin = (tile % tiles_x) * _TILE_COLUMNS
         rows = min(_TILE_ROWS, height - y_begin)
         cols = min(_TILE_COLUMNS, width - x_begin)
-        span = cols + 2 * f  # columns of Δ² the tile's patches touch
-        px0 = pad  # local column of the tile's first pixel
-        delta2 = np.empty((rows + 2 * f, span), np.float32)  # Σ_i Δ_i²(p, q) per pixel
-        vertical = np.empty((rows, span), np.float32)
-        numerator = np.zeros((channels, rows, cols), np.float32)
-        numerator_var = np.zeros((channels, rows, cols) if want_variance else (channels, 1, 1), np.float32)
-        denominator = np.zeros((rows, cols), np.float32)
-        phi2 = np.empty(cols, np.float32)
-        feature_distance = np.empty(cols, np.float32)
-        distance = np.empty(cols, np.float32)
-        w = np.empty(cols, np.float32)
-        exponent_bits = np.empty(cols, np.int32)
-        scale = exponent_bits.view(np.float32)  # 2^−k of exp_neg_parts
-        # The tile and its halo copied out once per frame: rows of the full image are
-        # pages apart, and an offset's reads over 18 planes of 30-odd rows each missed
-        # the TLB; the copies are contiguous and stay in L2 for all (2r+1)² offsets.
-        y_end = y_begin + rows + 2 * pad
-        x_end = x_begin + cols + 2 * pad
+        # The tile with its halo, every plane flattened with a row pitch of `pitch`: the
+        # pixel (y, x) of the tile's padded copy is at y · pitch + x, and a candidate at
+        # offset (dy, dx) is `shift` further on. Each step below is then one loop over
+        # the whole tile per offset; loops per row paid their set-up (slices, the
+        # vectoriser's checks) 16 times as often, a quarter of the kernel's time.
+        # Positions in the pad columns between rows are computed too and never read.
+        pitch = cols + 2 * pad
+        copy_rows = rows + 2 * pad
+        y_end = y_begin + copy_rows
+        x_end = x_begin + pitch
         if not np.any(values[:, :, y_begin:y_end, x_begin:x_end]) and not (
                 want_variance and np.any(variances[:, :, y_begin:y_end, x_begin:x_end])):
             continue  # every candidate is 0, so is the weighted mean: out stays 0, exactly
-        p_values = values[0, :, y_begin:y_end, x_begin:x_end].copy()
-        p_variances = variances[0, :, y_begin:y_end, x_begin:x_end].copy()
-        p_features = features[0, :, y_begin:y_end, x_begin:x_end].copy()
-        p_feature_variances = feature_variances[0, :, y_begin:y_end, x_begin:x_end].copy()
+        # Copied out once per frame: rows of the full image are pages apart, and an
+        # offset's reads over 18 planes of 30-odd rows each missed the TLB; the copies
+        # are contiguous and stay in cache for all (2r+1)² offsets.
+        p_values = _tile_planes(values[0], y_begin, x_begin, copy_rows, pitch)
+        p_variances = _tile_planes(variances[0], y_begin, x_begin, copy_rows, pitch)
+        p_features = _tile_planes(features[0], y_begin, x_begin, copy_rows, pitch)
+        p_feature_variances = _tile_planes(feature_variances[0], y_begin, x_begin, copy_rows, pitch)
+        # 1 / (k_f² max(τ, ‖∇f_j[p]‖²)) at the tile's pixels, in the same pitch (0 in the pad columns)
+        norms = np.zeros((groups, rows * pitch), np.float32)
+        for j in range(groups):
+            for ly in range(rows):
+                norms[j, ly * pitch:ly * pitch + cols] = inv_feature_norm[j, y_begin + ly, x_begin:x_begin + cols]
+        # Δ² is needed for the patch rows and columns around the tile's pixels: from
+        # (pad − f, pad − f) on, `span` columns in each of rows + 2f rows.
+        span = cols + 2 * f
+        delta_start = (pad - f) * pitch + (pad - f)
+        delta_count = (rows + 2 * f - 1) * pitch + span
+        # the tile's pixels: from (pad, pad) on, cols columns in each of `rows` rows
+        pixel_start = pad * pitch + pad
+        pixel_count = (rows - 1) * pitch + cols
+        delta2 = np.empty((rows + 2 * f) * pitch, np.float32)  # Σ_i Δ_i²(p, q) per pixel
+        vertical = np.empty(rows * pitch, np.float32)  # its sums over 2f + 1 rows
+        numerator = np.zeros((channels, pixel_count), np.float32)
+        numerator_var = np.zeros((channels, pixel_count) if want_variance else (channels, 1), np.float32)
+        denominator = np.zeros(pixel_count, np.float32)
+        phi2 = np.empty(pixel_count, np.float32)
+        feature_distance = np.empty(pixel_count, np.float32)
+        distance = np.empty(pixel_count, np.float32)
+        w = np.empty(pixel_count, np.float32)
+        exponent_bits = np.empty(pixel_count, np.int32)
+        scale = exponent_bits.view(np.float32)  # 2^−k of exp_neg_parts
         for s in range(frames):
-            q_values = values[s, :, y_begin:y_end, x_begin:x_end].copy()
-            q_variances = variances[s, :, y_begin:y_end, x_begin:x_end].copy()
-            q_features = features[s, :, y_begin:y_end, x_begin:x_end].copy()
-            q_feature_variances = feature_variances[s, :, y_begin:y_end, x_begin:x_end].copy()
-            q_valid = valid[s, y_begin:y_end, x_begin:x_end].copy()
+            q_valid = _tile_planes(valid[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
             if not np.any(q_valid):
                 continue  # no candidate of frame s may contribute to this tile
+            q_values = _tile_planes(values[s], y_begin, x_begin, copy_rows, pitch)
+            q_variances = _tile_planes(variances[s], y_begin, x_begin, copy_rows, pitch)
+            q_features = _tile_planes(features[s], y_begin, x_begin, copy_rows, pitch)
+            q_feature_variances = _tile_planes(feature_variances[s], y_begin, x_begin, copy_rows, pitch)
             for dy in range(-r, r + 1):
                 for dx in range(-r, r + 1):
+                    shift = dy * pitch + dx
                     # Δ² for every pixel pair (p + n, q + n) the tile's patches touch.
-                    for ly in range(rows + 2 * f):
-                        py = pad - f + ly
-                        qy = py + dy
-                        row = delta2[ly]
-                        if channels == 3:  # colour, the three channels in one pass
-                            a_p = p_values[0, py, px0 - f:px0 - f + span]
-                            b_p = p_values[1, py, px0 - f:px0 - f + span]
-                            c_p = p_values[2, py, px0 - f:px0 - f + span]
-                            a_q = q_values[0, qy, px0 - f + dx:px0 - f + dx + span]
-                            b_q = q_values[1, qy, px0 - f + dx:px0 - f + dx + span]
-                            c_q = q_values[2, qy, px0 - f + dx:px0 - f + dx + span]
-                            va_p = p_variances[0, py, px0 - f:px0 - f + span]
-                            vb_p = p_variances[1, py, px0 - f:px0 - f + span]
-                            vc_p = p_variances[2, py, px0 - f:px0 - f + span]
-                            va_q = q_variances[0, qy, px0 - f + dx:px0 - f + dx + span]
-                            vb_q = q_variances[1, qy, px0 - f + dx:px0 - f + dx + span]
-                            vc_q = q_variances[2, qy, px0 - f + dx:px0 - f + dx + span]
-                            for lx in range(span):
-                                row[lx] = (_delta2(a_p[lx], a_q[lx], va_p[lx], va_q[lx], k_c2, eps)
-                                           + _delta2(b_p[lx], b_q[lx], vb_p[lx], vb_q[lx], k_c2, eps)
-                                           + _delta2(c_p[lx], c_q[lx], vc_p[lx], vc_q[lx], k_c2, eps))
-                            continue
-                        row[:] = 0.0
-                        for i in range(channels):
-                            u_p = p_values[i, py, px0 - f:px0 - f + span]
-                            u_q = q_values[i, qy, px0 - f + dx:px0 - f + dx + span]
-                            var_p = p_variances[i, py, px0 - f:px0 - f + span]
-                            var_q = q_variances[i, qy, px0 - f + dx:px0 - f + dx + span]
-                            for lx in range(span):
-                                row[lx] += _delta2(u_p[lx], u_q[lx], var_p[lx], var_q[lx], k_c2, eps)
-                    # Vertical box sums, running down the tile: safe because every Δ² is
-                    # capped, so no huge value can swamp the small ones it passes.
-                    row = vertical[0]
-                    row[:] = delta2[0]
+                    p0, q0, n = delta_start, delta_start + shift, delta_count
+                    if channels == 3:  # colour, the three channels in one pass
+                        a_p, a_q = p_values[0, p0:p0 + n], q_values[0, q0:q0 + n]
+                        b_p, b_q = p_values[1, p0:p0 + n], q_values[1, q0:q0 + n]
+                        c_p, c_q = p_values[2, p0:p0 + n], q_values[2, q0:q0 + n]
+                        va_p, va_q = p_variances[0, p0:p0 + n], q_variances[0, q0:q0 + n]
+                        vb_p, vb_q = p_variances[1, p0:p0 + n], q_variances[1, q0:q0 + n]
+                        vc_p, vc_q = p_variances[2, p0:p0 + n], q_variances[2, q0:q0 + n]
+                        for i in range(n):
+                            delta2[i] = (_delta2(a_p[i], a_q[i], va_p[i], va_q[i], k_c2, eps)
+                                         + _delta2(b_p[i], b_q[i], vb_p[i], vb_q[i], k_c2, eps)
+                                         + _delta2(c_p[i], c_q[i], vc_p[i], vc_q[i], k_c2, eps))
+                    else:
+                        delta2[:n] = 0.0
+                        for c in range(channels):
+                            u_p, u_q = p_values[c, p0:p0 + n], q_values[c, q0:q0 + n]
+                            var_p, var_q = p_variances[c, p0:p0 + n], q_variances[c, q0:q0 + n]
+                            for i in range(n):
+                                delta2[i] += _delta2(u_p[i], u_q[i], var_p[i], var_q[i], k_c2, eps)
+                    # Vertical box sums, running down the tile (a loop-carried sum from
+                    # row to row, so one loop per row): safe because every Δ² is capped,
+                    # so no huge value can swamp the small ones it passes.
+                    row = vertical[0:span]
+                    row[:] = delta2[0:span]
                     for k in range(1, 2 * f + 1):
-                        below = delta2[k]
-                        for lx in range(span):
-                            row[lx] += below[lx]
+                        below = delta2[k * pitch:k * pitch + span]
+                        for x in range(span):
+                            row[x] += below[x]
                     for ly in range(1, rows):
-                        row = vertical[ly]
-                        above = vertical[ly - 1]
-                        leaving = delta2[ly - 1]
-                        entering = delta2[ly + 2 * f]
-                        for lx in range(span):
-                            row[lx] = above[lx] + (entering[lx] - leaving[lx])
-                    for ly in range(rows):
-                        y = y_begin + ly
-                        py = pad + ly
-                        qy = py + dy
-                        # Φ² = max_j Φ_j²  (x innermost in every loop here, so it vectorises)
-                        phi2[:] = -cap
-                        for j in range(groups):
-                            # ‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q])), with Var_j
-                            # the variance summed over the feature's channels: the expected
-                            # noise in a squared vector difference.
-                            fv_p = p_feature_variances[j, py, px0:px0 + cols]
-                            fv_q = q_feature_variances[j, qy, px0 + dx:px0 + dx + cols]
-                            norm = inv_feature_norm[j, y, x_begin:x_begin + cols]
-                            first = group_start[j]
-                            if group_start[j + 1] - first == 3:  # colour and vector features, fused
-                                a_p = p_features[first, py, px0:px0 + cols]
-                                a_q = q_features[first, qy, px0 + dx:px0 + dx + cols]
-                                b_p = p_features[first + 1, py, px0:px0 + cols]
-                                b_q = q_features[first + 1, qy, px0 + dx:px0 + dx + cols]
-                                c_p = p_features[first + 2, py, px0:px0 + cols]
-                                c_q = q_features[first + 2, qy, px0 + dx:px0 + dx + cols]
-                                for x in range(cols):
-                                    da = a_p[x] - a_q[x]
-                                    db = b_p[x] - b_q[x]
-                                    dc = c_p[x] - c_q[x]
-                                    phi2_j = (da * da + db * db + dc * dc - (fv_p[x] + min(fv_p[x], fv_q[x]))) * norm[x]
-                                    phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
-                            elif group_start[j + 1] - first == 1:  # depth, visibility
-                                a_p = p_features[first, py, px0:px0 + cols]
-                                a_q = q_features[first, qy, px0 + dx:px0 + dx + cols]
-                                for x in range(cols):
-                                    da = a_p[x] - a_q[x]
-                                    phi2_j = (da * da - (fv_p[x] + min(fv_p[x], fv_q[x]))) * norm[x]
-                                    phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
-                            else:
-                                for x in range(cols):
-                                    feature_distance[x] = -(fv_p[x] + min(fv_p[x], fv_q[x]))
-                                for k in range(first, group_start[j + 1]):
-                                    f_p = p_features[k, py, px0:px0 + cols]
-                                    f_q = q_features[k, qy, px0 + dx:px0 + dx + cols]
-                                    for x in range(cols):
-                                        diff = f_p[x] - f_q[x]
-                                        feature_distance[x] += diff * diff
-                                for x in range(cols):
-                                    phi2_j = feature_distance[x] * norm[x]
-                                    phi2[x] = max(phi2[x], phi2_j if phi2_j < cap else cap)
-                        # d_c² by the horizontal box sum; min(w_c, w_f) = exp(−max(max(0, d_c²), Φ²))
-                        box = vertical[ly]
-                        if f == 3:  # the paper's patch, its seven taps in one vectorised pass
-                            for x in range(cols):
-                                total = (box[x] + box[x + 1] + box[x + 2] + box[x + 3]
-                                         + box[x + 4] + box[x + 5] + box[x + 6])
-                                d_c2 = max(np.float32(0.0), total * patch_norm)
-                                distance[x] = max(d_c2, phi2[x])
-                                w[x], exponent_bits[x] = exp_neg_parts(distance[x])
+                        row = vertical[ly * pitch:ly * pitch + span]
+                        above = vertical[(ly - 1) * pitch:(ly - 1) * pitch + span]
+                        leaving = delta2[(ly - 1) * pitch:(ly - 1) * pitch + span]
+                        entering = delta2[(ly + 2 * f) * pitch:(ly + 2 * f) * pitch + span]
+                        for x in range(span):
+                            row[x] = above[x] + (entering[x] - leaving[x])
+                    # From here on, one entry per pixel p of the tile.
+                    p0, q0, n = pixel_start, pixel_start + shift, pixel_count
+                    # Φ² = max_j Φ_j²
+                    phi2[:] = -cap
+                    for j in range(groups):
+                        # ‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q])), with Var_j
+                        # the variance summed over the feature's channels: the expected
+                        # noise in a squared vector difference.
+                        fv_p, fv_q = p_feature_variances[j, p0:p0 + n], q_feature_variances[j, q0:q0 + n]
+                        norm = norms[j, 0:n]
+                        first = group_start[j]
+                        if group_start[j + 1] - first == 3:  # colour and vector features, fused
+                            a_p, a_q = p_features[first, p0:p0 + n], q_features[first, q0:q0 + n]
+                            b_p, b_q = p_features[first + 1, p0:p0 + n], q_features[first + 1, q0:q0 + n]
+                            c_p, c_q = p_features[first + 2, p0:p0 + n], q_features[first + 2, q0:q0 + n]
+                            for i in range(n):
+                                da = a_p[i] - a_q[i]
+                                db = b_p[i] - b_q[i]
+                                dc = c_p[i] - c_q[i]
+                                phi2_j = (da * da + db * db + dc * dc - (fv_p[i] + min(fv_p[i], fv_q[i]))) * norm[i]
+                                phi2[i] = max(phi2[i], phi2_j if phi2_j < cap else cap)
+                        elif group_start[j + 1] - first == 1:  # depth, visibility
+                            a_p, a_q = p_features[first, p0:p0 + n], q_features[first, q0:q0 + n]
+                            for i in range(n):
+                                da = a_p[i] - a_q[i]
+                                phi2_j = (da * da - (fv_p[i] + min(fv_p[i], fv_q[i]))) * norm[i]
+                                phi2[i] = max(phi2[i], phi2_j if phi2_j < cap else cap)
                         else:
-                            distance[:] = 0.0
-                            for k in range(2 * f):
-                                for x in range(cols):
-                                    distance[x] += box[x + k]
-                            last = box[2 * f:2 * f + cols]  # the last tap, added in the loop below
-                            for x in range(cols):
-                                d_c2 = max(np.float32(0.0), (distance[x] + last[x]) * patch_norm)
-                                distance[x] = max(d_c2, phi2[x])
-                                w[x], exponent_bits[x] = exp_neg_parts(distance[x])
-                        # w = exp(−distance), 0 where the candidate may not contribute.
-                        contributes = q_valid[qy, px0 + dx:px0 + dx + cols]
-                        for x in range(cols):
-                            w[x] = w[x] * scale[x] * contributes[x] if distance[x] < _EXP_LIMIT else np.float32(0.0)
-                        den = denominator[ly]
-                        if channels == 3 and not want_variance:  # the common case, fused
-                            u_0 = q_values[0, qy, px0 + dx:px0 + dx + cols]
-                            u_1 = q_values[1, qy, px0 + dx:px0 + dx + cols]
-                            u_2 = q_values[2, qy, px0 + dx:px0 + dx + cols]
-                            acc_0, acc_1, acc_2 = numerator[0, ly], numerator[1, ly], numerator[2, ly]
-                            for x in range(cols):
-                                den[x] += w[x]
-                                acc_0[x] += w[x] * u_0[x]
-                                acc_1[x] += w[x] * u_1[x]
-                                acc_2[x] += w[x] * u_2[x]
-                            continue
-                        for x in range(cols):
-                            den[x] += w[x]
-                        for i in range(channels):
-                            u_q = q_values[i, qy, px0 + dx:px0 + dx + cols]
-                            acc = numerator[i, ly]
-                            for x in range(cols):
-                                acc[x] += w[x] * u_q[x]
-                            if want_variance:
-                                var_q = q_variances[i, qy, px0 + dx:px0 + dx + cols]
-                                acc_var = numerator_var[i, ly]
-                                for x in range(cols):
-                                    acc_var[x] += w[x] * w[x] * var_q[x]
+                            for i in range(n):
+                                feature_distance[i] = -(fv_p[i] + min(fv_p[i], fv_q[i]))
+                            for k in range(first, group_start[j + 1]):
+                                f_p, f_q = p_features[k, p0:p0 + n], q_features[k, q0:q0 + n]
+                                for i in range(n):
+                                    diff = f_p[i] - f_q[i]
+                                    feature_distance[i] += diff * diff
+                            for i in range(n):
+                                phi2_j = feature_distance[i] * norm[i]
+                                phi2[i] = max(phi2[i], phi2_j if phi2_j < cap else cap)
+                    # d_c² by the horizontal box sum; min(w_c, w_f) = exp(−max(max(0, d_c²), Φ²))
+                    if f == 3:  # the paper's patch, its seven taps in one vectorised pass
+                        for i in range(n):
+                            total = (vertical[i] + vertical[i + 1] + vertical[i + 2] + vertical[i + 3]
+                                     + vertical[i + 4] + vertical[i + 5] + vertical[i + 6])
+                            d_c2 = max(np.float32(0.0), total * patch_norm)
+                            distance[i] = max(d_c2, phi2[i])
+                            w[i], exponent_bits[i] = exp_neg_parts(distance[i])
+                    else:
+                        distance[:] = 0.0
+                        for k in range(2 * f):
+                            box = vertical[k:k + n]
+                            for i in range(n):
+                                distance[i] += box[i]
+                        last = vertical[2 * f:2 * f + n]  # the last tap, added in the loop below
+                        for i in range(n):
+                            d_c2 = max(np.float32(0.0), (distance[i] + last[i]) * patch_norm)
+                            distance[i] = max(d_c2, phi2[i])
+                            w[i], exponent_bits[i] = exp_neg_parts(distance[i])
+                    # w = exp(−distance), 0 where the candidate may not contribute.
+                    contributes = q_valid[q0:q0 + n]
+                    for i in range(n):
+                        w[i] = w[i] * scale[i] * contributes[i] if distance[i] < _EXP_LIMIT else np.float32(0.0)
+                    if channels == 3 and not want_variance:  # the common case, fused
+                        u_0, u_1, u_2 = q_values[0, q0:q0 + n], q_values[1, q0:q0 + n], q_values[2, q0:q0 + n]
+                        acc_0, acc_1, acc_2 = numerator[0], numerator[1], numerator[2]
+                        for i in range(n):
+                            denominator[i] += w[i]
+                            acc_0[i] += w[i] * u_0[i]
+                            acc_1[i] += w[i] * u_1[i]
+                            acc_2[i] += w[i] * u_2[i]
+                        continue
+                    for i in range(n):
+                        denominator[i] += w[i]
+                    for c in range(channels):
+                        u_q = q_values[c, q0:q0 + n]
+                        acc = numerator[c]
+                        for i in range(n):
+                            acc[i] += w[i] * u_q[i]
+                        if want_variance:
+                            var_q = q_variances[c, q0:q0 + n]
+                            acc_var = numerator_var[c]
+                            for i in range(n):
+                                acc_var[i] += w[i] * w[i] * var_q[i]
         for ly in range(rows):
             for x in range(cols):
+                i = ly * pitch + x
                 # The centre pixel has weight 1 (d_c² ≤ 0, Φ² ≤ 0), so this is ≥ 1.
-                norm_x = denominator[ly, x]
-                for i in range(channels):
-                    out[y_begin + ly, x_begin + x, i] = numerator[i, ly, x] / norm_x
+                norm_x = denominator[i]
+                for c in range(channels):
+                    out[y_begin + ly, x_begin + x, c] = numerator[c, i] / norm_x
                     if want_variance:
-                        out_variance[y_begin + ly, x_begin + x, i] = numerator_var[i, ly, x] / (norm_x * norm_x)
+                        out_variance[y_begin + ly, x_begin + x, c] = numerator_var[c, i] / (norm_x * norm_x)
     return out, out_variance
