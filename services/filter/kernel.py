@@ -13,10 +13,12 @@
 Since exp is decreasing, min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²)): one exp.
 
 The patch distance is a box filter of the per-pixel distance Δ² for one offset
-(q − p fixed), computed for a strip of rows at a time so the strip stays in cache.
-The sums are direct (2f+1 taps each way), not running sums: a running sum of values
-as different as a 1e6 firefly's and a dark pixel's loses the dark ones for the rest
-of the row.
+(q − p fixed), computed for a tile at a time so the tile stays in cache: sums
+running down the tile, which is safe because every Δ² is capped (so no huge value
+swamps the small ones it passes), and direct sums of 2f+1 taps across it.
+
+Features: up to two of three channels and two of one (albedo, normal, depth,
+visibility), each in a fixed slot so that Φ² is one pass (`_feature_slots`).
 
 Layout: every image is channel-planar (frame, channel, row, column) and padded by
 r + f pixels on each side (edge replicated) so that no index is ever clamped inside
@@ -95,6 +97,54 @@ def _tile_planes(planes, y_begin, x_begin, rows, columns):
         (planes.shape[0], rows * columns))
 
 
+# The feature distance is computed in one pass for a fixed set of slots: two features
+# of three channels (albedo, normal) and two of one (depth, visibility), the features
+# of `features.FEATURE_NAMES`. A slot no feature fills holds zeros with a norm of 0,
+# so its Φ_j² is 0, which never raises max(max(0, d_c²), Φ²): the same weights as
+# leaving it out. One pass keeps Φ² in registers; a pass per feature wrote and read
+# it back four times.
+_VECTOR_SLOTS = 2
+_SCALAR_SLOTS = 2
+_SLOT_PLANES = 3 * _VECTOR_SLOTS + _SCALAR_SLOTS
+_SLOTS = _VECTOR_SLOTS + _SCALAR_SLOTS
+
+
+@njit(cache=True)
+def _feature_slots(group_start):
+    """For each slot, the feature group that fills it (−1: none), vector slots first."""
+    slots = np.full(_SLOTS, -1, np.int64)
+    vectors, scalars = 0, _VECTOR_SLOTS
+    for j in range(group_start.shape[0] - 1):
+        size = group_start[j + 1] - group_start[j]
+        if size == 3 and vectors < _VECTOR_SLOTS:
+            slots[vectors] = j
+            vectors += 1
+        elif size == 1 and scalars < _SLOTS:
+            slots[scalars] = j
+            scalars += 1
+        else:
+            raise ValueError("the NL-means kernel takes at most two 3-channel and two 1-channel features")
+    return slots
+
+
+@njit(inline="always", cache=True)
+def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_begin, rows, columns):
+    """A frame's features and their variances in the tile, by slot: (_SLOT_PLANES, n)
+    and (_SLOTS, n), zeros where a slot is empty."""
+    slotted = np.zeros((_SLOT_PLANES, rows * columns), np.float32)
+    slotted_variances = np.zeros((_SLOTS, rows * columns), np.float32)
+    for slot in range(_SLOTS):
+        j = slots[slot]
+        if j < 0:
+            continue
+        first = 3 * slot if slot < _VECTOR_SLOTS else 3 * _VECTOR_SLOTS + slot - _VECTOR_SLOTS
+        size = group_start[j + 1] - group_start[j]
+        slotted[first:first + size] = _tile_planes(features[group_start[j]:group_start[j + 1]],
+                                                   y_begin, x_begin, rows, columns)
+        slotted_variances[slot] = _tile_planes(feature_variances[j:j + 1], y_begin, x_begin, rows, columns)[0]
+    return slotted, slotted_variances
+
+
 # error_model="numpy": Python's error model checks every division for zero, which
 # stops LLVM from vectorising the inner loops (4x slower); here a zero denominator
 # cannot occur (ε > 0, the centre weight is 1).
@@ -102,7 +152,7 @@ def _tile_planes(planes, y_begin, x_begin, rows, columns):
 def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, group_start, inv_feature_norm,
                          height, width, pad, r, f, k_c, epsilon, want_variance):
     frames, channels = values.shape[0], values.shape[1]
-    groups = group_start.shape[0] - 1
+    slots = _feature_slots(group_start)
     k_c2 = np.float32(k_c * k_c)
     eps = np.float32(epsilon)
     patch_norm = np.float32(1.0 / (channels * (2 * f + 1) ** 2))
@@ -134,13 +184,16 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
         # are contiguous and stay in cache for all (2r+1)² offsets.
         p_values = _tile_planes(values[0], y_begin, x_begin, copy_rows, pitch)
         p_variances = _tile_planes(variances[0], y_begin, x_begin, copy_rows, pitch)
-        p_features = _tile_planes(features[0], y_begin, x_begin, copy_rows, pitch)
-        p_feature_variances = _tile_planes(feature_variances[0], y_begin, x_begin, copy_rows, pitch)
-        # 1 / (k_f² max(τ, ‖∇f_j[p]‖²)) at the tile's pixels, in the same pitch (0 in the pad columns)
-        norms = np.zeros((groups, rows * pitch), np.float32)
-        for j in range(groups):
-            for ly in range(rows):
-                norms[j, ly * pitch:ly * pitch + cols] = inv_feature_norm[j, y_begin + ly, x_begin:x_begin + cols]
+        p_features, p_feature_variances = _slotted_tile(features[0], feature_variances[0], group_start, slots,
+                                                        y_begin, x_begin, copy_rows, pitch)
+        # 1 / (k_f² max(τ, ‖∇f_j[p]‖²)) at the tile's pixels by slot, in the same pitch
+        # (0 in the pad columns and in empty slots)
+        norms = np.zeros((_SLOTS, rows * pitch), np.float32)
+        for slot in range(_SLOTS):
+            if slots[slot] >= 0:
+                for ly in range(rows):
+                    norms[slot, ly * pitch:ly * pitch + cols] = inv_feature_norm[slots[slot], y_begin + ly,
+                                                                                 x_begin:x_begin + cols]
         # Δ² is needed for the patch rows and columns around the tile's pixels: from
         # (pad − f, pad − f) on, `span` columns in each of rows + 2f rows.
         span = cols + 2 * f
@@ -154,8 +207,6 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
         numerator = np.zeros((channels, pixel_count), np.float32)
         numerator_var = np.zeros((channels, pixel_count) if want_variance else (channels, 1), np.float32)
         denominator = np.zeros(pixel_count, np.float32)
-        phi2 = np.empty(pixel_count, np.float32)
-        feature_distance = np.empty(pixel_count, np.float32)
         distance = np.empty(pixel_count, np.float32)
         w = np.empty(pixel_count, np.float32)
         exponent_bits = np.empty(pixel_count, np.int32)
@@ -166,8 +217,8 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                 continue  # no candidate of frame s may contribute to this tile
             q_values = _tile_planes(values[s], y_begin, x_begin, copy_rows, pitch)
             q_variances = _tile_planes(variances[s], y_begin, x_begin, copy_rows, pitch)
-            q_features = _tile_planes(features[s], y_begin, x_begin, copy_rows, pitch)
-            q_feature_variances = _tile_planes(feature_variances[s], y_begin, x_begin, copy_rows, pitch)
+            q_features, q_feature_variances = _slotted_tile(features[s], feature_variances[s], group_start, slots,
+                                                            y_begin, x_begin, copy_rows, pitch)
             for dy in range(-r, r + 1):
                 for dx in range(-r, r + 1):
                     shift = dy * pitch + dx
@@ -209,61 +260,47 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                             row[x] = above[x] + (entering[x] - leaving[x])
                     # From here on, one entry per pixel p of the tile.
                     p0, q0, n = pixel_start, pixel_start + shift, pixel_count
-                    # Φ² = max_j Φ_j²
-                    phi2[:] = -cap
-                    for j in range(groups):
-                        # ‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q])), with Var_j
-                        # the variance summed over the feature's channels: the expected
-                        # noise in a squared vector difference.
-                        fv_p, fv_q = p_feature_variances[j, p0:p0 + n], q_feature_variances[j, q0:q0 + n]
-                        norm = norms[j, 0:n]
-                        first = group_start[j]
-                        if group_start[j + 1] - first == 3:  # colour and vector features, fused
-                            a_p, a_q = p_features[first, p0:p0 + n], q_features[first, q0:q0 + n]
-                            b_p, b_q = p_features[first + 1, p0:p0 + n], q_features[first + 1, q0:q0 + n]
-                            c_p, c_q = p_features[first + 2, p0:p0 + n], q_features[first + 2, q0:q0 + n]
-                            for i in range(n):
-                                da = a_p[i] - a_q[i]
-                                db = b_p[i] - b_q[i]
-                                dc = c_p[i] - c_q[i]
-                                phi2_j = (da * da + db * db + dc * dc - (fv_p[i] + min(fv_p[i], fv_q[i]))) * norm[i]
-                                phi2[i] = max(phi2[i], phi2_j if phi2_j < cap else cap)
-                        elif group_start[j + 1] - first == 1:  # depth, visibility
-                            a_p, a_q = p_features[first, p0:p0 + n], q_features[first, q0:q0 + n]
-                            for i in range(n):
-                                da = a_p[i] - a_q[i]
-                                phi2_j = (da * da - (fv_p[i] + min(fv_p[i], fv_q[i]))) * norm[i]
-                                phi2[i] = max(phi2[i], phi2_j if phi2_j < cap else cap)
-                        else:
-                            for i in range(n):
-                                feature_distance[i] = -(fv_p[i] + min(fv_p[i], fv_q[i]))
-                            for k in range(first, group_start[j + 1]):
-                                f_p, f_q = p_features[k, p0:p0 + n], q_features[k, q0:q0 + n]
-                                for i in range(n):
-                                    diff = f_p[i] - f_q[i]
-                                    feature_distance[i] += diff * diff
-                            for i in range(n):
-                                phi2_j = feature_distance[i] * norm[i]
-                                phi2[i] = max(phi2[i], phi2_j if phi2_j < cap else cap)
-                    # d_c² by the horizontal box sum; min(w_c, w_f) = exp(−max(max(0, d_c²), Φ²))
+                    # d_c² by the horizontal box sum (into `distance`)
                     if f == 3:  # the paper's patch, its seven taps in one vectorised pass
                         for i in range(n):
-                            total = (vertical[i] + vertical[i + 1] + vertical[i + 2] + vertical[i + 3]
-                                     + vertical[i + 4] + vertical[i + 5] + vertical[i + 6])
-                            d_c2 = max(np.float32(0.0), total * patch_norm)
-                            distance[i] = max(d_c2, phi2[i])
-                            w[i], exponent_bits[i] = exp_neg_parts(distance[i])
+                            distance[i] = (vertical[i] + vertical[i + 1] + vertical[i + 2] + vertical[i + 3]
+                                           + vertical[i + 4] + vertical[i + 5] + vertical[i + 6])
                     else:
-                        distance[:] = 0.0
-                        for k in range(2 * f):
+                        distance[:n] = 0.0
+                        for k in range(2 * f + 1):
                             box = vertical[k:k + n]
                             for i in range(n):
                                 distance[i] += box[i]
-                        last = vertical[2 * f:2 * f + n]  # the last tap, added in the loop below
-                        for i in range(n):
-                            d_c2 = max(np.float32(0.0), (distance[i] + last[i]) * patch_norm)
-                            distance[i] = max(d_c2, phi2[i])
-                            w[i], exponent_bits[i] = exp_neg_parts(distance[i])
+                    # Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))] · norm_j(p),
+                    # Var_j the variance summed over the feature's channels (the expected
+                    # noise in a squared vector difference), each capped at the cap;
+                    # min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²))
+                    a_p, a_q = p_features[0, p0:p0 + n], q_features[0, q0:q0 + n]
+                    b_p, b_q = p_features[1, p0:p0 + n], q_features[1, q0:q0 + n]
+                    c_p, c_q = p_features[2, p0:p0 + n], q_features[2, q0:q0 + n]
+                    d_p, d_q = p_features[3, p0:p0 + n], q_features[3, q0:q0 + n]
+                    e_p, e_q = p_features[4, p0:p0 + n], q_features[4, q0:q0 + n]
+                    g_p, g_q = p_features[5, p0:p0 + n], q_features[5, q0:q0 + n]
+                    h_p, h_q = p_features[6, p0:p0 + n], q_features[6, q0:q0 + n]
+                    k_p, k_q = p_features[7, p0:p0 + n], q_features[7, q0:q0 + n]
+                    v0_p, v0_q = p_feature_variances[0, p0:p0 + n], q_feature_variances[0, q0:q0 + n]
+                    v1_p, v1_q = p_feature_variances[1, p0:p0 + n], q_feature_variances[1, q0:q0 + n]
+                    v2_p, v2_q = p_feature_variances[2, p0:p0 + n], q_feature_variances[2, q0:q0 + n]
+                    v3_p, v3_q = p_feature_variances[3, p0:p0 + n], q_feature_variances[3, q0:q0 + n]
+                    norm_0, norm_1, norm_2, norm_3 = norms[0, 0:n], norms[1, 0:n], norms[2, 0:n], norms[3, 0:n]
+                    for i in range(n):
+                        da, db, dc = a_p[i] - a_q[i], b_p[i] - b_q[i], c_p[i] - c_q[i]
+                        phi2_0 = (da * da + db * db + dc * dc - (v0_p[i] + min(v0_p[i], v0_q[i]))) * norm_0[i]
+                        da, db, dc = d_p[i] - d_q[i], e_p[i] - e_q[i], g_p[i] - g_q[i]
+                        phi2_1 = (da * da + db * db + dc * dc - (v1_p[i] + min(v1_p[i], v1_q[i]))) * norm_1[i]
+                        da = h_p[i] - h_q[i]
+                        phi2_2 = (da * da - (v2_p[i] + min(v2_p[i], v2_q[i]))) * norm_2[i]
+                        da = k_p[i] - k_q[i]
+                        phi2_3 = (da * da - (v3_p[i] + min(v3_p[i], v3_q[i]))) * norm_3[i]
+                        phi2 = max(max(phi2_0 if phi2_0 < cap else cap, phi2_1 if phi2_1 < cap else cap),
+                                   max(phi2_2 if phi2_2 < cap else cap, phi2_3 if phi2_3 < cap else cap))
+                        distance[i] = max(max(np.float32(0.0), distance[i] * patch_norm), phi2)
+                        w[i], exponent_bits[i] = exp_neg_parts(distance[i])
                     # w = exp(−distance), 0 where the candidate may not contribute.
                     contributes = q_valid[q0:q0 + n]
                     for i in range(n):
