@@ -191,6 +191,15 @@ def test_parameters_are_validated():
         NLMeansParams(radius=-1)
 
 
+def test_feature_layouts_the_kernel_has_no_slot_for_are_refused():
+    rng = np.random.default_rng(3)
+    window = random_window(rng, 6, 7, 1)
+    window[0].features["uv"] = rng.uniform(0, 1, (6, 7, 2)).astype(np.float32)
+    window[0].feature_variances["uv"] = np.zeros((6, 7, 2), np.float32)
+    with pytest.raises(ValueError, match="two 3-channel and two 1-channel"):
+        joint_nlmeans(window, 1, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo", "uv"])
+
+
 def _job(tmp_path, scene: SyntheticScene, frames: int, spp: int, filter_spec: FilterSpec | None = None):
     layout = JobLayout(tmp_path)
     for t in range(frames):
