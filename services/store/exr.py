@@ -11,9 +11,12 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
+from services.settings import get_settings
 from services.store.atomic import atomic_path
 
 _XYZ_LAYERS = {"normal", "position"}
+_COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "zips": OpenEXR.ZIPS_COMPRESSION, "piz": OpenEXR.PIZ_COMPRESSION,
+                 "rle": OpenEXR.RLE_COMPRESSION, "none": OpenEXR.NO_COMPRESSION}
 
 
 def channel_letters(layer: str, channels: int) -> str:
@@ -52,9 +55,14 @@ def split_timings(attributes: dict[str, str]) -> tuple[dict[str, str], dict[str,
     return {k: v for k, v in attributes.items() if k not in timings}, timings
 
 
-def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, str] | None = None) -> int:
-    """Write `layers` atomically as FLOAT channels; returns the count of non-finite
-    values replaced (also stored in the header as `pathfarm.nonfinite`)."""
+def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, str] | None = None,
+              compression: str | None = None) -> int:
+    """Write `layers` atomically as FLOAT channels, compressed as `compression` says
+    (default: the `exr_compression` setting); returns the count of non-finite values
+    replaced (also stored in the header as `pathfarm.nonfinite`)."""
+    compression = compression or get_settings().exr_compression
+    if compression not in _COMPRESSIONS:
+        raise ValueError(f"EXR compression {compression!r} is not one of {', '.join(_COMPRESSIONS)}")
     if not layers:
         raise ValueError("an EXR frame needs at least one layer")
     shapes = {a.shape[:2] for a in layers.values()}
@@ -71,7 +79,7 @@ def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, s
         for i, letter in enumerate(channel_letters(name, array.shape[2])):
             channels[f"{name}.{letter}"] = np.ascontiguousarray(array[:, :, i])
     header = {
-        "compression": OpenEXR.ZIP_COMPRESSION,
+        "compression": _COMPRESSIONS[compression],
         "type": OpenEXR.scanlineimage,
         "pathfarm.nonfinite": str(nonfinite),
     }

@@ -6,6 +6,9 @@ import stat
 import numpy as np
 import pytest
 
+import OpenEXR
+
+from services.settings import get_settings
 from services.store.exr import channel_letters, read_exr, split_timings, write_exr
 
 
@@ -58,3 +61,29 @@ def test_timings_are_split_from_what_is_stored():
     stored, timings = split_timings({"frame": "3", "flow_seconds": "0.2", "filter.reflection.seconds": "1.5"})
     assert stored == {"frame": "3"}
     assert timings == {"flow_seconds": "0.2", "filter.reflection.seconds": "1.5"}
+
+
+@pytest.mark.parametrize("name,expected", [("zip", OpenEXR.ZIP_COMPRESSION), ("rle", OpenEXR.RLE_COMPRESSION),
+                                           ("piz", OpenEXR.PIZ_COMPRESSION), ("none", OpenEXR.NO_COMPRESSION)])
+def test_the_compression_setting_is_what_files_are_written_with(tmp_path, monkeypatch, name, expected):
+    monkeypatch.setenv("PATHFARM_EXR_COMPRESSION", name)
+    get_settings.cache_clear()
+    try:
+        color = np.random.default_rng(1).random((4, 6, 3), dtype=np.float32)
+        write_exr(tmp_path / "frame.exr", {"color": color})
+    finally:
+        get_settings.cache_clear()
+    with OpenEXR.File(str(tmp_path / "frame.exr")) as exr:
+        assert exr.header()["compression"] == expected
+    back, _ = read_exr(tmp_path / "frame.exr")
+    np.testing.assert_array_equal(back["color"], color)  # lossless, whichever
+
+
+def test_an_unknown_compression_is_named(tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="'b44'"):
+        write_exr(tmp_path / "frame.exr", {"color": np.zeros((2, 2, 3), np.float32)}, compression="b44")
+    assert not (tmp_path / "frame.exr").exists()
+    monkeypatch.setenv("PATHFARM_EXR_COMPRESSION", "b44")
+    with pytest.raises(ValueError, match="exr_compression"):
+        from services.settings import Settings
+        Settings()
