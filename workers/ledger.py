@@ -299,6 +299,11 @@ class Ledger:
             return None
         return meta, {TaskKey.parse(name): TaskRecord.model_validate_json(value) for name, value in raw.items()}
 
+    def record(self, job_id: str, key: TaskKey) -> TaskRecord | None:
+        """One stage instance's record (one HGET), or None when Redis has none."""
+        value = self.redis.hget(tasks_key(job_id), str(key))
+        return None if value is None else TaskRecord.model_validate_json(value)
+
     def version(self, job_id: str) -> int | None:
         value = self.redis.hget(job_key(job_id), "version")
         return int(value) if value is not None else None

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import redis
 
+from api.deps import find_job_cached
 from services.pipeline.graph import TaskKey
-from services.pipeline.jobs import find_job
 from workers import scheduler
 from workers.celery_app import TASK_NAMES, app
 
@@ -113,11 +113,10 @@ class WorkerWatch:
 def _activity(task: dict, owner: str) -> Activity | None:
     """The task as the viewer may see it; None when the ledger says it is no longer
     running (the answer it came from is up to ASK_EVERY_S old) or its job is gone."""
-    job = find_job(str(task["job"]))
+    job = find_job_cached(str(task["job"]))
     if job is None:
         return None
-    live = scheduler.ledger().read(job.id)
-    record = live[1].get(TaskKey(task["stage"], task["t"])) if live else None
+    record = scheduler.ledger().record(job.id, TaskKey(task["stage"], task["t"]))
     if record is not None and record.state != "running":
         return None
     mine = job.owner == owner

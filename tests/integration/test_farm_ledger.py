@@ -82,6 +82,8 @@ def test_a_whole_job_walks_to_finalize(ledger):
     assert sorted(ran) == sorted(graph.tasks)
     _, records = ledger.read(job_id)
     assert all(record.state == "done" and record.runs == 1 for record in records.values())
+    assert all(ledger.record(job_id, key) == record for key, record in records.items())
+    assert ledger.record(job_id, TaskKey("render", 99)) is None
 
 
 def test_lost_workers_are_counted_and_bounded(ledger):
