@@ -39,12 +39,11 @@ from numba import njit, prange
 # absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
 _DISTANCE_CAP = np.float32(1e4)
 # Tiles of 16 rows: many enough that the threads share them evenly (12 tiles of 64
-# rows left one of two cores half idle at 720 rows: 2.0 s against 1.45 s).
-# 320 columns, because a tile's inputs and halo for frame t and frame s (37 planes of
-# 32 x 330 floats, 1.6 MB) must stay in a core's 2 MB L2 for all (2r+1)² offsets:
-# full-width tiles (6 MB) streamed them from L3 at every offset, 1.5x the CPU time
-# of these (1280x720, 3 frames, 4 features). Narrower tiles (128 columns) pay more
-# for the reference counting of each row slice in the loops than they save.
+# rows left one of two cores half idle at 720 rows: 2.0 s against 1.45 s). With each
+# step one loop over the tile, the shape matters little: from 16 x 96 to 48 x 256
+# and 16 x 640 they measured within 15% of 16 x 320 (1280x720, 3 frames, 4
+# features); full-width tiles, whose copies (6 MB) overflow a core's L2 (1 MB
+# here), took 1.5x the CPU time when the loops ran per row.
 _TILE_ROWS = 16
 _TILE_COLUMNS = 320
 
