@@ -21,7 +21,7 @@ from kombu.exceptions import OperationalError
 from services.pipeline.graph import StageGraph, TaskKey, is_done
 from services.pipeline.runner import describe, execute
 from services.pipeline.spec import JobSpec
-from services.pipeline.state import now, save_record
+from services.pipeline.state import save_record
 from services.settings import get_settings
 from services.store.layout import JobLayout
 from workers import scheduler
@@ -80,9 +80,7 @@ def _run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str
             return failure.status
     # The store first: once the outputs are there, the record saying so must be too,
     # whatever kills this process next (a cancel's SIGKILL, say).
-    done = verdict.record.model_copy(update={"state": "done", "finished": now(), "error": None})
-    if seconds is not None:
-        done.seconds, done.runs = seconds, done.runs + 1
+    done = verdict.record.completed(seconds)
     if seconds is not None or not layout.task_record(key.filename).exists():
         save_record(layout, key, done)
     finished = ledger.finish(job_id, gen, key, seconds, dependents, finished=done.finished)

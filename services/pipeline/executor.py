@@ -125,10 +125,8 @@ class _Run:
                     self.cond.notify_all()
                 self._report(key, "failed", record.error)
                 return
-            record.state, record.finished, record.seconds = "done", now(), seconds
-            record.runs += 1
-            record.error = None
-            save_record(self.layout, key, record)
+            self.records[key] = record.completed(seconds)
+            save_record(self.layout, key, self.records[key])
             with self.cond:
                 for dependent in self.graph.dependents(key):
                     if dependent not in self.remaining:

@@ -49,6 +49,14 @@ class TaskRecord(BaseModel):
         # Redis' cjson writes an empty array back as {}: the same nothing.
         return [] if value == {} else value
 
+    def completed(self, seconds: float | None) -> "TaskRecord":
+        """This record once its stage is done: by a run of `seconds`, or, with None,
+        found done (its outputs were there), which is no run."""
+        done = self.model_copy(update={"state": "done", "finished": now(), "error": None})
+        if seconds is not None:
+            done.seconds, done.runs = seconds, done.runs + 1
+        return done
+
 
 def save_record(layout: JobLayout, key: TaskKey, record: TaskRecord) -> None:
     write_bytes_atomic(layout.task_record(key.filename), record.model_dump_json().encode())
