@@ -38,6 +38,8 @@ that measured the same relMSE (cornell-glass, 2-256 spp) at a tenth of the taps.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 from numba import njit, prange
@@ -75,44 +77,111 @@ def _range_table() -> np.ndarray:
 _RANGE_TABLE = _range_table()
 
 
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
-def _pool_columns(signal, guide, penalty, spatial, table, guide_scale):
-    """One separable pass down the columns of a channel-planar signal (C, H, W):
-    out(y, x) = Σ_k w_k s(y+k, x) / Σ_k w_k, w_k = spatial_k · exp(−(g(y+k, x) −
-    g(y, x))² / (2h²) − penalty(y+k, x)), g the guide, both terms in units of the
-    table's step (guide_scale folds 1/(2h²) in); the table's last entry is 0. The pass
-    along rows is this one on transposed arrays: along a row, the shifted reads kept
-    the loops from vectorising (2.5x the time, transposes included). Taps outside
-    the image are left out, which the normalisation allows; where every tap weighs
-    nothing the pixel keeps its own value."""
-    channels, height, width = signal.shape
-    radius = spatial.shape[0] // 2
+@njit(inline="always", fastmath=False, cache=True, error_model="numpy")
+def _tap_weights(w, index, guide_p, guide_q, penalty_q, spatial_k, table, guide_scale):
+    """w[x] = spatial_k · table[position], position = (g_q − g_p)² guide_scale +
+    penalty_q, for a run of pixels p and their taps q. The position is clamped to the
+    table while a float (NaN fails the test and weighs nothing, like a distance beyond
+    the table) and converted in a loop of its own, the lookups in another: so the
+    first vectorises, which one loop of conversion, test and lookup per pixel did
+    not (2x the time of the pass)."""
     last = np.float32(table.shape[0] - 1)
-    out = np.empty_like(signal)
+    for x in range(guide_p.shape[0]):
+        d = guide_q[x] - guide_p[x]
+        position = d * d * guide_scale + penalty_q[x]
+        index[x] = np.int32(position if position < last else last)
+    for x in range(guide_p.shape[0]):
+        w[x] = spatial_k * table[np.uint32(index[x])]  # unsigned: no check for a negative index
+
+
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound):
+    """The first separable pass, along the rows, of the variance relative to the
+    brightness: r = max(variance, 0) / exp(2 g) (in float64, where huge variances
+    meet tiny brightness, and at most `bound`, so that no sum of taps overflows: an
+    inf times a weight of 0 is NaN), made a row at a time from variance (H, W, C);
+    out(y, x) = Σ_k w_k r(y, x+k) / Σ_k w_k (C, H, W), w_k = spatial_k · exp(−(g(y,
+    x+k) − g(y, x))² / (2h²) − penalty(y, x+k)), g the guide, both terms in units of
+    the table's step (guide_scale folds 1/(2h²) in); the table's last entry is 0. Taps
+    outside the image are left out, which the normalisation allows; where every tap
+    weighs nothing the pixel keeps its own value. Each offset k is one loop over the
+    row, so that the shifted reads vectorise (a loop over a pixel's taps did not:
+    2.5x the time of a pass down the columns of transposed copies, transposes
+    included). Also returns which rows are all +0, to the bit: those are +0 after the
+    pass too (every weight is finite), and are not pooled, as rows of a sparse
+    component (a mirror, a glass) mostly are."""
+    height, width, channels = variance.shape
+    radius = spatial.shape[0] // 2
+    out = np.empty((channels, height, width), np.float32)
+    zero_rows = np.empty(height, np.bool_)
+    for y in prange(height):
+        relative = np.empty((channels, width), np.float32)
+        for x in range(width):
+            inverse = np.exp(-2.0 * np.float64(guide[y, x]))
+            for c in range(channels):
+                relative[c, x] = min(max(np.float64(variance[y, x, c]), 0.0) * inverse, bound)
+        zero_rows[y] = not np.any(relative.view(np.uint32))
+        if zero_rows[y]:
+            out[:, y] = 0.0
+            continue
+        numerator = np.zeros((channels, width), np.float32)
+        denominator = np.zeros(width, np.float32)
+        w = np.empty(width, np.float32)
+        index = np.empty(width, np.int32)
+        for k in range(-radius, radius + 1):
+            # Slices, so that every index is a loop counter from 0: an index x + k that
+            # might be negative is checked for wrapping around at every read.
+            begin, end = max(0, -k), min(width, width - k)
+            count = end - begin
+            if count <= 0:
+                continue  # a row narrower than the offset (and a negative end would count from the right)
+            w_k, denominator_k = w[begin:end], denominator[begin:end]
+            _tap_weights(w_k, index, guide[y, begin:end], guide[y, begin + k:end + k], penalty[y, begin + k:end + k],
+                         spatial[k + radius], table, guide_scale)
+            for x in range(count):
+                denominator_k[x] += w_k[x]
+            for c in range(channels):
+                plane = relative[c, begin + k:end + k]
+                acc = numerator[c, begin:end]
+                for x in range(count):
+                    acc[x] += w_k[x] * plane[x]
+        for c in range(channels):
+            for x in range(width):
+                out[c, y, x] = numerator[c, x] / denominator[x] if denominator[x] > 0 else relative[c, x]
+    return out, zero_rows
+
+
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale):
+    """The second pass, down the columns of `_pool_rows`' output (C, H, W), weighed
+    by the guide alone (no tap is one pixel any more), and scaled back by exp(2 g):
+    (H, W, C), at most the largest float32. Where every row of a pixel's taps is
+    +0 (`zero_rows`), so is its pooled value, which is then only scaled back."""
+    channels, height, width = rows.shape
+    radius = spatial.shape[0] // 2
+    no_penalty = np.zeros(width, np.float32)
+    out = np.empty((height, width, channels), np.float32)
     for y in prange(height):
         numerator = np.zeros((channels, width), np.float32)
         denominator = np.zeros(width, np.float32)
         w = np.empty(width, np.float32)
-        guide_p = guide[y]
-        for row in range(max(0, y - radius), min(height, y + radius + 1)):
-            spatial_k = spatial[row - y + radius]
-            guide_q = guide[row]
-            penalty_q = penalty[row]
-            for x in range(width):
-                d = guide_q[x] - guide_p[x]
-                position = d * d * guide_scale + penalty_q[x]
-                # NaN fails the test and weighs nothing, like a distance beyond the table.
-                w[x] = spatial_k * table[np.int32(position) if position < last else np.int32(last)]
-            for x in range(width):
-                denominator[x] += w[x]
-            for c in range(channels):
-                plane = signal[c, row]
-                acc = numerator[c]
+        index = np.empty(width, np.int32)
+        taps = range(max(0, y - radius), min(height, y + radius + 1))
+        if not np.all(zero_rows[taps.start:taps.stop]):
+            for row in taps:
+                _tap_weights(w, index, guide[y], guide[row], no_penalty, spatial[row - y + radius], table, guide_scale)
                 for x in range(width):
-                    acc[x] += w[x] * plane[x]
-        for c in range(channels):
-            for x in range(width):
-                out[c, y, x] = numerator[c, x] / denominator[x] if denominator[x] > 0 else signal[c, y, x]
+                    denominator[x] += w[x]
+                for c in range(channels):
+                    plane = rows[c, row]
+                    acc = numerator[c]
+                    for x in range(width):
+                        acc[x] += w[x] * plane[x]
+        for x in range(width):
+            scale = np.exp(2.0 * np.float64(guide[y, x]))
+            for c in range(channels):
+                pooled = numerator[c, x] / denominator[x] if denominator[x] > 0 else rows[c, y, x]
+                out[y, x, c] = min(np.float64(pooled) * scale, _FLOAT32_MAX)
     return out
 
 
@@ -132,42 +201,56 @@ def _luminance(value):
 
 
 @njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
-def _relative_transposed(variance, guide, bound):
-    """max(variance, 0) / exp(2 g), channel-planar and transposed (C, W, H) for the
-    pass along rows; in float64, where huge variances meet tiny brightness, and
-    bounded so that no sum of taps overflows (an inf times a weight of 0 is NaN)."""
-    height, width, channels = variance.shape
-    out = np.empty((channels, width, height), np.float32)
-    for x in prange(width):
-        for y in range(height):
-            inverse = np.exp(-2.0 * np.float64(guide[y, x]))
-            for c in range(channels):
-                out[c, x, y] = min(max(np.float64(variance[y, x, c]), 0.0) * inverse, bound)
-    return out
-
-
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
-def _scaled_back(planar, guide):
-    """(C, H, W) × exp(2 g) -> (H, W, C), at most the largest float32."""
-    channels, height, width = planar.shape
-    out = np.empty((height, width, channels), np.float32)
+def _firefly_mask(luminance, median, pooled, kappa):
+    """luminance − median > κ √(mean_c pooled), (H, W). The mean in float32, its
+    channels summed in order and divided by their count: numpy's mean over the last
+    axis of fewer than 8 channels, which this replaces (one pass instead of four)."""
+    height, width, channels = pooled.shape
+    firefly = np.empty((height, width), np.bool_)
     for y in prange(height):
         for x in range(width):
-            scale = np.exp(2.0 * np.float64(guide[y, x]))
-            for c in range(channels):
-                out[y, x, c] = min(np.float64(planar[c, y, x]) * scale, _FLOAT32_MAX)
-    return out
+            total = pooled[y, x, 0]
+            for c in range(1, channels):
+                total += pooled[y, x, c]
+            firefly[y, x] = luminance[y, x] - median[y, x] > kappa * np.sqrt(total / np.float32(channels))
+    return firefly
+
+
+@njit(cache=True)
+def _any_positive(array):
+    """Whether any element is > 0, stopping at the first (NaN is not)."""
+    for item in array.flat:
+        if item > 0:
+            return True
+    return False
+
+
+@dataclass(frozen=True)
+class Brightness:
+    """A signal's luminance (H, W) and its 3x3 median, which fireflies do not move:
+    what the pooled variance is guided by and the neighbours' fireflies are found
+    with, computed once for both."""
+
+    luminance: np.ndarray
+    median: np.ndarray
+
+
+def brightness_of(value: np.ndarray) -> Brightness:
+    luminance = _luminance(np.asarray(value, np.float32))
+    return Brightness(luminance, cv2.medianBlur(luminance, 3) if min(luminance.shape) >= 3 else luminance)
 
 
 def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL_SIGMA,
-                    radius: int = POOL_RADIUS, range_sigma: float = POOL_RANGE) -> np.ndarray:
+                    radius: int = POOL_RADIUS, range_sigma: float = POOL_RANGE,
+                    brightness: Brightness | None = None) -> np.ndarray:
     """The per-pixel variance (H, W, C) pooled over pixels of like brightness around
-    each pixel (see the module's docstring); same shape, ≥ 0, finite."""
+    each pixel (see the module's docstring); same shape, ≥ 0, finite. `brightness`
+    is `brightness_of(value)` where the caller has it already."""
     variance = np.asarray(variance, np.float32)
-    if not np.any(variance > 0):
+    if not _any_positive(variance):
         return np.zeros_like(variance)
-    luminance = _luminance(np.asarray(value, np.float32))
-    median = cv2.medianBlur(luminance, 3) if min(luminance.shape) >= 3 else luminance
+    brightness = brightness_of(value) if brightness is None else brightness
+    luminance, median = brightness.luminance, brightness.median
     # The floor from the median too: one 1e6 firefly would otherwise raise the mean,
     # and with it the floor, above every other pixel; from the luminance where every
     # median is 0 (a component of isolated samples).
@@ -183,12 +266,9 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     # Pooled relative to the square of each pixel's brightness, exp(2 g) = (median +
     # floor)², along rows first with the outliers weighed down; after that pass no
     # tap is one pixel, so the pass down the columns weighs by the guide alone.
-    relative = _relative_transposed(variance, guide, _FLOAT32_MAX / np.float32(2 * radius + 2))
-    rows = _pool_columns(relative, np.ascontiguousarray(guide.T), np.ascontiguousarray(penalty.T),
-                         spatial, _RANGE_TABLE, guide_scale)
-    columns = _pool_columns(np.ascontiguousarray(np.swapaxes(rows, -1, -2)), guide, np.zeros_like(penalty),
-                            spatial, _RANGE_TABLE, guide_scale)
-    return _scaled_back(columns, guide)
+    rows, zero_rows = _pool_rows(variance, guide, penalty, spatial, _RANGE_TABLE, guide_scale,
+                                 _FLOAT32_MAX / np.float32(2 * radius + 2))
+    return _pool_columns(rows, zero_rows, guide, spatial, _RANGE_TABLE, guide_scale)
 
 
 def centre_variance(variance: np.ndarray, pooled: np.ndarray) -> np.ndarray:
@@ -196,19 +276,21 @@ def centre_variance(variance: np.ndarray, pooled: np.ndarray) -> np.ndarray:
     return np.maximum(np.maximum(variance, 0), pooled)
 
 
-def without_fireflies(value: np.ndarray, pooled: np.ndarray, kappa: float = NEIGHBOUR_FIREFLY_SIGMAS) -> np.ndarray:
+def without_fireflies(value: np.ndarray, pooled: np.ndarray, kappa: float = NEIGHBOUR_FIREFLY_SIGMAS,
+                      brightness: Brightness | None = None) -> np.ndarray:
     """A neighbouring frame's signal, fireflies replaced by their 3x3 median: pixels
     whose brightness lies more than κ pooled standard deviations above it. Frame t's
     kernel would give such a pixel no weight as a candidate (Δ² ≈ κ²/(2 k_c²) ≈ 250
     there, d_c² ≈ 5 over the patch), but only while it stays one pixel: the bilinear
     warp to frame t splits it over up to four pixels, a fraction of it each, which
-    then pass. Only candidates are changed so: neighbours are never centres."""
+    then pass. Only candidates are changed so: neighbours are never centres.
+    `brightness` is `brightness_of(value)` where the caller has it already."""
     value = np.asarray(value, np.float32)
-    luminance = _luminance(value)
-    if min(luminance.shape) < 3:
+    if min(value.shape[:2]) < 3:
         return value
-    median = cv2.medianBlur(luminance, 3)
-    firefly = luminance - median > kappa * np.sqrt(pooled.mean(axis=-1))
+    brightness = brightness_of(value) if brightness is None else brightness
+    luminance, median = brightness.luminance, brightness.median
+    firefly = _firefly_mask(luminance, median, np.asarray(pooled, np.float32), np.float32(kappa))
     if not np.any(firefly):
         return value
     scale = np.where(firefly, median / np.where(firefly, luminance, 1.0), 1.0).astype(np.float32)
