@@ -53,8 +53,27 @@ class WindowFrame:
     feature_gradients: dict[str, np.ndarray] | None = None
 
 
+@dataclass
+class PackedWindow:
+    """A window in the kernel's layout (`kernel.py`): frames first, every image
+    channel-planar and padded by `pad` = r + f on each side with its edges replicated.
+    The frames are window[0] (frame t, whose pixels are the centres) and then the
+    frames whose pixels are candidates."""
+
+    values: np.ndarray  # (S, C, H + 2 pad, W + 2 pad)
+    variances: np.ndarray  # (S, C, ...), ≥ 0
+    valid: np.ndarray  # (S, ...), 1 where a candidate may contribute, 0 elsewhere and in the pad
+    features: np.ndarray  # (S, P, ...), the channels of every feature the window compares
+    feature_variances: np.ndarray  # (S, F, ...), each feature's variance summed over its channels, ≥ 0
+    group_start: np.ndarray  # (F + 1,) int64, the first plane of each feature in `features`
+    inv_feature_norm: np.ndarray  # (F, H, W), 1 / (k_f² max(τ, ‖∇f_j[p]‖²)) at the pixels p of frame t
+    height: int
+    width: int
+    pad: int
+
+
 @njit(parallel=True, fastmath=False, cache=True)
-def _pack_into(out, image, pad, summed):
+def pack_into(out, image, pad, summed):
     """out (P, H + 2 pad, W + 2 pad) <- image (H, W, C), channel-planar with the edges
     replicated into the pad; with `summed`, one plane Σ_c max(image_c, 0) (a
     feature's total variance)."""
@@ -90,7 +109,7 @@ def _planar_padded(arrays: list[np.ndarray], pad: int, summed: bool = False) -> 
             if id(array) in packed:
                 target[...] = packed[id(array)]
             else:
-                _pack_into(target, np.asarray(array, np.float32), pad, summed)  # views packed as they are
+                pack_into(target, np.asarray(array, np.float32), pad, summed)  # views packed as they are
                 packed[id(array)] = target
             plane += count
     return out
@@ -106,14 +125,31 @@ def feature_gradient_norm(feature: np.ndarray) -> np.ndarray:
     return total
 
 
-def joint_nlmeans(window: list[WindowFrame], radius: int, patch: int, k_c: float, k_f: float,
-                  tau: float, epsilon: float, feature_names: list[str] | None = None,
+def inverse_feature_norm(gradient: np.ndarray, k_f: float, tau: float) -> np.ndarray:
+    """1 / (k_f² max(τ, ‖∇f_j[p]‖²)), the scale of Φ_j² at each pixel p of frame t, (H, W)."""
+    return (1.0 / (k_f * k_f * np.maximum(tau, gradient))).astype(np.float32)
+
+
+def group_starts(sizes: list[int]) -> np.ndarray:
+    """The first plane of each feature, and the end, from their channel counts."""
+    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+
+def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, epsilon: float,
                   want_variance: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-    """Filter window[0] (frame t) with candidates from every frame of the window.
-    Returns (filtered (H, W, C), its variance Σ w² Var / (Σ w)² or None)."""
+    """Filter a packed window's frame t: (filtered (H, W, C), its variance or None)."""
+    out, out_variance = joint_nlmeans_kernel(window.values, window.variances, window.valid, window.features,
+                                             window.feature_variances, window.group_start, window.inv_feature_norm,
+                                             window.height, window.width, window.pad, radius, patch,
+                                             np.float32(k_c), np.float32(epsilon), want_variance)
+    return out, (out_variance if want_variance else None)
+
+
+def pack_window(window: list[WindowFrame], pad: int, k_f: float, tau: float,
+                feature_names: list[str] | None = None) -> PackedWindow:
+    """WindowFrames (window[0] frame t) in the kernel's layout, padded by `pad`."""
     centre = window[0]
-    height, width, channels = centre.value.shape
-    pad = radius + patch
+    height, width = centre.value.shape[:2]
     values = _planar_padded([[frame.value] for frame in window], pad)
     variances = _planar_padded([[np.maximum(frame.variance, 0)] for frame in window], pad)
     valid = np.zeros((len(window), height + 2 * pad, width + 2 * pad), np.float32)
@@ -128,19 +164,24 @@ def joint_nlmeans(window: list[WindowFrame], radius: int, patch: int, k_c: float
         features = _planar_padded([[frame.features[n] for n in feature_names] for frame in window], pad)
         feature_variances = _planar_padded([[frame.feature_variances[n] for n in feature_names]
                                             for frame in window], pad, summed=True)
-        sizes = [centre.features[n].shape[-1] for n in feature_names]
-        group_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-        # 1 / (k_f² max(τ, ‖∇f_j[p]‖²)), at the pixels p of frame t.
+        group_start = group_starts([centre.features[n].shape[-1] for n in feature_names])
         gradients = centre.feature_gradients or {}
-        inv_feature_norm = np.stack([
-            1.0 / (k_f * k_f * np.maximum(tau, gradients[n] if n in gradients else feature_gradient_norm(centre.features[n])))
-            for n in feature_names]).astype(np.float32)
+        inv_feature_norm = np.stack([inverse_feature_norm(gradients[n] if n in gradients
+                                                          else feature_gradient_norm(centre.features[n]), k_f, tau)
+                                     for n in feature_names])
     else:
         features = np.zeros((len(window), 0) + values.shape[2:], np.float32)
         feature_variances = features
         group_start = np.zeros(1, np.int64)
         inv_feature_norm = np.zeros((0, 1, 1), np.float32)
-    out, out_variance = joint_nlmeans_kernel(values, variances, valid, features, feature_variances, group_start,
-                                       inv_feature_norm, height, width, pad, radius, patch,
-                                       np.float32(k_c), np.float32(epsilon), want_variance)
-    return out, (out_variance if want_variance else None)
+    return PackedWindow(values, variances, valid, features, feature_variances, group_start, inv_feature_norm,
+                        height, width, pad)
+
+
+def joint_nlmeans(window: list[WindowFrame], radius: int, patch: int, k_c: float, k_f: float,
+                  tau: float, epsilon: float, feature_names: list[str] | None = None,
+                  want_variance: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Filter window[0] (frame t) with candidates from every frame of the window.
+    Returns (filtered (H, W, C), its variance Σ w² Var / (Σ w)² or None)."""
+    return filter_packed(pack_window(window, radius + patch, k_f, tau, feature_names), radius, patch, k_c, epsilon,
+                         want_variance)

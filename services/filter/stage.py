@@ -12,16 +12,16 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from services.flow.inputs import RenderFrame
 from services.filter.features import available_features, depth_scale, prefiltered_features
-from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, joint_nlmeans
-from services.filter.variance import centre_variance, pooled_variance, without_fireflies
-from services.filter.window import PreparedFrame, centre_frame, motion_to_neighbour, warped_frame
+from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, filter_packed
+from services.filter.variance import brightness_of, centre_variance, pooled_variance, without_fireflies
+from services.filter.window import Neighbour, PreparedFrame, WindowPacker, motion_to_neighbour
 from services.pipeline.spec import JobSpec
 from services.store.exr import read_exr, sanitize, split_timings, write_exr
 from services.store.layout import JobLayout
@@ -63,40 +63,42 @@ def window_frames(spec: JobSpec, t: int) -> list[int]:
 
 
 def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
-                     flows: dict[str, dict[str, np.ndarray] | None], feature_names: list[str],
+                     flows: dict[str, dict[str, np.ndarray] | None], packer: WindowPacker,
                      params: NLMeansParams) -> tuple[np.ndarray, list[str], int]:
     """One component of frame t, filtered; returns (component, window description, r).
 
     Candidates are judged by their pooled variance, a centre by its own where that is
     larger (`variance.py`: fireflies are rejected as candidates and replaced as
     centres). The kernel reads both roles of frame t from one frame of the window, so
-    frame t comes twice: as window[0], the centres, with valid 0 so that none of its
-    pixels is a candidate, and again as the candidates of frame t."""
+    frame t comes twice (`WindowPacker`): as window[0], the centres, with valid 0 so
+    that none of its pixels is a candidate, and again as the candidates of frame t."""
     centre = frames[t]
     value, variance = centre.render.filtered_signal(component)
-    pooled = pooled_variance(value, variance)
-    candidates = centre_frame(value, pooled, centre, feature_names)
-    centres = replace(candidates, variance=centre_variance(variance, pooled), valid=np.zeros_like(candidates.valid))
-    window = [centres, candidates]
     described = [f"{t}"]
+    motions = []
     for direction, s in (("prev", t - 1), ("next", t + 1)):
         if s not in frames:
             continue
         motion = motion_to_neighbour(component, centre.render, direction, flows[direction])
-        if motion is None:
-            described.append(f"{s}:no motion")
-            continue
-        neighbour_value, neighbour_variance = frames[s].render.filtered_signal(component)
-        neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance)
-        window.append(warped_frame(without_fireflies(neighbour_value, neighbour_pooled), neighbour_pooled,
-                                   frames[s], motion, feature_names))
-        described.append(f"{s}:{motion.source}")
-    radius = params.radius if len(window) > 2 else params.spatial_radius
-    if not any(np.any(frame.value) for frame in window):
-        filtered = np.zeros_like(value)  # the weighted mean of zeros, exactly
+        described.append(f"{s}:no motion" if motion is None else f"{s}:{motion.source}")
+        if motion is not None:
+            motions.append((frames[s], motion))
+    radius = params.radius if motions else params.spatial_radius
+    signals = [frame.render.filtered_signal(component) for frame, _ in motions]
+    # Checked before any of the window is made: the warp of zeros is zero, and so is
+    # the weighted mean of a window of zeros, exactly.
+    if not (np.any(value) or any(np.any(v) for v, _ in signals)):
+        filtered = np.zeros_like(value)
     else:
-        filtered, _ = joint_nlmeans(window, radius, params.patch, params.k_c, params.k_f, params.tau,
-                                    params.epsilon, feature_names)
+        pooled = pooled_variance(value, variance)
+        neighbours = []
+        for (frame, motion), (neighbour_value, neighbour_variance) in zip(motions, signals):
+            brightness = brightness_of(neighbour_value)
+            neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance, brightness=brightness)
+            neighbours.append(Neighbour(without_fireflies(neighbour_value, neighbour_pooled, brightness=brightness),
+                                        neighbour_pooled, frame, motion))
+        window = packer.pack(value, centre_variance(variance, pooled), pooled, neighbours, radius + params.patch)
+        filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon)
     if centre.render.is_diffuse(component):
         filtered = filtered * centre.render.layers[f"{component}.albedo"]
     return filtered.astype(np.float32), described, radius
@@ -157,10 +159,11 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
             frames[s] = PreparedFrame(s, render, features, variances, gradients)
         attributes["filter.prefilter_seconds"] = f"{time.perf_counter() - started:.4f}"
         attributes["filter.features"] = ",".join(feature_names)
+        packer = WindowPacker(frames[t], len(frames) - 1, feature_names, params.k_f, params.tau)
         total = np.zeros(centre.shape + (3,), np.float64)
         for c in centre.components:
             component_started = time.perf_counter()
-            layers[c], described, radius = filter_component(c, frames, t, inputs.flows, feature_names, params)
+            layers[c], described, radius = filter_component(c, frames, t, inputs.flows, packer, params)
             total += layers[c]
             attributes[f"filter.{c}.window"] = ",".join(described)
             attributes[f"filter.{c}.radius"] = str(radius)

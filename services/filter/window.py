@@ -17,12 +17,14 @@ Pixels whose motion is invalid, occluded or leaves the image contribute nothing.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+from numba import njit, prange
 
 from services.flow.inputs import RESIDUAL, RenderFrame
-from services.flow.warp import warp_with_variance
-from services.filter.nlmeans import WindowFrame
+from services.flow.warp import bilinear, bilinear_taps, bilinear_variance, warp
+from services.filter.nlmeans import PackedWindow, group_starts, inverse_feature_norm, pack_into
 
 
 @dataclass
@@ -35,12 +37,41 @@ class PreparedFrame:
     feature_variances: dict[str, np.ndarray]
     feature_gradients: dict[str, np.ndarray]  # ‖∇f‖², shared by every component of the frame
 
+    @cached_property
+    def feature_stack(self) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+        """Every feature's channels side by side (H, W, P), their variances likewise,
+        and each feature's first channel: what each component's warp of this frame
+        reads, stacked once per frame rather than once per component."""
+        first, channel = {}, 0
+        for name, feature in self.features.items():
+            first[name] = channel
+            channel += feature.shape[-1]
+        stack = lambda arrays: (np.ascontiguousarray(np.concatenate(arrays, axis=-1), np.float32) if arrays else
+                                np.zeros(self.render.shape + (0,), np.float32))
+        return stack(list(self.features.values())), stack(list(self.feature_variances.values())), first
+
+    @cached_property
+    def constant_features(self) -> dict[str, bool]:
+        """Whether each feature has one value over the whole frame."""
+        return {name: bool(np.all(feature == feature.flat[0])) for name, feature in self.features.items()}
+
 
 @dataclass
 class Motion:
     vectors: np.ndarray  # (H, W, 2), pixels, from frame t to the neighbour
     valid: np.ndarray  # (H, W)
     source: str  # "flow" or "render"
+
+
+@dataclass
+class Neighbour:
+    """A neighbouring frame as one component's window takes it: that component's
+    signal there (value, variance; not yet warped), the frame and the motion to it."""
+
+    value: np.ndarray
+    variance: np.ndarray
+    frame: PreparedFrame
+    motion: Motion
 
 
 def _flow_motion(flow_layers: dict[str, np.ndarray] | None, component: str, key: str) -> Motion | None:
@@ -67,26 +98,124 @@ def motion_to_neighbour(component: str, centre: RenderFrame, direction: str,
     return from_render or from_flow
 
 
-def centre_frame(value: np.ndarray, variance: np.ndarray, frame: PreparedFrame, feature_names: list[str]
-                 ) -> WindowFrame:
-    """Frame t as a frame of the window: the signal to filter (a component's
-    `RenderFrame.filtered_signal`, or a variance made from it) with the frame's features."""
-    return WindowFrame(value, variance, np.ones(value.shape[:2], np.float32),
-                       {n: frame.features[n] for n in feature_names},
-                       {n: frame.feature_variances[n] for n in feature_names},
-                       {n: frame.feature_gradients[n] for n in feature_names})
+@njit(parallel=True, fastmath=False, cache=True)
+def _warp_into(values, variances, valid, features, feature_variances, value, variance, feature_stack,
+               feature_variance_stack, stack_first, group_start, motion, motion_valid, pad):
+    """One frame of a packed window (nlmeans.PackedWindow: values (C, H + 2 pad,
+    W + 2 pad), variances, valid, features (P, ...), feature_variances (F, ...)) <- a
+    neighbour's signal (value, variance (H, W, C)) and features (the stacks of
+    `PreparedFrame.feature_stack`, feature j's channels from stack_first[j]) sampled
+    at p + motion(p), the variances as Σ w² Var. One pass shares the bilinear taps of
+    every layer and writes the kernel's layout straight away; a pad pixel is the
+    warp at the nearest pixel of the image, as the edge replicated."""
+    height, width, channels = value.shape
+    groups = group_start.shape[0] - 1
+    zero = np.float32(0.0)
+    for yp in prange(height + 2 * pad):
+        y = min(max(yp - pad, 0), height - 1)
+        for xp in range(width + 2 * pad):
+            x = min(max(xp - pad, 0), width - 1)
+            y0, y1, x0, x1, w00, w01, w10, w11, inside = bilinear_taps(motion, y, x, height, width)
+            for c in range(channels):
+                values[c, yp, xp] = bilinear(value, c, y0, y1, x0, x1, w00, w01, w10, w11)
+                variances[c, yp, xp] = max(bilinear_variance(variance, c, y0, y1, x0, x1, w00, w01, w10, w11), zero)
+            for j in range(groups):
+                total = zero
+                for k in range(group_start[j + 1] - group_start[j]):
+                    source = stack_first[j] + k
+                    features[group_start[j] + k, yp, xp] = bilinear(feature_stack, source, y0, y1, x0, x1,
+                                                                    w00, w01, w10, w11)
+                    total += max(bilinear_variance(feature_variance_stack, source, y0, y1, x0, x1,
+                                                   w00, w01, w10, w11), zero)
+                feature_variances[j, yp, xp] = total
+            in_image = pad <= yp < pad + height and pad <= xp < pad + width
+            valid[yp, xp] = np.float32(1.0) if in_image and inside and motion_valid[y, x] > 0 else zero
 
 
-def warped_frame(value: np.ndarray, variance: np.ndarray, neighbour: PreparedFrame, motion: Motion,
-                 feature_names: list[str]) -> WindowFrame:
-    """The neighbour as seen from frame t: its signal (value, variance) and every
-    feature layer sampled at p + motion(p). Each layer is warped on its own: stacking them into one array first, to share the
-    bilinear taps, copied more than the taps cost (12 stacks of 11 channels took 0.8 s
-    of a 1280x720 frame's filter)."""
-    warped_value, warped_variance, inside = warp_with_variance(value, variance, motion.vectors)
-    features, feature_variances = {}, {}
-    for n in feature_names:
-        features[n], feature_variances[n], _ = warp_with_variance(neighbour.features[n], neighbour.feature_variances[n],
-                                                                  motion.vectors)
-    valid = ((motion.valid > 0) & inside).astype(np.float32)
-    return WindowFrame(warped_value, warped_variance, valid, features, feature_variances)
+class WindowPacker:
+    """The windows of frame t's components, packed for the kernel (nlmeans.PackedWindow)
+    into buffers they share: window[0] holds the centres with valid 0, window[1] frame
+    t's candidates, then the neighbours warped to t. What is the same for every
+    component is packed once, when the buffers are made: frame t's features, their
+    variances and inverse norms, in windows 0 and 1, and their valid planes. A
+    component then packs its signal and warps its neighbours into the rest, over the
+    previous component's; a window lives until the next `pack`."""
+
+    def __init__(self, centre: PreparedFrame, neighbour_frames: int, feature_names: list[str], k_f: float,
+                 tau: float):
+        self.centre = centre
+        self.slots = 2 + neighbour_frames
+        self.feature_names = feature_names
+        self.k_f, self.tau = k_f, tau
+        self._key: tuple | None = None
+        self._buffers: PackedWindow | None = None
+
+    def compared_features(self, neighbours: list[Neighbour]) -> list[str]:
+        """The features the window compares: a feature with one value over the whole
+        window has Φ_j² ≤ 0 everywhere, which never raises max(max(0, d_c²), Φ²), so
+        leaving it out changes no weight. Frame t decides for most; a feature constant
+        there is warped from each neighbour to see whether it stays so."""
+        def constant_in(name: str, neighbour: Neighbour) -> bool:
+            warped, _ = warp(neighbour.frame.features[name], neighbour.motion.vectors)
+            return bool(np.all(warped == self.centre.features[name].flat[0]))
+        return [n for n in self.feature_names
+                if not (self.centre.constant_features[n] and all(constant_in(n, nb) for nb in neighbours))]
+
+    def _buffers_for(self, channels: int, names: list[str], pad: int) -> PackedWindow:
+        key = (channels, tuple(names), pad)
+        if key == self._key:
+            return self._buffers
+        self._buffers = None  # the old buffers go before the new ones are made
+        centre = self.centre
+        height, width = centre.render.shape
+        padded = (height + 2 * pad, width + 2 * pad)
+        values = np.empty((self.slots, channels) + padded, np.float32)
+        variances = np.empty_like(values)
+        valid = np.zeros((self.slots,) + padded, np.float32)
+        valid[1, pad:pad + height, pad:pad + width] = 1.0
+        sizes = [centre.features[n].shape[-1] for n in names]
+        group_start = group_starts(sizes)
+        if names:
+            features = np.empty((self.slots, int(group_start[-1])) + padded, np.float32)
+            feature_variances = np.empty((self.slots, len(names)) + padded, np.float32)
+            for j, name in enumerate(names):
+                pack_into(features[0, group_start[j]:group_start[j + 1]],
+                          np.asarray(centre.features[name], np.float32), pad, False)
+                pack_into(feature_variances[0, j:j + 1], np.asarray(centre.feature_variances[name], np.float32),
+                          pad, True)
+            features[1] = features[0]
+            feature_variances[1] = feature_variances[0]
+            inv_feature_norm = np.stack([inverse_feature_norm(centre.feature_gradients[n], self.k_f, self.tau)
+                                         for n in names])
+        else:
+            features = np.zeros((self.slots, 0) + padded, np.float32)
+            feature_variances = features
+            inv_feature_norm = np.zeros((0, 1, 1), np.float32)
+        self._buffers = PackedWindow(values, variances, valid, features, feature_variances, group_start,
+                                     inv_feature_norm, height, width, pad)
+        self._key = key
+        return self._buffers
+
+    def pack(self, value: np.ndarray, centre_variance: np.ndarray, candidate_variance: np.ndarray,
+             neighbours: list[Neighbour], pad: int) -> PackedWindow:
+        """A component's window: frame t's signal with its variances as centre and as
+        candidate (both ≥ 0, `variance.py`), then each neighbour warped to t."""
+        names = self.compared_features(neighbours)
+        buffers = self._buffers_for(value.shape[-1], names, pad)
+        frames = 2 + len(neighbours)
+        pack_into(buffers.values[0], np.asarray(value, np.float32), pad, False)
+        buffers.values[1] = buffers.values[0]
+        pack_into(buffers.variances[0], np.asarray(centre_variance, np.float32), pad, False)
+        pack_into(buffers.variances[1], np.asarray(candidate_variance, np.float32), pad, False)
+        group_start = buffers.group_start
+        for slot, neighbour in enumerate(neighbours, start=2):
+            feature_stack, feature_variance_stack, first = neighbour.frame.feature_stack
+            stack_first = np.array([first[n] for n in names], np.int64)
+            _warp_into(buffers.values[slot], buffers.variances[slot], buffers.valid[slot], buffers.features[slot],
+                       buffers.feature_variances[slot], np.ascontiguousarray(neighbour.value, np.float32),
+                       np.ascontiguousarray(neighbour.variance, np.float32), feature_stack, feature_variance_stack,
+                       stack_first, group_start, np.ascontiguousarray(neighbour.motion.vectors, np.float32),
+                       np.ascontiguousarray(neighbour.motion.valid, np.float32), pad)
+        return PackedWindow(buffers.values[:frames], buffers.variances[:frames], buffers.valid[:frames],
+                            buffers.features[:frames], buffers.feature_variances[:frames], group_start,
+                            buffers.inv_feature_norm, buffers.height, buffers.width, pad)

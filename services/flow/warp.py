@@ -24,6 +24,37 @@ def _taps(position: float, size: int):
     return np.uint64(left), np.uint64(right), position - left
 
 
+@njit(inline="always", cache=True)
+def bilinear_taps(motion, y, x, height, width):
+    """The four taps of p + motion(p), p = (y, x): rows y0, y1, columns x0, x1, their
+    weights w00 (y0, x0), w01 (y0, x1), w10 (y1, x0), w11 (y1, x1), and whether the
+    target lies inside the image. Shared by every warp, the filter's included, so that
+    all of them sample a layer the same way, to the bit."""
+    target_x = x + motion[y, x, 0]
+    target_y = y + motion[y, x, 1]
+    inside = 0.0 <= target_x <= width - 1 and 0.0 <= target_y <= height - 1
+    x0, x1, wx = _taps(target_x, width)
+    y0, y1, wy = _taps(target_y, height)
+    # float32 weights, as the pixels: float64 ones made every tap a conversion
+    # (a 1280x720 single-channel warp took 21 ms on one core, 14 ms this way).
+    wx, wy = np.float32(wx), np.float32(wy)
+    one = np.float32(1.0)
+    return y0, y1, x0, x1, (one - wx) * (one - wy), wx * (one - wy), (one - wx) * wy, wx * wy, inside
+
+
+@njit(inline="always", cache=True)
+def bilinear(image, c, y0, y1, x0, x1, w00, w01, w10, w11):
+    """Channel c of image (H, W, C) interpolated with the taps of `bilinear_taps`."""
+    return w00 * image[y0, x0, c] + w01 * image[y0, x1, c] + w10 * image[y1, x0, c] + w11 * image[y1, x1, c]
+
+
+@njit(inline="always", cache=True)
+def bilinear_variance(variance, c, y0, y1, x0, x1, w00, w01, w10, w11):
+    """Σ w_i² Var_i of channel c: the variance of `bilinear` of independent pixels."""
+    return (w00 * w00 * variance[y0, x0, c] + w01 * w01 * variance[y0, x1, c]
+            + w10 * w10 * variance[y1, x0, c] + w11 * w11 * variance[y1, x1, c])
+
+
 @njit(parallel=True, fastmath=False, cache=True)
 def _warp(image, variance, motion, with_variance):
     height, width, channels = image.shape
@@ -33,26 +64,13 @@ def _warp(image, variance, motion, with_variance):
     inside = np.empty((height, width), np.bool_)
     for y in prange(height):
         for x in range(width):
-            target_x = x + motion[y, x, 0]
-            target_y = y + motion[y, x, 1]
-            inside[y, x] = 0.0 <= target_x <= width - 1 and 0.0 <= target_y <= height - 1
-            x0, x1, wx = _taps(target_x, width)
-            y0, y1, wy = _taps(target_y, height)
-            # float32 weights, as the pixels: float64 ones made every tap a conversion
-            # (a 1280x720 single-channel warp took 21 ms on one core, 14 ms this way).
-            wx, wy = np.float32(wx), np.float32(wy)
-            one = np.float32(1.0)
-            w00 = (one - wx) * (one - wy)
-            w01 = wx * (one - wy)
-            w10 = (one - wx) * wy
-            w11 = wx * wy
+            y0, y1, x0, x1, w00, w01, w10, w11, target_inside = bilinear_taps(motion, y, x, height, width)
+            inside[y, x] = target_inside
             for c in range(channels):
-                warped[y, x, c] = (w00 * image[y0, x0, c] + w01 * image[y0, x1, c]
-                                   + w10 * image[y1, x0, c] + w11 * image[y1, x1, c])
+                warped[y, x, c] = bilinear(image, c, y0, y1, x0, x1, w00, w01, w10, w11)
             if with_variance:
                 for c in range(variance_channels):
-                    warped_variance[y, x, c] = (w00 * w00 * variance[y0, x0, c] + w01 * w01 * variance[y0, x1, c]
-                                                + w10 * w10 * variance[y1, x0, c] + w11 * w11 * variance[y1, x1, c])
+                    warped_variance[y, x, c] = bilinear_variance(variance, c, y0, y1, x0, x1, w00, w01, w10, w11)
     return warped, warped_variance, inside
 
 
