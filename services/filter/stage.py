@@ -20,7 +20,7 @@ import numpy as np
 from services.flow.inputs import RenderFrame
 from services.filter.features import available_features, depth_scale, prefiltered_features
 from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, filter_packed
-from services.filter.variance import brightness_of, centre_variance, pooled_variance, without_fireflies
+from services.filter.variance import brightness_of, pooled_variance, without_fireflies
 from services.filter.window import Neighbour, PreparedFrame, WindowPacker, motion_to_neighbour
 from services.pipeline.spec import JobSpec
 from services.store.exr import read_exr, sanitize, split_timings, write_exr
@@ -97,7 +97,7 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
             neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance, brightness=brightness)
             neighbours.append(Neighbour(without_fireflies(neighbour_value, neighbour_pooled, brightness=brightness),
                                         neighbour_pooled, frame, motion))
-        window = packer.pack(value, centre_variance(variance, pooled), pooled, neighbours, radius + params.patch)
+        window = packer.pack(value, variance, pooled, neighbours, radius + params.patch)
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon)
     if centre.render.is_diffuse(component):
         filtered = filtered * centre.render.layers[f"{component}.albedo"]

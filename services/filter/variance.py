@@ -271,9 +271,10 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     return _pool_columns(rows, zero_rows, guide, spatial, _RANGE_TABLE, guide_scale)
 
 
-def centre_variance(variance: np.ndarray, pooled: np.ndarray) -> np.ndarray:
-    """What frame t's pixel p says of its own noise as the centre of a patch."""
-    return np.maximum(np.maximum(variance, 0), pooled)
+def centre_variance(variance: np.ndarray, pooled: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """What frame t's pixel p says of its own noise as the centre of a patch (into
+    `out` where given, which may be `variance` itself)."""
+    return np.maximum(np.maximum(variance, 0, out=out), pooled, out=out)
 
 
 def without_fireflies(value: np.ndarray, pooled: np.ndarray, kappa: float = NEIGHBOUR_FIREFLY_SIGMAS,

@@ -25,6 +25,7 @@ from numba import njit, prange
 from services.flow.inputs import RESIDUAL, RenderFrame
 from services.flow.warp import bilinear, bilinear_taps, bilinear_variance, warp
 from services.filter.nlmeans import PackedWindow, group_starts, inverse_feature_norm, pack_into
+from services.filter.variance import centre_variance
 
 
 @dataclass
@@ -196,17 +197,21 @@ class WindowPacker:
         self._key = key
         return self._buffers
 
-    def pack(self, value: np.ndarray, centre_variance: np.ndarray, candidate_variance: np.ndarray,
-             neighbours: list[Neighbour], pad: int) -> PackedWindow:
-        """A component's window: frame t's signal with its variances as centre and as
-        candidate (both ≥ 0, `variance.py`), then each neighbour warped to t."""
+    def pack(self, value: np.ndarray, variance: np.ndarray, pooled: np.ndarray, neighbours: list[Neighbour],
+             pad: int) -> PackedWindow:
+        """A component's window: frame t's signal (value, its own variance and its
+        pooled variance, `variance.py`) as centres and as candidates, then each
+        neighbour warped to t."""
         names = self.compared_features(neighbours)
         buffers = self._buffers_for(value.shape[-1], names, pad)
         frames = 2 + len(neighbours)
         pack_into(buffers.values[0], np.asarray(value, np.float32), pad, False)
         buffers.values[1] = buffers.values[0]
-        pack_into(buffers.variances[0], np.asarray(centre_variance, np.float32), pad, False)
-        pack_into(buffers.variances[1], np.asarray(candidate_variance, np.float32), pad, False)
+        # The centres' variance made in place from the packed planes (the pad is copies
+        # of pixels, so it is the same), not in a new (H, W, C) array packed afterwards.
+        pack_into(buffers.variances[0], np.asarray(variance, np.float32), pad, False)
+        pack_into(buffers.variances[1], np.asarray(pooled, np.float32), pad, False)  # ≥ 0 already
+        centre_variance(buffers.variances[0], buffers.variances[1], out=buffers.variances[0])
         group_start = buffers.group_start
         for slot, neighbour in enumerate(neighbours, start=2):
             feature_stack, feature_variance_stack, first = neighbour.frame.feature_stack

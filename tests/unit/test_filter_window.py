@@ -23,7 +23,9 @@ K_F, TAU = 0.6, 0.001
 def render_of(rng, t, component_scale=1.0):
     """A render of one component, `light`."""
     light = (component_scale * rng.uniform(0.1, 2.0, SHAPE + (3,))).astype(np.float32)
-    layers = {"light": light, "light.var": rng.uniform(0, 0.05, SHAPE + (3,)).astype(np.float32), "color": light}
+    variance = rng.uniform(0, 0.05, SHAPE + (3,)).astype(np.float32)
+    variance.flat[::7], variance.flat[3::11], variance.flat[5::13] = 0.0, -0.0, -1e-3  # as a render may give them
+    layers = {"light": light, "light.var": variance, "color": light}
     return RenderFrame.from_layers(layers, {"components": "light", "frame": str(t)})
 
 
@@ -103,7 +105,7 @@ def test_packed_windows_are_the_window_frames_packed_for_every_component_in_turn
         centre.render = render_of(rng, 1)  # another component, the same features
         value, variance, pooled = signal(centre)
         neighbours = [neighbour_of(rng, frame) for frame in frames[:count]]
-        packed = packer.pack(value, centre_variance(variance, pooled), pooled, neighbours, pad)
+        packed = packer.pack(value, variance, pooled, neighbours, pad)
         expected = pack_window(reference_window(centre, value, variance, pooled, neighbours), pad, K_F, TAU, NAMES)
         assert_packed_alike(packed, expected)
         assert packed.values.shape[0] == 2 + count
@@ -125,7 +127,7 @@ def test_a_feature_constant_in_frame_t_is_compared_only_where_a_neighbour_breaks
     packer = WindowPacker(centre, 2, NAMES, K_F, TAU)
     assert packer.compared_features(neighbours) == (NAMES if broken else NAMES[:3])
     value, variance, pooled = signal(centre)
-    packed = packer.pack(value, centre_variance(variance, pooled), pooled, neighbours, 8)
+    packed = packer.pack(value, variance, pooled, neighbours, 8)
     expected = pack_window(reference_window(centre, value, variance, pooled, neighbours), 8, K_F, TAU, NAMES)
     assert_packed_alike(packed, expected)
 
