@@ -33,7 +33,10 @@ skipped for it; both give the same result, bit for bit, as filtering.
 from __future__ import annotations
 
 import numpy as np
+from llvmlite import ir
 from numba import njit, prange
+from numba.core import types
+from numba.extending import intrinsic
 
 # Δ² and Φ² above this are "no resemblance at all"; the cap keeps inf and NaN (from
 # absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
@@ -53,15 +56,23 @@ _INV_LN2 = np.float32(1.4426950408889634)
 _EXP_LIMIT = np.float32(87.0)  # exp(−87) ≈ 1.6e-38, the smallest normal float32
 
 
+@intrinsic
+def _float32_from_bits(typingctx, bits):
+    """The int32 `bits` read as a float32: a bit cast, which LLVM vectorises (a view of
+    an int32 array as float32, the alternative, costs a store and a load per pixel)."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+    return types.float32(types.int32), codegen
+
+
 @njit(inline="always", fastmath=False, cache=True, error_model="numpy")
-def exp_neg_parts(d):
-    """exp(−d) for d ≥ 0 as (mantissa part, int32 bits of the float 2^−k): their
-    product, once the bits are read as a float32, is exp(−d) to float32 precision
-    (~4e-7 relative). Numba has no vector exp without SVML, and a scalar exp per pixel
-    and offset was most of the filter's time; this vectorises. Range reduction
-    d = k ln 2 + r, r in [0, ln 2); exp(−r) by its Taylor series to r⁸ (error
-    < 1.5e-7); 2^−k written straight into a float's exponent bits. Callers give 0
-    for d ≥ 87 (below the smallest normal float32)."""
+def exp_neg(d):
+    """exp(−d) for d ≥ 0 to float32 precision (~4e-7 relative), 0 for d ≥ 87 (below
+    the smallest normal float32). Numba has no vector exp without SVML, and a scalar
+    exp per pixel and offset was most of the filter's time; this vectorises. Range
+    reduction d = k ln 2 + r, r in [0, ln 2); exp(−r) by its Taylor series to r⁸
+    (error < 1.5e-7); 2^−k written straight into a float's exponent bits."""
+    limited = d < _EXP_LIMIT
     d = min(max(d, np.float32(0.0)), _EXP_LIMIT)
     k = np.floor(d * _INV_LN2)
     r = -((d - k * _LN2_HI) - k * _LN2_LO)
@@ -74,7 +85,7 @@ def exp_neg_parts(d):
     p = p * r + np.float32(0.5)
     p = p * r + np.float32(1.0)
     p = p * r + np.float32(1.0)
-    return p, (np.int32(127) - np.int32(k)) << np.int32(23)
+    return p * _float32_from_bits((np.int32(127) - np.int32(k)) << np.int32(23)) if limited else np.float32(0.0)
 
 
 @njit(inline="always", fastmath=False, cache=True, error_model="numpy")
@@ -208,8 +219,6 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
         denominator = np.zeros(pixel_count, np.float32)
         distance = np.empty(pixel_count, np.float32)
         w = np.empty(pixel_count, np.float32)
-        exponent_bits = np.empty(pixel_count, np.int32)
-        scale = exponent_bits.view(np.float32)  # 2^−k of exp_neg_parts
         for s in range(frames):
             q_valid = _tile_planes(valid[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
             if not np.any(q_valid):
@@ -287,6 +296,7 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                     v2_p, v2_q = p_feature_variances[2, p0:p0 + n], q_feature_variances[2, q0:q0 + n]
                     v3_p, v3_q = p_feature_variances[3, p0:p0 + n], q_feature_variances[3, q0:q0 + n]
                     norm_0, norm_1, norm_2, norm_3 = norms[0, 0:n], norms[1, 0:n], norms[2, 0:n], norms[3, 0:n]
+                    contributes = q_valid[q0:q0 + n]
                     for i in range(n):
                         da, db, dc = a_p[i] - a_q[i], b_p[i] - b_q[i], c_p[i] - c_q[i]
                         phi2_0 = (da * da + db * db + dc * dc - (v0_p[i] + min(v0_p[i], v0_q[i]))) * norm_0[i]
@@ -298,12 +308,8 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                         phi2_3 = (da * da - (v3_p[i] + min(v3_p[i], v3_q[i]))) * norm_3[i]
                         phi2 = max(max(phi2_0 if phi2_0 < cap else cap, phi2_1 if phi2_1 < cap else cap),
                                    max(phi2_2 if phi2_2 < cap else cap, phi2_3 if phi2_3 < cap else cap))
-                        distance[i] = max(max(np.float32(0.0), distance[i] * patch_norm), phi2)
-                        w[i], exponent_bits[i] = exp_neg_parts(distance[i])
-                    # w = exp(−distance), 0 where the candidate may not contribute.
-                    contributes = q_valid[q0:q0 + n]
-                    for i in range(n):
-                        w[i] = w[i] * scale[i] * contributes[i] if distance[i] < _EXP_LIMIT else np.float32(0.0)
+                        # w = exp(−distance), 0 where the candidate may not contribute
+                        w[i] = exp_neg(max(max(np.float32(0.0), distance[i] * patch_norm), phi2)) * contributes[i]
                     if channels == 3 and not want_variance:  # the common case, fused
                         u_0, u_1, u_2 = q_values[0, q0:q0 + n], q_values[1, q0:q0 + n], q_values[2, q0:q0 + n]
                         acc_0, acc_1, acc_2 = numerator[0], numerator[1], numerator[2]

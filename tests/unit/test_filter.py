@@ -7,7 +7,7 @@ import pytest
 from numba import njit
 
 from services.filter import NLMeansParams, WindowFrame, filter_frame, joint_nlmeans
-from services.filter.kernel import exp_neg_parts
+from services.filter.kernel import exp_neg
 from services.filter.nlmeans import feature_gradient_norm
 from services.flow import flow_pair
 from services.flow.warp import warp, warp_with_variance
@@ -127,9 +127,7 @@ def test_output_variance_is_that_of_a_weighted_mean():
 def _exp_neg(distance):
     out = np.empty_like(distance)
     for x in range(distance.shape[0]):
-        mantissa, bits = exp_neg_parts(distance[x])
-        scale = np.array([bits], np.int32).view(np.float32)[0]
-        out[x] = mantissa * scale if distance[x] < 87 else 0.0
+        out[x] = exp_neg(distance[x])
     return out
 
 
