@@ -8,7 +8,10 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
 .PHONY: setup system-packages demo test bench clean
 
+# warm-up compiles the flow and filter kernels into numba's cache (a minute the first
+# time, seconds once cached), so that the first job, test or demo does not.
 setup: system-packages $(STAMP)
+	$(VENV)/bin/pathfarm warm-up
 
 # Dr.Jit 1.5 aborts inside Debian's LLVM 14/15, so libllvm19 is required.
 system-packages:

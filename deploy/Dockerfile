@@ -22,7 +22,7 @@ RUN missing=""; \
       && rm -rf /var/lib/apt/lists/*; \
     fi \
  && useradd --system --user-group --home-dir /var/lib/pathfarm pathfarm \
- && mkdir -p /var/lib/pathfarm/store /var/lib/pathfarm/redis \
+ && mkdir -p /var/lib/pathfarm/store /var/lib/pathfarm/redis /var/lib/pathfarm/numba-cache \
  && chown -R pathfarm:pathfarm /var/lib/pathfarm
 
 ENV VIRTUAL_ENV=/opt/venv \
@@ -30,7 +30,8 @@ ENV VIRTUAL_ENV=/opt/venv \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     HOME=/var/lib/pathfarm \
-    PATHFARM_STORE=/var/lib/pathfarm/store
+    PATHFARM_STORE=/var/lib/pathfarm/store \
+    NUMBA_CACHE_DIR=/var/lib/pathfarm/numba-cache
 RUN [ -x /opt/venv/bin/python ] || python3 -m venv /opt/venv
 
 # Dependencies from pyproject.toml alone, before any source is copied, so that editing
@@ -48,5 +49,9 @@ COPY . /src
 RUN pip install --no-cache-dir --no-deps --no-build-isolation /src && rm -rf /src/build /src/*.egg-info
 USER pathfarm
 WORKDIR /var/lib/pathfarm
+# The flow and filter kernels compiled into numba's cache now, so that no worker's first
+# job spends a minute compiling them. numba keys its cache by the CPU: on a host of
+# another CPU the first job compiles them into the same (writable) folder instead.
+RUN pathfarm warm-up
 EXPOSE 8000
 CMD ["pathfarm", "serve", "--host", "0.0.0.0", "--port", "8000"]

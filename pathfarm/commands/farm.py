@@ -1,5 +1,6 @@
-"""Farm commands: `run` and `demo` (a whole job, in-process or on the farm), `serve`
-(the API), `worker` (a Celery worker), `submit` (REST client), `bench farm`."""
+"""Farm commands: `run` and `demo` (a whole job, in-process or on the farm), `warm-up`
+(the kernels compiled ahead of a worker's first job), `serve` (the API), `worker` (a
+Celery worker), `submit` (REST client), `bench farm`."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -218,6 +219,17 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         spec = job_spec_from_options(DEMO_SCENE, None, DEMO_FRAMES, DEMO_SPP, *DEMO_RESOLUTION, "nlmeans")
         typer.echo(f"{DEMO_SCENE}, frames {DEMO_FRAMES}, {DEMO_RESOLUTION[0]}x{DEMO_RESOLUTION[1]}, {DEMO_SPP} spp -> {out}")
         run_pipeline(DEMO_SCENE, spec, out)
+
+    @app.command("warm-up")
+    def warm_up():
+        """Compile the flow and filter kernels into numba's cache (NUMBA_CACHE_DIR where
+        set), so that a new worker's first job does not spend a minute compiling them."""
+        from services.pipeline.warmup import compile_kernels
+
+        cache = compile_kernels()
+        typer.echo(f"{len(cache.compiled)} kernels compiled, {len(cache.loaded)} read from numba's cache")
+        for name in cache.compiled:
+            typer.echo(f"compiled: {name}")
 
     @app.command()
     def serve(host: str = typer.Option("127.0.0.1", "--host"), port: int = typer.Option(8000, "--port"),

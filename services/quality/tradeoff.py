@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 
 from services.pipeline.spec import FilterSpec, JobSpec
+from services.pipeline.warmup import run_stages_on_tiny_job
 from services.quality.metrics import equal_error_spp, rel_mse, temporal_error
 from services.quality.peers import oidn_denoise
 from services.quality.tables import BenchmarkOutput, write_benchmark
@@ -247,21 +248,8 @@ def _temporal_verdict(results: list[SppResult]) -> list[str]:
 def warm_up(root: Path) -> None:
     """Run flow, filter (temporal and spatial) and OIDN once on a tiny synthetic job,
     so that no timing of the first spp pays for compiling or loading kernels."""
-    from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
-    from services.flow.stage import flow_pair
-    from services.quality.synthetic import SyntheticScene
-    from services.store.exr import write_exr
-
     layout = JobLayout(root / "warm-up")
-    scene = SyntheticScene(16, 16)
-    for t in range(3):
-        write_exr(layout.render(t), *scene.noisy(t, 4))
-    spec = JobSpec(frames="0:3", spp=4)
-    for t in range(2):
-        flow_pair(layout, t)
-    filter_frame(layout, spec, 1)
-    spatial = spec.model_copy(update={"filter": FilterSpec(temporal=False)})
-    filter_inputs(read_filter_inputs(layout, spatial, 1), spatial)
+    run_stages_on_tiny_job(layout.root)
     noisy = read_exr(layout.render(1))[0]
     oidn_denoise(noisy["color"], noisy["albedo"], noisy["normal"])
     oidn_denoise(noisy["color"])

@@ -10,6 +10,7 @@ where no Docker engine answers."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import uuid
@@ -166,6 +167,15 @@ def test_up_waits_for_healthy_services(farm):
     aof = subprocess.run(["docker", "exec", redis_container, "redis-cli", "config", "get", "appendonly"],
                          capture_output=True, text=True, check=True).stdout.split()
     assert aof == ["appendonly", "yes"]
+
+
+def test_workers_find_their_kernels_compiled_in_the_image(farm):
+    worker = farm.containers("worker")[0]
+    warm_up = subprocess.run(["docker", "exec", worker, "pathfarm", "warm-up"], capture_output=True, text=True,
+                             timeout=300)
+    assert warm_up.returncode == 0, warm_up.stderr[-4000:]
+    compiled, loaded = re.match(r"(\d+) kernels compiled, (\d+) read from numba's cache", warm_up.stdout).groups()
+    assert (int(compiled), int(loaded) > 0) == (0, True), warm_up.stdout
 
 
 def test_flower_comes_up_behind_its_profile(farm):
