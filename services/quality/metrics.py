@@ -2,6 +2,7 @@
 harness").
 
     relMSE(x, ref) = mean((x − ref)² / (ref² + 1e-2))          over pixels and channels
+    component share = mean((x_c − ref_c)² / (ref² + 1e-2))     ref the colour's reference
     temporal error = relMSE(x_{t+1} − x_t, ref_{t+1} − ref_t)   pooled over the frame pairs
 
 The temporal error is what flicker is: a filter whose frames each look fine but
@@ -35,6 +36,16 @@ def _checked(x: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def rel_mse(x: np.ndarray, reference: np.ndarray) -> float:
     x, reference = _checked(x, reference)
     return float(np.mean((x - reference) ** 2 / (reference ** 2 + REL_MSE_EPSILON)))
+
+
+def component_rel_mse(x: np.ndarray, reference: np.ndarray, color_reference: np.ndarray) -> float:
+    """A component's error in the units of the colour's relMSE (its squared error over
+    the colour reference's square): the components' shares add up to the colour's
+    relMSE but for the cross terms of their errors, so they say which component the
+    colour's error comes from."""
+    x, reference = _checked(x, reference)
+    _, color_reference = _checked(x, color_reference)
+    return float(np.mean((x - reference) ** 2 / (color_reference ** 2 + REL_MSE_EPSILON)))
 
 
 def temporal_error(frames: Sequence[np.ndarray], references: Sequence[np.ndarray]) -> float:

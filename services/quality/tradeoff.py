@@ -24,9 +24,9 @@ import numpy as np
 
 from services.pipeline.spec import FilterSpec, JobSpec
 from services.pipeline.warmup import run_stages_on_tiny_job
-from services.quality.metrics import equal_error_spp, rel_mse, temporal_error
+from services.quality.metrics import component_rel_mse, equal_error_spp, rel_mse, temporal_error
 from services.quality.peers import oidn_denoise
-from services.quality.tables import BenchmarkOutput, write_benchmark
+from services.quality.tables import BenchmarkOutput, markdown_table, write_benchmark
 from services.store.exr import read_exr
 from services.store.layout import JobLayout
 
@@ -71,6 +71,8 @@ class SppResult:
     temporal: dict[str, float] = field(default_factory=dict)
     equal_error_spp: dict[str, float] = field(default_factory=dict)
     equal_error_extrapolated: dict[str, bool] = field(default_factory=dict)
+    # component -> {"noisy": share, "nlmeans": share} (metrics.component_rel_mse)
+    components: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def seconds_per_frame(self, method: str) -> float:
         return self.render_s + {"noisy": 0.0, "nlmeans": self.flow_s + self.filter_s,
@@ -96,11 +98,12 @@ def _render_all(job, progress) -> float:
     return (time.perf_counter() - started) / len(job.spec.frame_range)
 
 
-def render_reference(root: Path, config: TradeoffConfig, progress) -> list[np.ndarray]:
-    """The reference colour of every frame: the spp-weighted mean of passes rendered
-    with their own seeds. Passes already on disk (an earlier run) are reused."""
+def render_reference(root: Path, config: TradeoffConfig, progress) -> list[dict[str, np.ndarray]]:
+    """The reference of every frame, its colour and each component (name -> (H, W,
+    3)): the spp-weighted mean of passes rendered with their own seeds. Passes already
+    on disk (an earlier run) are reused."""
     remaining, index = config.reference_spp, 0
-    total = [np.zeros((config.height, config.width, 3), np.float64) for _ in range(config.frames)]
+    total: list[dict[str, np.ndarray]] = [{} for _ in range(config.frames)]
     while remaining > 0:
         spp = min(config.pass_spp, remaining)
         job = _job(root, f"reference-{index:03d}", config, spp)
@@ -109,15 +112,21 @@ def render_reference(root: Path, config: TradeoffConfig, progress) -> list[np.nd
                 from services.render.stage import render_frame
 
                 render_frame(job.layout, job.spec, t)
-            total[t - job.spec.frame_range.start] += spp * read_exr(job.layout.render(t))[0]["color"]
+            layers, attributes = read_exr(job.layout.render(t))
+            frame = total[t - job.spec.frame_range.start]
+            for name in ["color", *attributes["components"].split(",")]:
+                frame[name] = frame.get(name, 0.0) + spp * layers[name].astype(np.float64)
         progress(f"reference pass {index}: {spp} spp ({config.reference_spp - remaining + spp}/{config.reference_spp})")
         remaining -= spp
         index += 1
-    return [(frame / config.reference_spp).astype(np.float32) for frame in total]
+    return [{name: (layer / config.reference_spp).astype(np.float32) for name, layer in frame.items()}
+            for frame in total]
 
 
-def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[np.ndarray], progress) -> SppResult:
-    """Render, flow and filter one spp; time every stage; score every method."""
+def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[dict[str, np.ndarray]],
+                progress) -> SppResult:
+    """Render, flow and filter one spp; time every stage; score every method, and the
+    noisy and filtered components against the reference's."""
     from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
     from services.flow.stage import flow_pair
 
@@ -133,17 +142,23 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[np
     outputs: dict[str, list[np.ndarray]] = {m: [] for m in METHODS}
     spatial_spec = job.spec.model_copy(update={"filter": FilterSpec(temporal=False)})
     timings = {"filter_s": 0.0, "spatial_s": 0.0, "oidn_s": 0.0, "oidn_aux_s": 0.0}
-    for t in frames:
+    shares: dict[str, dict[str, list[float]]] = {}
+    for t, frame_reference in zip(frames, reference):
         started = time.perf_counter()
         filter_frame(layout, job.spec, t)
         timings["filter_s"] += time.perf_counter() - started
-        outputs["nlmeans"].append(read_exr(layout.filtered(t))[0]["color"])
+        filtered = read_exr(layout.filtered(t))[0]
+        outputs["nlmeans"].append(filtered["color"])
         started = time.perf_counter()
         spatial_layers, _ = filter_inputs(read_filter_inputs(layout, spatial_spec, t), spatial_spec)
         timings["spatial_s"] += time.perf_counter() - started
         outputs["nlmeans_spatial"].append(spatial_layers["color"])
         noisy = read_exr(layout.render(t))[0]
         outputs["noisy"].append(noisy["color"])
+        for component in frame_reference.keys() - {"color"}:
+            for method, layers in (("noisy", noisy), ("nlmeans", filtered)):
+                shares.setdefault(component, {}).setdefault(method, []).append(component_rel_mse(
+                    layers[component], frame_reference[component], frame_reference["color"]))
         started = time.perf_counter()
         outputs["oidn"].append(oidn_denoise(noisy["color"]))
         timings["oidn_s"] += time.perf_counter() - started
@@ -153,9 +168,11 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[np
         progress(f"spp {spp}: filtered frame {t}")
     for name, seconds in timings.items():
         setattr(result, name, seconds / len(frames))
+    colour_reference = [frame["color"] for frame in reference]
     for method, images in outputs.items():
-        result.relmse[method] = float(np.mean([rel_mse(x, r) for x, r in zip(images, reference)]))
-        result.temporal[method] = temporal_error(images, reference)
+        result.relmse[method] = float(np.mean([rel_mse(x, r) for x, r in zip(images, colour_reference)]))
+        result.temporal[method] = temporal_error(images, colour_reference)
+    result.components = {c: {m: float(np.mean(v)) for m, v in by_method.items()} for c, by_method in sorted(shares.items())}
     return result
 
 
@@ -211,6 +228,11 @@ def _row(r: SppResult) -> dict:
         "temporal nlmeans": r.temporal["nlmeans"], "temporal oidn_aux": r.temporal["oidn_aux"],
         "temporal oidn": r.temporal["oidn"],
     }
+
+
+def _component_rows(results: list[SppResult]) -> list[dict]:
+    return [{"spp": r.spp, **{c: f"{e['noisy']:.2e} -> {e['nlmeans']:.2e} ({e['noisy'] / max(e['nlmeans'], 1e-30):.1f}x)"
+                              for c, e in r.components.items()}} for r in results]
 
 
 def _verdicts(results: list[SppResult], reference_floor: float) -> list[str]:
@@ -274,7 +296,10 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
         f"{reference_floor:.2g}. relMSE is the mean over the frames; the temporal error is the relMSE of "
         "frame-to-frame differences; eq_spp_x is the equal-error spp over the spp used. Times are seconds per "
         "frame (flow: the pairs' total over the frames).",
-        "", *_verdicts(results, reference_floor), "", "Plots: " + ", ".join(p.name for p in plots)])
+        "", *_verdicts(results, reference_floor), "", "Plots: " + ", ".join(p.name for p in plots),
+        "", "Where the error is, by component: each component's share of the colour's relMSE (its squared error "
+        "over the colour reference's square, metrics.component_rel_mse), noisy -> filtered, and how much the "
+        "filter takes off it.", "", markdown_table(_component_rows(results))])
     payload = {"config": {**asdict(config), "reference_spp": config.reference_spp},
                "reference_relmse_estimate": reference_floor,
                "results": [asdict(r) for r in results], "plots": [p.name for p in plots],

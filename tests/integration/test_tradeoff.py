@@ -32,6 +32,15 @@ def test_tradeoff_on_a_tiny_cornell_glass(tmp_path):
         assert r["relmse"]["nlmeans"] < r["relmse"]["noisy"], r["spp"]
         assert r["temporal"]["nlmeans"] < r["temporal"]["noisy"], r["spp"]
     assert results[0]["relmse"]["noisy"] > results[-1]["relmse"]["noisy"]
+    # Each component's share of the colour's error, against the reference's components.
+    for r in results:
+        assert set(r["components"]) == {"diffuse_direct", "diffuse_indirect", "reflection", "transmission",
+                                        "emission", "residual"}
+        for shares in r["components"].values():
+            assert set(shares) == {"noisy", "nlmeans"} and all(math.isfinite(v) and v >= 0 for v in shares.values())
+        assert r["components"]["diffuse_indirect"]["nlmeans"] < r["components"]["diffuse_indirect"]["noisy"]
+    by_component = result.markdown[result.markdown.index("Where the error is, by component"):]
+    assert "| spp | diffuse_direct |" in by_component
     assert "| spp |" in result.markdown and "equal-error" in result.markdown
     for name in data["plots"]:
         image = read_png(tmp_path / name)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.quality.metrics import equal_error_spp, rel_mse, temporal_error
+from services.quality.metrics import component_rel_mse, equal_error_spp, rel_mse, temporal_error
 
 
 def test_rel_mse_by_hand():
@@ -13,6 +13,19 @@ def test_rel_mse_by_hand():
     expected = np.mean([0.01 / 0.01, 0.01 / 1.01, 0.0, 0.01 / 0.02])
     assert rel_mse(x, reference) == pytest.approx(expected, rel=1e-12)
     assert rel_mse(reference, reference) == 0.0
+
+
+def test_component_shares_add_up_to_the_colour_error_where_their_errors_do_not_overlap():
+    rng = np.random.default_rng(1)
+    first, second = rng.uniform(0, 1, (2, 6, 6, 3))
+    color = first + second
+    first_error, second_error = np.zeros_like(color), np.zeros_like(color)
+    first_error[:3], second_error[3:] = 0.2, -0.1
+    shares = [component_rel_mse(first + first_error, first, color),
+              component_rel_mse(second + second_error, second, color)]
+    assert sum(shares) == pytest.approx(rel_mse(color + first_error + second_error, color), rel=1e-12)
+    with pytest.raises(ValueError, match="differ in shape"):
+        component_rel_mse(first, first, color[:3])
 
 
 def test_rel_mse_is_relative():
