@@ -4,11 +4,11 @@ PATHFARM_TOKENS. A token sees and acts on its owner's jobs only."""
 from __future__ import annotations
 
 import hmac
-from collections import OrderedDict
 
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import APIKeyCookie, HTTPAuthorizationCredentials, HTTPBearer
 
+from api.cache import BoundedCache
 from services.pipeline.jobs import Job, find_job
 from services.settings import get_settings
 
@@ -54,7 +54,7 @@ async def current_owner(
     return owner
 
 
-_jobs: OrderedDict[str, Job] = OrderedDict()
+_jobs: BoundedCache[str, Job] = BoundedCache(CACHED_JOBS)
 
 
 def find_job_cached(job_id: str) -> Job | None:
@@ -63,12 +63,10 @@ def find_job_cached(job_id: str) -> Job | None:
     job = _jobs.get(job_id)
     if job is not None and job.layout.meta.exists():
         return job
-    _jobs.pop(job_id, None)
+    _jobs.pop(job_id)
     job = find_job(job_id)
     if job is not None:
-        _jobs[job_id] = job
-        while len(_jobs) > CACHED_JOBS:
-            _jobs.popitem(last=False)
+        _jobs.put(job_id, job)
     return job
 
 

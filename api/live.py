@@ -5,10 +5,9 @@ status builds. The version is read with an asyncio Redis client: a slow or absen
 Redis delays that request, not the event loop."""
 from __future__ import annotations
 
-from collections import OrderedDict
-
 import redis.asyncio
 
+from api.cache import BoundedCache
 from workers.celery_app import redis_url
 from workers.ledger import job_key
 
@@ -18,7 +17,7 @@ CACHED_JOBS = 1024
 class LiveStatus:
     def __init__(self):
         self._client: redis.asyncio.Redis | None = None
-        self._bodies: OrderedDict[str, tuple[str, bytes]] = OrderedDict()
+        self._bodies: BoundedCache[str, tuple[str, bytes]] = BoundedCache(CACHED_JOBS)
 
     @property
     def client(self) -> redis.asyncio.Redis:
@@ -34,7 +33,6 @@ class LiveStatus:
         entry = self._bodies.get(job_id)
         if version is None or entry is None or entry[0] != version:
             return None
-        self._bodies.move_to_end(job_id)
         return entry[1]
 
     def remember(self, job_id: str, version: str | None, body: bytes) -> None:
@@ -42,13 +40,10 @@ class LiveStatus:
         version is at least that new; the next change replaces it)."""
         if version is None:
             return  # rebuilt from files: Redis may pick the job up any moment
-        self._bodies[job_id] = (version, body)
-        self._bodies.move_to_end(job_id)
-        while len(self._bodies) > CACHED_JOBS:
-            self._bodies.popitem(last=False)
+        self._bodies.put(job_id, (version, body))
 
     def forget(self, job_id: str) -> None:
-        self._bodies.pop(job_id, None)
+        self._bodies.pop(job_id)
 
     async def close(self) -> None:
         if self._client is not None:
