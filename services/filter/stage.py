@@ -6,7 +6,8 @@ patch distance can average a lot) and multiplied by the albedo of frame t
 afterwards, so texture detail is never blurred. Writes `filtered/TTTT.exr` (`color`
 and each filtered component under its own name), `preview/TTTT.png` and the noisy
 input's `preview/TTTT-noisy.png`. Statistics (non-finite inputs replaced, the
-window and the timings) go into the EXR attributes under `filter.`.
+window) go into the EXR attributes under `filter.`; the timings go to the task log
+only, so that the same inputs give the same bytes.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, filter
 from services.filter.variance import brightness_of, pooled_variance, without_fireflies
 from services.filter.window import Neighbour, PreparedFrame, WindowPacker, motion_to_neighbour
 from services.pipeline.spec import JobSpec
-from services.store.exr import read_exr, sanitize, split_timings, write_exr
+from services.store.exr import read_exr, sanitize, write_exr
 from services.store.layout import JobLayout
 from services.store.png import write_png
 
@@ -137,9 +138,11 @@ def read_filter_inputs(layout: JobLayout, spec: JobSpec, t: int) -> FilterInputs
 
 
 def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = NLMeansParams()
-                  ) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """The filtered frame: (`color` and each component, attributes)."""
+                  ) -> tuple[dict[str, np.ndarray], dict[str, str], dict[str, float]]:
+    """The filtered frame: (`color` and each component, attributes, seconds by part:
+    `read`, `prefilter`, each component, `filter` in all)."""
     started = time.perf_counter()
+    seconds = {"read": inputs.read_seconds}
     t, renders, centre = inputs.t, inputs.renders, inputs.renders[inputs.t]
     attributes = {"frame": str(t), "spp": centre.attributes.get("spp", ""),
                   "components": ",".join(centre.components),
@@ -157,7 +160,7 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
             features, variances = prefiltered_features(render.layers, feature_names, params, scale)
             gradients = {n: feature_gradient_norm(features[n]) for n in feature_names} if s == t else {}
             frames[s] = PreparedFrame(s, render, features, variances, gradients)
-        attributes["filter.prefilter_seconds"] = f"{time.perf_counter() - started:.4f}"
+        seconds["prefilter"] = time.perf_counter() - started
         attributes["filter.features"] = ",".join(feature_names)
         packer = WindowPacker(frames[t], len(frames) - 1, feature_names, params.k_f, params.tau)
         total = np.zeros(centre.shape + (3,), np.float64)
@@ -167,23 +170,21 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
             total += layers[c]
             attributes[f"filter.{c}.window"] = ",".join(described)
             attributes[f"filter.{c}.radius"] = str(radius)
-            attributes[f"filter.{c}.seconds"] = f"{time.perf_counter() - component_started:.4f}"
+            seconds[c] = time.perf_counter() - component_started
         layers["color"] = total.astype(np.float32)
     attributes["filter.nonfinite_inputs"] = str(inputs.nonfinite)
-    attributes["filter.read_seconds"] = f"{inputs.read_seconds:.4f}"
-    attributes["filter.seconds"] = f"{time.perf_counter() - started:.4f}"
-    return layers, attributes
+    seconds["filter"] = time.perf_counter() - started
+    return layers, attributes, seconds
 
 
 def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams = NLMeansParams()) -> Path:
     """Filter frame t of the job; returns the path of `filtered/TTTT.exr`."""
     inputs = read_filter_inputs(layout, spec, t)
-    layers, attributes = filter_inputs(inputs, spec, params)
+    layers, attributes, seconds = filter_inputs(inputs, spec, params)
     out = layout.filtered(t)
     color = layers.pop("color")
-    stored, timings = split_timings(attributes)
-    log.info("filter %d: %s", t, ", ".join(f"{k} {v} s" for k, v in timings.items()))
-    write_exr(out, {"color": color, **layers}, stored)
+    log.info("filter %d: %s", t, ", ".join(f"{part} {s:.4f} s" for part, s in seconds.items()))
+    write_exr(out, {"color": color, **layers}, attributes)
     write_png(layout.preview(t), color)
     write_png(layout.noisy_preview(t), inputs.renders[t].layers["color"])
     return out

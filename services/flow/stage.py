@@ -15,7 +15,7 @@ from pathlib import Path
 
 from services.flow.estimate import CAUSTIC_SMOOTHNESS, FlowParams, flow_between
 from services.flow.inputs import RenderFrame
-from services.store.exr import split_timings, write_exr
+from services.store.exr import write_exr
 from services.store.layout import JobLayout
 
 log = logging.getLogger(__name__)
@@ -34,8 +34,8 @@ def smoothness_for(component: str, frame: RenderFrame, params: FlowParams) -> fl
 
 
 def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams = FlowParams()
-                ) -> tuple[dict, dict[str, str]]:
-    """The flow layers and attributes between two render frames."""
+                ) -> tuple[dict, dict[str, str], float]:
+    """The flow layers and attributes between two render frames, and the seconds it took."""
     if frame_t.shape != frame_t1.shape:
         raise ValueError(f"frames {frame_t.path} and {frame_t1.path} differ in size: {frame_t.shape} vs {frame_t1.shape}")
     if frame_t.components != frame_t1.components:
@@ -65,18 +65,17 @@ def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams 
         attributes[f"flow.{c}.presmooth_sigma"] = f"{result.presmooth_sigma:.3f}"
         attributes[f"flow.{c}.fwd_valid_fraction"] = f"{float(result.forward_valid.mean()):.4f}"
     attributes["flowed_components"] = ",".join(flowed)
-    attributes["flow_seconds"] = f"{time.perf_counter() - started:.4f}"
-    return layers, attributes
+    return layers, attributes, time.perf_counter() - started
 
 
 def flow_pair(layout: JobLayout, t: int, params: FlowParams = FlowParams()) -> Path:
     """Read render t and t+1, write flow/TTTT.exr; returns its path."""
     frame_t = RenderFrame.read(layout.render(t))
     frame_t1 = RenderFrame.read(layout.render(t + 1))
-    layers, attributes = flow_frames(frame_t, frame_t1, params)
+    layers, attributes, seconds = flow_frames(frame_t, frame_t1, params)
     attributes.update({"frame": str(t), "frame_next": str(t + 1)})
-    stored, timings = split_timings(attributes)
-    log.info("flow %d -> %d: %s", t, t + 1, ", ".join(f"{k} {v} s" for k, v in timings.items()))
+    # the time goes to the task log, not into the file: the same inputs give the same bytes
+    log.info("flow %d -> %d: %.4f s", t, t + 1, seconds)
     out = layout.flow(t)
-    write_exr(out, layers, stored)
+    write_exr(out, layers, attributes)
     return out

@@ -159,16 +159,15 @@ def _scene_rows(scene: str, job: tuple[JobLayout, JobSpec, float], params: NLMea
     width, height = spec.resolution
     stage_timing, _ = timed(lambda: filter_frame(layout, spec, 1, params), repeats)
     inputs = read_filter_inputs(layout, spec, 1)
-    compute_timing, (_, attributes) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
+    compute_timing, (_, attributes, seconds) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
     name = f"{scene} ({width}x{height}, {spec.spp} spp)"
     rows = [{"method": f"{name}: stage (read + filter + write)", "seconds": stage_timing["best_s"],
              "cpu_s": stage_timing["cpu_s"], "relmse": None},
             {"method": f"{name}: filter compute only", "seconds": compute_timing["best_s"],
              "cpu_s": compute_timing["cpu_s"], "relmse": None}]
     components = attributes["components"].split(",")
-    breakdown = {"flow_per_pair_s": flow_s, "read_s": inputs.read_seconds,
-                 "prefilter_s": float(attributes["filter.prefilter_seconds"]),
-                 **{f"{c}_s": float(attributes[f"filter.{c}.seconds"]) for c in components}}
+    breakdown = {"flow_per_pair_s": flow_s, "read_s": inputs.read_seconds, "prefilter_s": seconds["prefilter"],
+                 **{f"{c}_s": seconds[c] for c in components}}
     return rows, {"scene": scene, "components": components, "met": compute_timing["best_s"] < FILTER_TARGET_S,
                   "breakdown": breakdown}
 
@@ -194,10 +193,11 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
     stage_timing, _ = timed(lambda: filter_frame(layout, spec, 1, params), repeats)
     filtered, _ = read_exr(layout.filtered(1))
     inputs = read_filter_inputs(layout, spec, 1)
-    # the timings come with the attributes filter_inputs returns (the file holds none)
-    compute_timing, (_, attributes) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
+    # the parts' seconds come back from filter_inputs (the file holds none)
+    compute_timing, (_, attributes, seconds) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
     spatial_inputs = read_filter_inputs(layout, spatial_spec, 1)
-    spatial_timing, (spatial_layers, _) = timed(lambda: filter_inputs(spatial_inputs, spatial_spec, params), repeats)
+    spatial_timing, (spatial_layers, _, _) = timed(lambda: filter_inputs(spatial_inputs, spatial_spec, params),
+                                                   repeats)
     albedo, normal = noisy_layers["albedo"], noisy_layers["normal"]
     oidn_timing, oidn_color = timed(lambda: oidn_denoise(noisy), repeats)
     oidn_aux_timing, oidn_aux_color = timed(lambda: oidn_denoise(noisy, albedo, normal), repeats)
@@ -216,9 +216,8 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
          "cpu_s": oidn_aux_timing["cpu_s"], "relmse": rel_mse(oidn_aux_color, reference["color"])},
     ]
     components = attributes["components"].split(",")
-    breakdown = {"read_s": inputs.read_seconds,
-                 "prefilter_s": float(attributes["filter.prefilter_seconds"]),
-                 **{f"{c}_s": float(attributes[f"filter.{c}.seconds"]) for c in components}}
+    breakdown = {"read_s": inputs.read_seconds, "prefilter_s": seconds["prefilter"],
+                 **{f"{c}_s": seconds[c] for c in components}}
     met = compute_timing["best_s"] < FILTER_TARGET_S
     notes = (f"{width}x{height}, {len(components)} components ({', '.join(components)}), frames 0-2 at {spp} spp, "
              f"frame 1 filtered; {os.cpu_count()} cores, load average at start {load}; best of {repeats} warm runs, "

@@ -150,7 +150,7 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
         filtered = read_exr(layout.filtered(t))[0]
         outputs["nlmeans"].append(filtered["color"])
         started = time.perf_counter()
-        spatial_layers, _ = filter_inputs(read_filter_inputs(layout, spatial_spec, t), spatial_spec)
+        spatial_layers, _, _ = filter_inputs(read_filter_inputs(layout, spatial_spec, t), spatial_spec)
         timings["spatial_s"] += time.perf_counter() - started
         outputs["nlmeans_spatial"].append(spatial_layers["color"])
         noisy = read_exr(layout.render(t))[0]

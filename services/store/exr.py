@@ -48,13 +48,6 @@ def sanitize(array: np.ndarray) -> tuple[np.ndarray, int]:
     return array, count
 
 
-def split_timings(attributes: dict[str, str]) -> tuple[dict[str, str], dict[str, str]]:
-    """(attributes to store, timings): a stage's seconds go to its task log, never
-    into the file, so the same inputs give the same bytes (DESIGN.md)."""
-    timings = {k: v for k, v in attributes.items() if k.endswith("seconds")}
-    return {k: v for k, v in attributes.items() if k not in timings}, timings
-
-
 def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, str] | None = None,
               compression: str | None = None) -> int:
     """Write `layers` atomically as FLOAT channels, compressed as `compression` says

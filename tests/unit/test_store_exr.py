@@ -9,7 +9,7 @@ import pytest
 import OpenEXR
 
 from services.settings import get_settings
-from services.store.exr import channel_letters, read_exr, split_timings, write_exr
+from services.store.exr import channel_letters, read_exr, write_exr
 
 
 def test_round_trip_with_design_channel_names(tmp_path):
@@ -55,12 +55,6 @@ def test_channel_letters_follow_the_layer_name():
 def test_layers_of_different_sizes_are_refused(tmp_path):
     with pytest.raises(ValueError, match="differ in size"):
         write_exr(tmp_path / "x.exr", {"color": np.zeros((2, 2, 3)), "depth": np.zeros((3, 2, 1))})
-
-
-def test_timings_are_split_from_what_is_stored():
-    stored, timings = split_timings({"frame": "3", "flow_seconds": "0.2", "filter.reflection.seconds": "1.5"})
-    assert stored == {"frame": "3"}
-    assert timings == {"flow_seconds": "0.2", "filter.reflection.seconds": "1.5"}
 
 
 @pytest.mark.parametrize("name,expected", [("zip", OpenEXR.ZIP_COMPRESSION), ("rle", OpenEXR.RLE_COMPRESSION),
