@@ -6,6 +6,8 @@ letters follow from the layer name, so every stage writes the same names.
 """
 from __future__ import annotations
 
+import os
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +19,14 @@ from services.store.atomic import atomic_path
 _XYZ_LAYERS = {"normal", "position"}
 _COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "zips": OpenEXR.ZIPS_COMPRESSION, "piz": OpenEXR.PIZ_COMPRESSION,
                  "rle": OpenEXR.RLE_COMPRESSION, "none": OpenEXR.NO_COMPRESSION}
+
+
+@lru_cache
+def _use_threads() -> None:
+    """OpenEXR compresses and decompresses a file's blocks of scanlines in parallel on
+    its global thread pool, which is empty (the caller's thread only) until set."""
+    threads = get_settings().exr_threads or len(os.sched_getaffinity(0))
+    OpenEXR.set_global_thread_count(threads)
 
 
 def channel_letters(layer: str, channels: int) -> str:
@@ -53,6 +63,7 @@ def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, s
     """Write `layers` atomically as FLOAT channels, compressed as `compression` says
     (default: the `exr_compression` setting); returns the count of non-finite values
     replaced (also stored in the header as `pathfarm.nonfinite`)."""
+    _use_threads()
     compression = compression or get_settings().exr_compression
     if compression not in _COMPRESSIONS:
         raise ValueError(f"EXR compression {compression!r} is not one of {', '.join(_COMPRESSIONS)}")
@@ -85,6 +96,7 @@ def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, s
 
 def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Return (layers, pathfarm.* attributes without their prefix)."""
+    _use_threads()
     with OpenEXR.File(str(path), separate_channels=True) as exr:
         # The header first: OpenEXR 3.5's binding empties it once pixels are touched.
         header = dict(exr.header())

@@ -1,6 +1,7 @@
 """The one EXR writer and reader every stage uses."""
 from __future__ import annotations
 
+import os
 import stat
 
 import numpy as np
@@ -81,3 +82,21 @@ def test_an_unknown_compression_is_named(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="exr_compression"):
         from services.settings import Settings
         Settings()
+
+
+@pytest.mark.parametrize("setting,expected", [("0", None), ("3", 3)])
+def test_openexr_works_with_the_threads_the_setting_gives(tmp_path, monkeypatch, setting, expected):
+    from services.store import exr
+
+    monkeypatch.setenv("PATHFARM_EXR_THREADS", setting)
+    get_settings.cache_clear()
+    exr._use_threads.cache_clear()
+    try:
+        color = np.random.default_rng(2).random((64, 48, 3), dtype=np.float32)
+        write_exr(tmp_path / "frame.exr", {"color": color})
+        assert OpenEXR.global_thread_count() == (expected or len(os.sched_getaffinity(0)))
+        back, _ = read_exr(tmp_path / "frame.exr")
+        np.testing.assert_array_equal(back["color"], color)
+    finally:
+        get_settings.cache_clear()
+        exr._use_threads.cache_clear()
