@@ -97,15 +97,22 @@ def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, s
 def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Return (layers, pathfarm.* attributes without their prefix)."""
     _use_threads()
-    with OpenEXR.File(str(path), separate_channels=True) as exr:
+    layers, planes = {}, {}
+    # Unseparated, the binding hands a layer's R, G and B channels over already
+    # interleaved, (H, W, 3), which stacking planes in numpy took 0.2 s a render for;
+    # the other letters (XY, XYZ, Z, Y) come as planes and are stacked here.
+    with OpenEXR.File(str(path)) as exr:
         # The header first: OpenEXR 3.5's binding empties it once pixels are touched.
         header = dict(exr.header())
-        grouped: dict[str, dict[str, np.ndarray]] = {}
         for name, channel in exr.channels().items():
-            layer, _, letter = name.rpartition(".")
-            grouped.setdefault(layer or name, {})[letter] = np.asarray(channel.pixels, dtype=np.float32)
-    layers = {}
-    for layer, by_letter in grouped.items():
+            pixels = np.asarray(channel.pixels, dtype=np.float32)
+            if pixels.ndim == 3:
+                channel_letters(name, pixels.shape[2])  # an RGB layer by its name too
+                layers[name] = pixels
+            else:
+                layer, _, letter = name.rpartition(".")
+                planes.setdefault(layer or name, {})[letter] = pixels
+    for layer, by_letter in planes.items():
         letters = channel_letters(layer, len(by_letter))
         layers[layer] = np.stack([by_letter[c] for c in letters], axis=-1)
     attributes = {k[len("pathfarm."):]: str(v) for k, v in header.items() if k.startswith("pathfarm.")}
