@@ -40,8 +40,8 @@ class Settings(BaseSettings):
         "shared store (a 1280x720 render on 2 cores: zip 143 MB, 1.6 s to write; rle 216 MB, 0.8 s; none 402 MB, 0.6 s)")
     exr_threads: int = Field(
         0, ge=0, description="threads OpenEXR compresses and decompresses each file with; 0: one per CPU the "
-        "process may use (a 1280x720 zip render on 2 cores: written in 1.7 s and read in 0.7 s, against 2.8 s and "
-        "1.15 s on one thread)")
+        "process may use (a 1280x720 zip render on 2 cores: written in 1.6 s and read in 0.65 s, against 2.6 s and "
+        "1.0 s on one thread)")
     limits: Limits = Field(default_factory=Limits)
     task_attempts: int = Field(3, ge=1, description="starts of one stage instance (a lost worker counts) before it is marked failed")
     retry_backoff_s: float = Field(2.0, ge=0, description="first retry delay; doubles with each further attempt")
