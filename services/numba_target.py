@@ -35,7 +35,11 @@ def use_full_vector_width() -> None:
         return  # the user's choice
     import llvmlite.binding as llvm
 
-    features = full_width_features(dict(llvm.get_host_cpu_features()))
+    try:
+        host_features = dict(llvm.get_host_cpu_features())
+    except RuntimeError:  # LLVM could not tell (some platforms): numba's own default stands
+        return
+    features = full_width_features(host_features)
     if features is None:
         return
     os.environ["NUMBA_CPU_FEATURES"] = features

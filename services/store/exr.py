@@ -24,7 +24,10 @@ _COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "zips": OpenEXR.ZIPS_COMPRESSIO
 @lru_cache
 def _use_threads() -> None:
     """OpenEXR compresses and decompresses a file's blocks of scanlines in parallel on
-    its global thread pool, which is empty (the caller's thread only) until set."""
+    its global thread pool, which is empty (the caller's thread only) until set. Set
+    at the first read or write, so a process that only forks (the Celery worker's
+    parent, whose children run the stages) never starts one: its threads would not
+    survive into a forked child."""
     threads = get_settings().exr_threads or len(os.sched_getaffinity(0))
     OpenEXR.set_global_thread_count(threads)
 
