@@ -163,6 +163,8 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                          height, width, pad, r, f, k_c, epsilon, want_variance):
     frames, channels = values.shape[0], values.shape[1]
     slots = _feature_slots(group_start)
+    # Empty slots give Φ² = 0, which changes no weight: with none filled, the Φ² pass is skipped.
+    compares_features = np.any(slots >= 0)
     k_c2 = np.float32(k_c * k_c)
     eps = np.float32(epsilon)
     patch_norm = np.float32(1.0 / (channels * (2 * f + 1) ** 2))
@@ -279,37 +281,42 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                             box = vertical[k:k + n]
                             for i in range(n):
                                 distance[i] += box[i]
-                    # Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))] · norm_j(p),
-                    # Var_j the variance summed over the feature's channels (the expected
-                    # noise in a squared vector difference), each capped at the cap;
-                    # min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²))
-                    a_p, a_q = p_features[0, p0:p0 + n], q_features[0, q0:q0 + n]
-                    b_p, b_q = p_features[1, p0:p0 + n], q_features[1, q0:q0 + n]
-                    c_p, c_q = p_features[2, p0:p0 + n], q_features[2, q0:q0 + n]
-                    d_p, d_q = p_features[3, p0:p0 + n], q_features[3, q0:q0 + n]
-                    e_p, e_q = p_features[4, p0:p0 + n], q_features[4, q0:q0 + n]
-                    g_p, g_q = p_features[5, p0:p0 + n], q_features[5, q0:q0 + n]
-                    h_p, h_q = p_features[6, p0:p0 + n], q_features[6, q0:q0 + n]
-                    k_p, k_q = p_features[7, p0:p0 + n], q_features[7, q0:q0 + n]
-                    v0_p, v0_q = p_feature_variances[0, p0:p0 + n], q_feature_variances[0, q0:q0 + n]
-                    v1_p, v1_q = p_feature_variances[1, p0:p0 + n], q_feature_variances[1, q0:q0 + n]
-                    v2_p, v2_q = p_feature_variances[2, p0:p0 + n], q_feature_variances[2, q0:q0 + n]
-                    v3_p, v3_q = p_feature_variances[3, p0:p0 + n], q_feature_variances[3, q0:q0 + n]
-                    norm_0, norm_1, norm_2, norm_3 = norms[0, 0:n], norms[1, 0:n], norms[2, 0:n], norms[3, 0:n]
                     contributes = q_valid[q0:q0 + n]
-                    for i in range(n):
-                        da, db, dc = a_p[i] - a_q[i], b_p[i] - b_q[i], c_p[i] - c_q[i]
-                        phi2_0 = (da * da + db * db + dc * dc - (v0_p[i] + min(v0_p[i], v0_q[i]))) * norm_0[i]
-                        da, db, dc = d_p[i] - d_q[i], e_p[i] - e_q[i], g_p[i] - g_q[i]
-                        phi2_1 = (da * da + db * db + dc * dc - (v1_p[i] + min(v1_p[i], v1_q[i]))) * norm_1[i]
-                        da = h_p[i] - h_q[i]
-                        phi2_2 = (da * da - (v2_p[i] + min(v2_p[i], v2_q[i]))) * norm_2[i]
-                        da = k_p[i] - k_q[i]
-                        phi2_3 = (da * da - (v3_p[i] + min(v3_p[i], v3_q[i]))) * norm_3[i]
-                        phi2 = max(max(phi2_0 if phi2_0 < cap else cap, phi2_1 if phi2_1 < cap else cap),
-                                   max(phi2_2 if phi2_2 < cap else cap, phi2_3 if phi2_3 < cap else cap))
-                        # w = exp(−distance), 0 where the candidate may not contribute
-                        w[i] = exp_neg(max(max(np.float32(0.0), distance[i] * patch_norm), phi2)) * contributes[i]
+                    if not compares_features:  # no feature in any slot (the features' own prefilter): w = w_c
+                        for i in range(n):
+                            w[i] = exp_neg(max(np.float32(0.0), distance[i] * patch_norm)) * contributes[i]
+                    else:
+                        # Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))]
+                        #             · norm_j(p),
+                        # Var_j the variance summed over the feature's channels (the expected
+                        # noise in a squared vector difference), each capped at the cap;
+                        # min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²))
+                        a_p, a_q = p_features[0, p0:p0 + n], q_features[0, q0:q0 + n]
+                        b_p, b_q = p_features[1, p0:p0 + n], q_features[1, q0:q0 + n]
+                        c_p, c_q = p_features[2, p0:p0 + n], q_features[2, q0:q0 + n]
+                        d_p, d_q = p_features[3, p0:p0 + n], q_features[3, q0:q0 + n]
+                        e_p, e_q = p_features[4, p0:p0 + n], q_features[4, q0:q0 + n]
+                        g_p, g_q = p_features[5, p0:p0 + n], q_features[5, q0:q0 + n]
+                        h_p, h_q = p_features[6, p0:p0 + n], q_features[6, q0:q0 + n]
+                        k_p, k_q = p_features[7, p0:p0 + n], q_features[7, q0:q0 + n]
+                        v0_p, v0_q = p_feature_variances[0, p0:p0 + n], q_feature_variances[0, q0:q0 + n]
+                        v1_p, v1_q = p_feature_variances[1, p0:p0 + n], q_feature_variances[1, q0:q0 + n]
+                        v2_p, v2_q = p_feature_variances[2, p0:p0 + n], q_feature_variances[2, q0:q0 + n]
+                        v3_p, v3_q = p_feature_variances[3, p0:p0 + n], q_feature_variances[3, q0:q0 + n]
+                        norm_0, norm_1, norm_2, norm_3 = norms[0, 0:n], norms[1, 0:n], norms[2, 0:n], norms[3, 0:n]
+                        for i in range(n):
+                            da, db, dc = a_p[i] - a_q[i], b_p[i] - b_q[i], c_p[i] - c_q[i]
+                            phi2_0 = (da * da + db * db + dc * dc - (v0_p[i] + min(v0_p[i], v0_q[i]))) * norm_0[i]
+                            da, db, dc = d_p[i] - d_q[i], e_p[i] - e_q[i], g_p[i] - g_q[i]
+                            phi2_1 = (da * da + db * db + dc * dc - (v1_p[i] + min(v1_p[i], v1_q[i]))) * norm_1[i]
+                            da = h_p[i] - h_q[i]
+                            phi2_2 = (da * da - (v2_p[i] + min(v2_p[i], v2_q[i]))) * norm_2[i]
+                            da = k_p[i] - k_q[i]
+                            phi2_3 = (da * da - (v3_p[i] + min(v3_p[i], v3_q[i]))) * norm_3[i]
+                            phi2 = max(max(phi2_0 if phi2_0 < cap else cap, phi2_1 if phi2_1 < cap else cap),
+                                       max(phi2_2 if phi2_2 < cap else cap, phi2_3 if phi2_3 < cap else cap))
+                            # w = exp(−distance), 0 where the candidate may not contribute
+                            w[i] = exp_neg(max(max(np.float32(0.0), distance[i] * patch_norm), phi2)) * contributes[i]
                     if channels == 3 and not want_variance:  # the common case, fused
                         u_0, u_1, u_2 = q_values[0, q0:q0 + n], q_values[1, q0:q0 + n], q_values[2, q0:q0 + n]
                         acc_0, acc_1, acc_2 = numerator[0], numerator[1], numerator[2]
