@@ -63,8 +63,7 @@ def bench_tradeoff(
                                 frames=frames, width=width, height=height)
     except ValueError as error:
         raise fail(str(error)) from None
-    passes = -(-config.reference_spp // config.pass_spp)
-    steps = passes + len(config.spps) * 2 * frames
+    steps = config.reference_passes + len(config.spps) * 2 * frames
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[last]}")) as bar:
         task = bar.add_task("tradeoff", total=steps, last="")

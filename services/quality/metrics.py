@@ -10,6 +10,18 @@ disagree from frame to frame has a large one. The equal-error spp of a result is
 spp at which plain path tracing reaches the same relMSE, read off the noisy-input
 curve in log-log (where relMSE ∝ 1/spp) and extrapolated along that law beyond the
 largest spp measured.
+
+The reference is itself a Monte Carlo estimate, so every relMSE measured against it
+holds the reference's own error as well: E[(x − ref)²] = E[(x − truth)²] +
+Var(ref) for an x rendered with other seeds. Two independent halves A and B of the
+reference's samples (n_A and n_B of them) estimate that variance per pixel,
+
+    Var(ref) ≈ (A − B)² · n_A n_B / (n_A + n_B)²,
+
+and its mean over the relMSE's weights is the reference's own relMSE, which
+`against_truth` takes off a measured relMSE: the estimate against the noise-free
+image. Near the largest spp that term is a large part of the filter's error, and
+left in, it makes the filter look worse than it is.
 """
 from __future__ import annotations
 
@@ -36,6 +48,26 @@ def _checked(x: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarr
 def rel_mse(x: np.ndarray, reference: np.ndarray) -> float:
     x, reference = _checked(x, reference)
     return float(np.mean((x - reference) ** 2 / (reference ** 2 + REL_MSE_EPSILON)))
+
+
+def reference_rel_mse(half_a: np.ndarray, half_b: np.ndarray, samples_a: int, samples_b: int,
+                      reference: np.ndarray) -> float:
+    """The reference's own expected relMSE against the noise-free image, from two
+    independent halves of its samples (their means, and how many samples each)."""
+    if samples_a < 1 or samples_b < 1:
+        raise ValueError(f"each half of the reference needs samples, got {samples_a} and {samples_b}")
+    half_a, reference = _checked(half_a, reference)
+    half_b, _ = _checked(half_b, reference)
+    variance = (half_a - half_b) ** 2 * (samples_a * samples_b / (samples_a + samples_b) ** 2)
+    return float(np.mean(variance / (reference ** 2 + REL_MSE_EPSILON)))
+
+
+def against_truth(measured: float, reference_error: float) -> float:
+    """A relMSE measured against the reference, less the reference's own: the
+    estimate against the noise-free image; nan where the reference's noise is as large
+    as the measured error, which it then cannot resolve."""
+    corrected = measured - reference_error
+    return corrected if corrected > 0 else math.nan
 
 
 def component_rel_mse(x: np.ndarray, reference: np.ndarray, color_reference: np.ndarray) -> float:

@@ -10,7 +10,12 @@ two plots (error against spp, error against time per frame).
 Every run is a real job folder under OUT/tradeoff-jobs, made by the job intake and
 rendered by the render stage, so the seeds differ between the reference passes and
 the noisy inputs (seed = hash(job, frame)). The reference is the spp-weighted mean of
-passes of at most `pass_spp` each (one pass of 4096 spp would not fit in memory).
+passes of at most `pass_spp` each (one pass of 4096 spp would not fit in memory),
+and never fewer than two: the even and the odd passes are independent halves, whose
+difference estimates the reference's own relMSE (metrics.reference_rel_mse). Every
+relMSE is reported as measured; the equal-error spp are read from relMSEs against
+the noise-free image (that term taken off, metrics.against_truth), and, beside them,
+from the relMSEs as measured.
 """
 from __future__ import annotations
 
@@ -24,7 +29,8 @@ import numpy as np
 
 from services.pipeline.spec import FilterSpec, JobSpec
 from services.pipeline.warmup import run_stages_on_tiny_job
-from services.quality.metrics import component_rel_mse, equal_error_spp, rel_mse, temporal_error
+from services.quality.metrics import (EqualError, against_truth, component_rel_mse, equal_error_spp, reference_rel_mse,
+                                      rel_mse, temporal_error)
 from services.quality.peers import oidn_denoise
 from services.quality.tables import BenchmarkOutput, markdown_table, write_benchmark
 from services.store.exr import read_exr
@@ -57,6 +63,16 @@ class TradeoffConfig:
     def reference_spp(self) -> int:
         return self.reference_factor * max(self.spps)
 
+    @property
+    def reference_pass_spp(self) -> int:
+        """At most `pass_spp`, and small enough for two passes at least (the halves
+        that the reference's own noise is estimated from)."""
+        return min(self.pass_spp, (self.reference_spp + 1) // 2)
+
+    @property
+    def reference_passes(self) -> int:
+        return -(-self.reference_spp // self.reference_pass_spp)
+
 
 @dataclass
 class SppResult:
@@ -67,10 +83,12 @@ class SppResult:
     spatial_s: float = 0.0
     oidn_s: float = 0.0
     oidn_aux_s: float = 0.0
-    relmse: dict[str, float] = field(default_factory=dict)
+    relmse: dict[str, float] = field(default_factory=dict)  # as measured against the reference
+    relmse_vs_truth: dict[str, float] = field(default_factory=dict)  # the reference's own taken off (nan: unresolved)
     temporal: dict[str, float] = field(default_factory=dict)
-    equal_error_spp: dict[str, float] = field(default_factory=dict)
+    equal_error_spp: dict[str, float] = field(default_factory=dict)  # from relmse_vs_truth
     equal_error_extrapolated: dict[str, bool] = field(default_factory=dict)
+    measured_equal_error_spp: dict[str, float] = field(default_factory=dict)  # from relmse
     # component -> {"noisy": share, "nlmeans": share} (metrics.component_rel_mse)
     components: dict[str, dict[str, float]] = field(default_factory=dict)
 
@@ -98,14 +116,17 @@ def _render_all(job, progress) -> float:
     return (time.perf_counter() - started) / len(job.spec.frame_range)
 
 
-def render_reference(root: Path, config: TradeoffConfig, progress) -> list[dict[str, np.ndarray]]:
+def render_reference(root: Path, config: TradeoffConfig, progress) -> tuple[list[dict[str, np.ndarray]], float]:
     """The reference of every frame, its colour and each component (name -> (H, W,
-    3)): the spp-weighted mean of passes rendered with their own seeds. Passes already
+    3)): the spp-weighted mean of passes rendered with their own seeds; and its own
+    relMSE, from its even and odd passes (the mean over the frames). Passes already
     on disk (an earlier run) are reused."""
     remaining, index = config.reference_spp, 0
     total: list[dict[str, np.ndarray]] = [{} for _ in range(config.frames)]
+    halves: list[list[np.ndarray]] = [[0.0, 0.0] for _ in range(config.frames)]  # colour, spp-weighted
+    half_spp = [0, 0]
     while remaining > 0:
-        spp = min(config.pass_spp, remaining)
+        spp = min(config.reference_pass_spp, remaining)
         job = _job(root, f"reference-{index:03d}", config, spp)
         for t in job.spec.frame_range:
             if not job.layout.render(t).is_file():
@@ -116,11 +137,16 @@ def render_reference(root: Path, config: TradeoffConfig, progress) -> list[dict[
             frame = total[t - job.spec.frame_range.start]
             for name in ["color", *attributes["components"].split(",")]:
                 frame[name] = frame.get(name, 0.0) + spp * layers[name].astype(np.float64)
+            halves[t - job.spec.frame_range.start][index % 2] += spp * layers["color"].astype(np.float64)
+        half_spp[index % 2] += spp
         progress(f"reference pass {index}: {spp} spp ({config.reference_spp - remaining + spp}/{config.reference_spp})")
         remaining -= spp
         index += 1
-    return [{name: (layer / config.reference_spp).astype(np.float32) for name, layer in frame.items()}
-            for frame in total]
+    reference = [{name: (layer / config.reference_spp).astype(np.float32) for name, layer in frame.items()}
+                 for frame in total]
+    own_error = float(np.mean([reference_rel_mse(even / half_spp[0], odd / half_spp[1], *half_spp, frame["color"])
+                               for (even, odd), frame in zip(halves, reference)]))
+    return reference, own_error
 
 
 def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[dict[str, np.ndarray]],
@@ -176,19 +202,31 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
     return result
 
 
-def add_equal_error(results: list[SppResult]) -> None:
+def _equal_error(spps: list[int], noisy: list[float], target: float) -> EqualError:
+    if math.isnan(target) or any(math.isnan(e) for e in noisy):
+        return EqualError(math.nan, True, math.nan)
+    return equal_error_spp(spps, noisy, target)
+
+
+def add_equal_error(results: list[SppResult], reference_error: float) -> None:
+    """Each method's equal-error spp, from its relMSE against the noise-free image
+    (the reference's own relMSE, `reference_error`, taken off) and as measured; nan
+    where the reference cannot resolve the error."""
+    for r in results:
+        r.relmse_vs_truth = {m: against_truth(e, reference_error) for m, e in r.relmse.items()}
     spps = [r.spp for r in results]
-    noisy = [r.relmse["noisy"] for r in results]
     if len(set(spps)) < 2:
         return
+    noisy_vs_truth = [r.relmse_vs_truth["noisy"] for r in results]
+    noisy = [r.relmse["noisy"] for r in results]
     for r in results:
         for method in METHODS:
-            found = equal_error_spp(spps, noisy, r.relmse[method])
-            r.equal_error_spp[method] = found.spp
-            r.equal_error_extrapolated[method] = found.extrapolated
+            found = _equal_error(spps, noisy_vs_truth, r.relmse_vs_truth[method])
+            r.equal_error_spp[method], r.equal_error_extrapolated[method] = found.spp, found.extrapolated
+            r.measured_equal_error_spp[method] = _equal_error(spps, noisy, r.relmse[method]).spp
 
 
-def _plots(out: Path, results: list[SppResult], reference_floor: float) -> list[Path]:
+def _plots(out: Path, results: list[SppResult], reference_error: float) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -202,7 +240,7 @@ def _plots(out: Path, results: list[SppResult], reference_floor: float) -> list[
             axis.plot([x_of(r, method) for r in results], [r.relmse[method] for r in results], marker="o",
                       label=LABELS[method])
         if name == "spp":
-            axis.axhline(reference_floor, color="grey", linestyle=":", label="reference noise (est.)")
+            axis.axhline(reference_error, color="grey", linestyle=":", label="reference noise (est.)")
         axis.set_xscale("log")
         axis.set_yscale("log")
         axis.set_xlabel(xlabel)
@@ -219,12 +257,14 @@ def _plots(out: Path, results: list[SppResult], reference_floor: float) -> list[
 
 def _row(r: SppResult) -> dict:
     ratio = lambda m: r.equal_error_spp.get(m, math.nan) / r.spp
+    measured_ratio = lambda m: r.measured_equal_error_spp.get(m, math.nan) / r.spp
     return {
         "spp": r.spp, "render_s": r.render_s, "flow_s": r.flow_s, "filter_s": r.filter_s,
         "noisy": r.relmse["noisy"], "nlmeans": r.relmse["nlmeans"], "spatial": r.relmse["nlmeans_spatial"],
         "oidn": r.relmse["oidn"], "oidn_aux": r.relmse["oidn_aux"],
         "noisy/nlmeans": r.relmse["noisy"] / max(r.relmse["nlmeans"], 1e-30),
-        "eq_spp_x nlmeans": ratio("nlmeans"), "eq_spp_x oidn_aux": ratio("oidn_aux"),
+        "eq_spp_x nlmeans": ratio("nlmeans"), "eq_spp_x nlmeans as measured": measured_ratio("nlmeans"),
+        "eq_spp_x oidn_aux": ratio("oidn_aux"),
         "temporal nlmeans": r.temporal["nlmeans"], "temporal oidn_aux": r.temporal["oidn_aux"],
         "temporal oidn": r.temporal["oidn"],
     }
@@ -235,7 +275,7 @@ def _component_rows(results: list[SppResult]) -> list[dict]:
                               for c, e in r.components.items()}} for r in results]
 
 
-def _verdicts(results: list[SppResult], reference_floor: float) -> list[str]:
+def _verdicts(results: list[SppResult], reference_error: float) -> list[str]:
     """Issue 4's targets as measured, each with the spp where it holds."""
     lines = []
     at16 = next((r for r in results if r.spp == 16), None)
@@ -243,22 +283,26 @@ def _verdicts(results: list[SppResult], reference_floor: float) -> list[str]:
         gain = at16.relmse["noisy"] / at16.relmse["nlmeans"]
         lines.append(f"- 16 spp: filtered relMSE {gain:.1f}x below the noisy input (target 8x: "
                      f"{'met' if gain >= 8 else 'NOT met'}).")
-    if any(math.isnan(r.equal_error_spp["nlmeans"]) for r in results):
+    if all(math.isnan(r.equal_error_spp["nlmeans"]) for r in results):
         lines.append("- equal-error ratio: undefined, the noisy input's relMSE does not fall with spp here "
                      "(too few pixels or too noisy a reference to measure it).")
         return lines + _temporal_verdict(results)
     ratio = lambda r: r.equal_error_spp["nlmeans"] / r.spp
     met = [r.spp for r in results if ratio(r) >= 10]
-    best = max(results, key=ratio)
+    resolved = [r for r in results if not math.isnan(ratio(r))]
+    best = max(resolved, key=ratio)
     lines.append(f"- equal-error ratio: at least 10x at spp {met or 'none'} of {[r.spp for r in results]} (target 10x: "
                  f"{'met there' if met else 'NOT met'}; best {ratio(best):.1f}x at {best.spp} spp); " + ", ".join(
-                     f"{r.spp}: {ratio(r):.1f}x" + ("*" if r.equal_error_extrapolated["nlmeans"] else "")
-                     for r in results) + " (* extrapolated beyond the measured spp).")
+                     (f"{r.spp}: {ratio(r):.1f}x" + ("*" if r.equal_error_extrapolated["nlmeans"] else ""))
+                     if not math.isnan(ratio(r)) else f"{r.spp}: unresolved" for r in results)
+                 + " (* extrapolated beyond the measured spp), against the noise-free image.")
     top = results[-1]
-    lines.append(f"- the reference's own relMSE, about {reference_floor:.2g}, is "
-                 f"{100 * reference_floor / top.relmse['nlmeans']:.0f}% of the filtered relMSE at {top.spp} spp "
-                 f"and {100 * reference_floor / top.relmse['noisy']:.0f}% of the noisy one's: near the largest spp the "
-                 "measured ratios understate the filter's.")
+    lines.append(f"- the reference's own relMSE, {reference_error:.2g} (from the difference of its even and odd "
+                 f"passes), is {100 * reference_error / top.relmse['nlmeans']:.0f}% of the filtered relMSE at "
+                 f"{top.spp} spp and {100 * reference_error / top.relmse['noisy']:.0f}% of the noisy one's; the "
+                 "ratios above take it off every relMSE (\"unresolved\": the filtered error is within it). "
+                 "As measured, with it left in: " + ", ".join(
+                     f"{r.spp}: {r.measured_equal_error_spp['nlmeans'] / r.spp:.1f}x" for r in results) + ".")
     return lines + _temporal_verdict(results)
 
 
@@ -283,27 +327,26 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
     root = out / "tradeoff-jobs"
     started = time.perf_counter()
     warm_up(root)
-    reference = render_reference(root, config, progress)
+    reference, reference_error = render_reference(root, config, progress)
     results = [measure_spp(root, config, spp, reference, progress) for spp in sorted(config.spps)]
-    add_equal_error(results)
-    # relMSE falls as 1/spp, so the reference's own noise is about this:
-    reference_floor = results[-1].relmse["noisy"] * results[-1].spp / config.reference_spp
-    plots = _plots(out, results, reference_floor)
+    add_equal_error(results, reference_error)
+    plots = _plots(out, results, reference_error)
     rows = [_row(r) for r in results]
     notes = "\n".join([
         f"Scene {config.scene}, {config.width}x{config.height}, frames 0-{config.frames - 1}; reference "
-        f"{config.reference_spp} spp ({config.reference_factor}x the largest), its own relMSE about "
-        f"{reference_floor:.2g}. relMSE is the mean over the frames; the temporal error is the relMSE of "
-        "frame-to-frame differences; eq_spp_x is the equal-error spp over the spp used. Times are seconds per "
+        f"{config.reference_spp} spp ({config.reference_factor}x the largest), its own relMSE "
+        f"{reference_error:.2g}. relMSE is the mean over the frames, as measured; the temporal error is the relMSE "
+        "of frame-to-frame differences; eq_spp_x is the equal-error spp over the spp used, against the noise-free "
+        "image (the reference's own relMSE taken off every relMSE), and as measured. Times are seconds per "
         "frame (flow: the pairs' total over the frames).",
-        "", *_verdicts(results, reference_floor), "", "Plots: " + ", ".join(p.name for p in plots),
+        "", *_verdicts(results, reference_error), "", "Plots: " + ", ".join(p.name for p in plots),
         "", "Where the error is, by component: each component's share of the colour's relMSE (its squared error "
         "over the colour reference's square, metrics.component_rel_mse), noisy -> filtered, and how much the "
         "filter takes off it.", "", markdown_table(_component_rows(results))])
     payload = {"config": {**asdict(config), "reference_spp": config.reference_spp},
-               "reference_relmse_estimate": reference_floor,
+               "reference_relmse": reference_error,
                "results": [asdict(r) for r in results], "plots": [p.name for p in plots],
-               "verdicts": _verdicts(results, reference_floor), "wall_s": time.perf_counter() - started}
+               "verdicts": _verdicts(results, reference_error), "wall_s": time.perf_counter() - started}
     return write_benchmark(out, "tradeoff", payload, rows, "Speed/accuracy trade", notes=notes)
 
 

@@ -16,8 +16,9 @@ def test_tradeoff_on_a_tiny_cornell_glass(tmp_path):
     result = run_tradeoff(tmp_path, config, messages.append)
     data = json.loads(result.json_path.read_text())
     assert data["config"]["reference_spp"] == 64 >= 16 * max(config.spps)
-    # Reference passes, then each spp renders 3 frames and filters 3 frames.
-    assert len(messages) == 1 + 3 * 2 * 3
+    # Two reference passes (its halves), then each spp renders 3 frames and filters 3.
+    assert len(messages) == 2 + 3 * 2 * 3
+    assert 0 < data["reference_relmse"] < min(r["relmse"]["noisy"] for r in data["results"])
     results = data["results"]
     assert [r["spp"] for r in results] == [1, 2, 4]
     for r in results:

@@ -4,7 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.quality.metrics import component_rel_mse, equal_error_spp, rel_mse, temporal_error
+import math
+
+from services.quality.metrics import (against_truth, component_rel_mse, equal_error_spp, reference_rel_mse,
+                                      rel_mse, temporal_error)
 
 
 def test_rel_mse_by_hand():
@@ -42,6 +45,33 @@ def test_rel_mse_rejects_bad_input():
         rel_mse(np.zeros((2, 2)), np.zeros((2, 3)))
     with pytest.raises(ValueError, match="NaN"):
         rel_mse(np.array([np.nan]), np.array([1.0]))
+
+
+def test_the_reference_own_error_from_its_halves_and_taken_off():
+    # A truth, a reference of 3 + 1 samples per pixel (unequal halves) and an input of
+    # 2 samples, each sample the truth plus Gaussian noise of σ = 0.1.
+    rng = np.random.default_rng(7)
+    truth = rng.uniform(0.5, 2.0, (200, 300, 3))
+    half_a = truth + 0.1 * rng.standard_normal(truth.shape) / np.sqrt(3)
+    half_b = truth + 0.1 * rng.standard_normal(truth.shape)
+    reference = (3 * half_a + half_b) / 4
+    x = truth + 0.1 * rng.standard_normal(truth.shape) / np.sqrt(2)
+    own = reference_rel_mse(half_a, half_b, 3, 1, reference)
+    # Var(ref) = σ²/4 per pixel, against the weights 1 / (ref² + 0.01)
+    assert own == pytest.approx(np.mean(0.0025 / (reference ** 2 + 1e-2)), rel=0.02)
+    measured = rel_mse(x, reference)
+    # x's error against the truth, in the relMSE's weights (which the reference sets)
+    against_the_truth = np.mean((x - truth) ** 2 / (reference ** 2 + 1e-2))
+    assert measured > against_the_truth * 1.4  # the reference's noise is a third of what is measured
+    assert against_truth(measured, own) == pytest.approx(against_the_truth, rel=0.02)
+
+
+def test_an_error_within_the_reference_noise_is_unresolved():
+    assert math.isnan(against_truth(1e-4, 2e-4))
+    assert math.isnan(against_truth(1e-4, 1e-4))
+    assert against_truth(3e-4, 1e-4) == pytest.approx(2e-4)
+    with pytest.raises(ValueError, match="each half of the reference needs samples"):
+        reference_rel_mse(np.ones((2, 2, 3)), np.ones((2, 2, 3)), 0, 4, np.ones((2, 2, 3)))
 
 
 def test_temporal_error_sees_flicker_not_a_constant_bias():

@@ -1,7 +1,11 @@
 """The verdicts of `bench tradeoff` against issue 4's targets, on made-up results."""
 from __future__ import annotations
 
-from services.quality.tradeoff import SppResult, _verdicts, add_equal_error
+import math
+
+import pytest
+
+from services.quality.tradeoff import SppResult, TradeoffConfig, _verdicts, add_equal_error
 
 
 def result(spp: int, noisy: float, filtered: float, flicker: float, oidn_flicker: float) -> SppResult:
@@ -17,19 +21,46 @@ def test_verdicts_name_the_spp_where_each_target_holds():
     # A noisy curve of exactly 1/spp; the filter is worth 20x, 12x, 4x the samples.
     results = [result(4, 0.25, 0.25 / 20, 0.1, 0.2), result(16, 1 / 16, 1 / 16 / 12, 0.3, 0.2),
                result(64, 1 / 64, 1 / 64 / 4, 0.05, 0.1)]
-    add_equal_error(results)
-    lines = _verdicts(results, reference_floor=1 / 64 / 4 / 2)
+    add_equal_error(results, reference_error=0.0)
+    lines = _verdicts(results, reference_error=0.0)
     assert lines[0] == "- 16 spp: filtered relMSE 12.0x below the noisy input (target 8x: met)."
     assert lines[1].startswith("- equal-error ratio: at least 10x at spp [4, 16] of [4, 16, 64] "
                                "(target 10x: met there; best 20.0x at 4 spp); 4: 20.0x*, 16: 12.0x*, 64: 4.0x*")
-    assert "about 0.002, is 50% of the filtered relMSE at 64 spp and 12% of the noisy one's" in lines[2]
     assert lines[3] == "- temporal error below both OIDN variants at spp [4, 64] of [4, 16, 64]."
+
+
+def test_equal_error_against_the_noise_free_image():
+    # The truth: noisy 1/spp, the filter worth 12x the samples at every spp; measured
+    # against a reference whose own relMSE is 1/1024, every relMSE holds that as well.
+    own = 1 / 1024
+    results = [result(spp, 1 / spp + own, 1 / spp / 12 + own, 0.1, 0.2) for spp in (4, 16, 64)]
+    results.append(result(256, 1 / 256 + own, own / 2, 0.1, 0.2))  # within the reference's noise
+    add_equal_error(results, reference_error=own)
+    assert [r.equal_error_spp["nlmeans"] / r.spp for r in results[:3]] == pytest.approx([12, 12, 12], rel=1e-6)
+    assert math.isnan(results[3].equal_error_spp["nlmeans"])
+    # as measured, the reference's noise makes the filter look worse the more spp
+    measured = [r.measured_equal_error_spp["nlmeans"] / r.spp for r in results[:3]]
+    assert measured[0] > measured[1] > measured[2] and measured[2] < 10
+    lines = _verdicts(results, reference_error=own)
+    assert "at least 10x at spp [4, 16, 64] of [4, 16, 64, 256]" in lines[1]
+    assert "64: 12.0x*, 256: unresolved" in lines[1]
+    assert "the reference's own relMSE, 0.00098 (from the difference of its even and odd passes)" in lines[2]
+    assert "As measured, with it left in: 4: " in lines[2]
 
 
 def test_a_target_missed_everywhere_says_so():
     results = [result(8, 1 / 8, 1 / 8 / 3, 0.5, 0.2), result(16, 1 / 16, 1 / 16 / 5, 0.5, 0.2)]
-    add_equal_error(results)
-    lines = _verdicts(results, reference_floor=1e-4)
+    add_equal_error(results, reference_error=1e-4)
+    lines = _verdicts(results, reference_error=1e-4)
     assert "(target 8x: NOT met)" in lines[0]
     assert "at least 10x at spp none of [8, 16] (target 10x: NOT met;" in lines[1]
     assert lines[-1] == "- temporal error below both OIDN variants at spp none of [8, 16]."
+
+
+def test_the_reference_has_two_halves_at_least():
+    tiny = TradeoffConfig(spps=(1, 2, 4), reference_factor=16)
+    assert (tiny.reference_spp, tiny.reference_pass_spp, tiny.reference_passes) == (64, 32, 2)
+    default = TradeoffConfig()
+    assert (default.reference_spp, default.reference_pass_spp, default.reference_passes) == (4096, 256, 16)
+    odd = TradeoffConfig(spps=(1,), reference_factor=17)
+    assert (odd.reference_pass_spp, odd.reference_passes) == (9, 2)
