@@ -48,8 +48,8 @@ def bench_tradeoff(
     max_spp: int = typer.Option(256, "--max-spp", min=1, help="spp 1, 2, 4, ... up to this"),
     reference_factor: int = typer.Option(16, "--reference-factor", min=16, help="reference spp = this x max spp"),
     frames: int = typer.Option(3, "--frames", min=2),
-    width: int = typer.Option(160, "--width", min=1),
-    height: int = typer.Option(120, "--height", min=1),
+    width: int = typer.Option(320, "--width", min=1),
+    height: int = typer.Option(240, "--height", min=1),
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """relMSE, temporal error and equal-error spp of the filter, spatial NL-means and OIDN, against time."""

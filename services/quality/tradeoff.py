@@ -47,8 +47,11 @@ class TradeoffConfig:
     spps: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64, 128, 256)
     reference_factor: int = 16
     frames: int = 3
-    width: int = 160
-    height: int = 120
+    # Not smaller: the sharp structure where the window holds no like patch (edges,
+    # highlights) is a larger share of a smaller image; at 160x120 it pulled the
+    # equal-error ratio at 256 spp from 11.8x (320x240) to 6.4x (README).
+    width: int = 320
+    height: int = 240
     pass_spp: int = 256
 
     def __post_init__(self):
