@@ -12,6 +12,14 @@ glass ball, the residual, kept its single-sample hits; relMSE 0.28). The squared
 deviation from the 3x3 median stands in for the variance then (relMSE 0.032): it
 is large at such isolated pixels but zero on either side of a straight edge, which
 the render's alternative, the spread over the neighbourhood, counts as noise.
+
+A few spp do not end it: of a pixel's two paths behind glass, both go the same way
+half of the time, and the render's sample variance is then 0 at a pixel whose
+feature is one surface's where its neighbours' are a mix. So the variance is at least
+that deviation over the spp (the variance of a mean of spp samples each that far
+off), which fades as the render's own estimate becomes sound. On cornell-glass
+(16384-spp reference) it took 12% off the filtered relMSE at 2 spp, 2-3% at 4-16 and
+nothing measurable from 64 on, at 320x240 and 640x360.
 """
 from __future__ import annotations
 
@@ -50,11 +58,11 @@ def one_sample_variance(feature: np.ndarray) -> np.ndarray:
 
 
 def prefiltered_features(layers: dict[str, np.ndarray], names: list[str], params: NLMeansParams,
-                         scale_of_depth: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+                         scale_of_depth: float, spp: int = 1) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Each feature NL-means filtered on its own frame; returns (features, variances).
     A feature that is constant over the frame passes through unchanged (the filter
-    would return it exactly); one without any variance (1 spp) gets
-    `one_sample_variance`."""
+    would return it exactly); the others' variance is at least `one_sample_variance`
+    over `spp`, the render's samples per pixel."""
     features, variances = {}, {}
     for name in names:
         value = np.asarray(layers[name], np.float32)
@@ -65,8 +73,7 @@ def prefiltered_features(layers: dict[str, np.ndarray], names: list[str], params
         if np.ptp(value) == 0:
             features[name], variances[name] = value, variance
             continue
-        if not np.any(variance):
-            variance = one_sample_variance(value)
+        variance = np.maximum(variance, one_sample_variance(value) / np.float32(spp))
         frame = WindowFrame(value, variance, np.ones(value.shape[:2], np.float32), {}, {})
         filtered, filtered_variance = joint_nlmeans([frame], params.feature_radius, params.feature_patch,
                                                     params.feature_k_c, params.k_f, params.tau, params.epsilon,

@@ -157,7 +157,8 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
         scale = depth_scale(centre.layers)
         frames = {}
         for s, render in renders.items():
-            features, variances = prefiltered_features(render.layers, feature_names, params, scale)
+            features, variances = prefiltered_features(render.layers, feature_names, params, scale,
+                                                       int(render.attributes.get("spp") or 1))
             gradients = {n: feature_gradient_norm(features[n]) for n in feature_names} if s == t else {}
             frames[s] = PreparedFrame(s, render, features, variances, gradients)
         seconds["prefilter"] = time.perf_counter() - started

@@ -38,3 +38,20 @@ def test_a_feature_without_variance_loses_its_jumps_and_keeps_its_edge():
         assert abs(filtered[y, x] - side) < 0.2 * abs(0.5 - side)
     np.testing.assert_array_equal(filtered[:, 11], 4.0)
     np.testing.assert_array_equal(filtered[:, 12], 6.0)
+
+
+def test_at_a_few_spp_jumps_the_render_saw_no_variance_in_are_noise_still():
+    # Two paths per pixel, both reflected at the jumps: the render's variance is 0 there.
+    depth, jumps = depth_with_an_edge_and_jumps()
+    layers = {"depth": depth, "depth.var": np.zeros_like(depth)}
+    features, variances = prefiltered_features(layers, ["depth"], NLMeansParams(), 1.0, spp=2)
+    for y, x in jumps:
+        side = 4.0 if x < 12 else 6.0
+        assert abs(features["depth"][y, x, 0] - side) < 0.2 * abs(0.5 - side)
+    np.testing.assert_array_equal(features["depth"][:, 11, 0], 4.0)
+    np.testing.assert_array_equal(features["depth"][:, 12, 0], 6.0)
+    # At many spp the jumps are taken as real: the deviation over 4096 spp is too small
+    # a variance to explain them.
+    features, _ = prefiltered_features(layers, ["depth"], NLMeansParams(), 1.0, spp=4096)
+    for y, x in jumps:
+        assert features["depth"][y, x, 0] < 1.0
