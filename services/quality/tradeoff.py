@@ -125,8 +125,8 @@ def render_reference(root: Path, config: TradeoffConfig, progress) -> tuple[list
     relMSE, from its even and odd passes (the mean over the frames). Passes already
     on disk (an earlier run) are reused."""
     remaining, index = config.reference_spp, 0
-    total: list[dict[str, np.ndarray]] = [{} for _ in range(config.frames)]
-    halves: list[list[np.ndarray]] = [[0.0, 0.0] for _ in range(config.frames)]  # colour, spp-weighted
+    total: list[dict[str, np.ndarray]] = [{} for _ in range(config.frames)]  # components, spp-weighted
+    halves: list[list[np.ndarray]] = [[0.0, 0.0] for _ in range(config.frames)]  # colour of the even, odd passes
     half_spp = [0, 0]
     while remaining > 0:
         spp = min(config.reference_pass_spp, remaining)
@@ -138,13 +138,15 @@ def render_reference(root: Path, config: TradeoffConfig, progress) -> tuple[list
                 render_frame(job.layout, job.spec, t)
             layers, attributes = read_exr(job.layout.render(t))
             frame = total[t - job.spec.frame_range.start]
-            for name in ["color", *attributes["components"].split(",")]:
+            for name in attributes["components"].split(","):
                 frame[name] = frame.get(name, 0.0) + spp * layers[name].astype(np.float64)
             halves[t - job.spec.frame_range.start][index % 2] += spp * layers["color"].astype(np.float64)
         half_spp[index % 2] += spp
         progress(f"reference pass {index}: {spp} spp ({config.reference_spp - remaining + spp}/{config.reference_spp})")
         remaining -= spp
         index += 1
+    for frame, (even, odd) in zip(total, halves):
+        frame["color"] = even + odd
     reference = [{name: (layer / config.reference_spp).astype(np.float32) for name, layer in frame.items()}
                  for frame in total]
     own_error = float(np.mean([reference_rel_mse(even / half_spp[0], odd / half_spp[1], *half_spp, frame["color"])
