@@ -19,7 +19,11 @@ So the filter uses two variances, as RKZ12/RMZ13 smooth theirs:
   Carlo noise grows with the signal, and a dark pixel beside brighter ones keeps a
   darker pixel's noise. (The variance averaged as it is cost 15% relMSE on the
   synthetic frames of `bench filter`, whose variance is exact and ∝ value²; on
-  cornell-glass it was 15% better at 2 and 8 spp, within 5% elsewhere.)
+  cornell-glass it was 15% better at 2 and 8 spp, within 5% elsewhere.) Where the
+  3x3 median is 0 because the component is a scatter of samples among zeros, "far
+  brighter" is measured from the scatter's level instead (`_scatter_level`): its
+  hits are its noise. Pixels darker than that are never weighed down: a zero
+  among hits is as much a sample of their noise as they are.
   This estimates what the noise of a pixel there is, from ~80 pixels' samples
   instead of one pixel's. A candidate is judged by it: a firefly is then many pooled
   standard deviations away from its neighbours and gets almost no weight.
@@ -61,6 +65,9 @@ NEIGHBOUR_FIREFLY_SIGMAS = 10.0  # see without_fireflies; 5 and 20 measured the 
 # The log guide's floor, relative to the frame's mean luminance: without it, noise
 # among near-black pixels would be large differences in log space.
 GUIDE_FLOOR = 1e-3
+# Where most pixels around are 0, outliers are measured from the level of the
+# scatter of samples over the 7x7 pixels around (see _scatter_level).
+SCATTER_RADIUS = 3
 _TABLE_SIZE = 1024
 _TABLE_END = 16.0  # exp(−16) ≈ 1e-7: beyond that a tap weighs nothing
 _FLOAT32_MAX = np.float32(np.finfo(np.float32).max)
@@ -186,6 +193,48 @@ def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale):
 
 
 @njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+def _scatter_level(luminance, median, floor, occupied, radius):
+    """The brightness of a pixel's surroundings (H, W), which its outlier penalty is
+    measured from: its 3x3 median, except where that is below the floor because
+    most pixels around are 0. A component of scattered samples among zeros (the
+    lamp seen through a glass ball at 2 spp: one pixel in 7 a hit of 7 or 15, the
+    truth about 1) is such a place everywhere. Measured from the median's floor,
+    every hit was an outlier: the pooled variance was the zeros' 0, each patch of
+    hits then far from every other, nothing filtered, and the neighbours' hits
+    removed as fireflies. There the level is the mean luminance of the pixels in
+    the (2 radius + 1)² window whose own median is below the floor too, less the
+    two largest of them: a scatter of hits then has its density times their
+    brightness, a few times below each hit, while one or two isolated fireflies
+    among zeros are no scatter and keep the floor, and the bright side of an edge
+    (whose median is above the floor) does not count for the dark side. `occupied`
+    is the window's sum of the luminance of such pixels (0: nothing to look at).
+    The guide itself stays the median: made of this level, whose few tiny values
+    vary from pixel to pixel, it scaled an isolated hit's 1-spp variance up by
+    their ratios (the residual's error at 1 spp 1.5x at 320x240)."""
+    height, width = luminance.shape
+    out = np.empty((height, width), np.float32)
+    for y in prange(height):
+        for x in range(width):
+            out[y, x] = median[y, x]
+            if median[y, x] >= floor or not occupied[y, x] > 0:
+                continue
+            total, largest, second, count = 0.0, 0.0, 0.0, 0
+            for row in range(max(0, y - radius), min(height, y + radius + 1)):
+                for column in range(max(0, x - radius), min(width, x + radius + 1)):
+                    if median[row, column] < floor:
+                        sample = np.float64(luminance[row, column])
+                        total += sample
+                        count += 1
+                        if sample > largest:
+                            largest, second = sample, largest
+                        elif sample > second:
+                            second = sample
+            if count > 2:
+                out[y, x] = min(max((total - largest - second) / (count - 2), np.float64(median[y, x])), _FLOAT32_MAX)
+    return out
+
+
+@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
 def _luminance(value):
     """The mean of the channels (H, W) of max(value, 0), summed in float64 so that
     huge values do not overflow."""
@@ -256,8 +305,12 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     # median is 0 (a component of isolated samples).
     level = float(median.mean(dtype=np.float64)) or float(luminance.mean(dtype=np.float64))
     floor = np.float32(max(GUIDE_FLOOR * level, float(np.finfo(np.float32).tiny)))
+    below_floor = np.where(median < floor, luminance, np.float32(0))
+    occupied = cv2.boxFilter(below_floor, -1, (2 * SCATTER_RADIUS + 1,) * 2, normalize=False,
+                             borderType=cv2.BORDER_CONSTANT)
     guide = np.log(median + floor)
-    above = np.log(luminance + floor) - guide
+    surroundings = np.log(_scatter_level(luminance, median, floor, occupied, SCATTER_RADIUS) + floor)
+    above = np.maximum(np.log(luminance + floor) - surroundings, 0)
     offsets = np.arange(-radius, radius + 1)
     spatial = np.exp(-offsets * offsets / (2.0 * sigma * sigma)).astype(np.float32)
     step = _TABLE_SIZE / _TABLE_END

@@ -75,6 +75,32 @@ def test_caustic_samples_count_as_noise_where_they_are_common():
     assert pooled_variance(value, variance)[inner].mean() > 0.5 * expected
 
 
+def test_a_scatter_of_samples_among_zeros_pools_to_its_noise():
+    """2 spp of a component whose sample is 14.7 with probability 1/14 and 0 else
+    (the lamp through a glass ball): one pixel in 7 has a hit, every 3x3 median is
+    0. The pixels' noise is that of the scatter, hits and zeros alike, not the
+    zeros' 0 (with which no two patches were alike and nothing was filtered)."""
+    rng = np.random.default_rng(5)
+    samples = np.where(rng.uniform(size=(2, 96, 96, 1)) < 1 / 14, 14.7, 0.0)
+    value = np.repeat(samples.mean(axis=0), 3, axis=2).astype(np.float32)
+    variance = np.repeat(samples.var(axis=0, ddof=1) / 2, 3, axis=2).astype(np.float32)
+    truth = (14.7 ** 2 / 14 - (14.7 / 14) ** 2) / 2
+    inner = (slice(12, -12), slice(12, -12))
+    pooled = pooled_variance(value, variance)[inner]
+    hits = value[inner] > 0
+    assert 0.7 < np.median(pooled[~hits]) / truth < 1.4
+    assert 0.7 < np.median(pooled[hits]) / truth < 2.0
+
+
+def test_an_edge_of_scattered_samples_stays_an_edge():
+    """Zeros beside a lit region whose edge pixels have a 3x3 median of 0 too (the
+    corners) or above it: the lit side's samples are no scatter of the dark side."""
+    value = np.zeros((30, 40, 3), np.float32)
+    value[8:22, 20:] = 5.0
+    variance = np.where(value > 0, np.float32(0.5), np.float32(0))
+    assert pooled_variance(value, variance)[:, :20].max() < 2e-3 * 0.5  # 0.011 * 0.5 with the lit side counted
+
+
 @pytest.mark.parametrize("shape", [(1, 1, 3), (2, 3, 3), (3, 2, 1)])
 def test_tiny_images_and_extreme_values_stay_finite(shape):
     value = np.full(shape, 3e38, np.float32)

@@ -160,6 +160,22 @@ def test_a_component_black_in_frame_t_is_zero_only_where_its_whole_window_is(lit
     np.testing.assert_array_equal(filtered, expected)
 
 
+def reference_scatter_level(luminance, median, floor, radius):
+    """`_scatter_level` written out: where the 3x3 median is below the floor, the mean
+    luminance of the window's pixels whose median is below it too, less the two
+    largest, where there are more than two."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    dark = np.pad(median < floor, radius, constant_values=False)
+    samples = np.where(dark, np.pad(luminance.astype(np.float64), radius), 0.0)
+    side = 2 * radius + 1
+    windows = np.sort(sliding_window_view(samples, (side, side)).reshape(*luminance.shape, -1), axis=-1)
+    count = sliding_window_view(dark, (side, side)).sum(axis=(-2, -1))
+    trimmed = (windows.sum(axis=-1) - windows[..., -1] - windows[..., -2]) / np.maximum(count - 2, 1)
+    level = np.where(count > 2, np.maximum(trimmed, median), median)
+    return np.where(median < floor, level, median).astype(np.float32)
+
+
 def reference_pooled_variance(value, variance, sigma=5.0, radius=10, h=1.0):
     """The pooled variance of `variance.py` written out in numpy: the separable
     bilateral of the relative variance (rows with the outlier penalty, then columns),
@@ -172,7 +188,8 @@ def reference_pooled_variance(value, variance, sigma=5.0, radius=10, h=1.0):
     level = float(median.mean(dtype=np.float64)) or float(luminance.mean(dtype=np.float64))
     floor = np.float32(max(pooling.GUIDE_FLOOR * level, float(np.finfo(np.float32).tiny)))
     guide = np.log(median + floor)
-    above = np.log(luminance + floor) - guide
+    surroundings = np.log(reference_scatter_level(luminance, median, floor, pooling.SCATTER_RADIUS) + floor)
+    above = np.maximum(np.log(luminance + floor) - surroundings, 0)
     step = pooling._TABLE_SIZE / pooling._TABLE_END
     penalty = above * above * np.float32(step / (2.0 * pooling.OUTLIER_RANGE ** 2))
     spatial = np.exp(-np.arange(-radius, radius + 1) ** 2 / (2.0 * sigma * sigma)).astype(np.float32)
@@ -214,3 +231,15 @@ def test_pooled_variance_of_a_sparse_component_is_the_bilateral_written_out():
     np.testing.assert_allclose(pooled, expected, rtol=1e-5, atol=1e-30)
     assert np.all(pooled[12:20, 12:48] > 0) and np.all(pooled[31:39, 12:48] > 0)  # rows pooled from their taps
     assert np.all(pooled[:10] == 0) and np.all(pooled[46:] == 0)  # no tap reaches the light: nothing pooled
+
+
+def test_pooled_variance_of_a_scatter_of_samples_is_the_bilateral_written_out():
+    """Hits among zeros, one pixel in 7, beside a lit block: the scatter's level, which
+    the hits' outlier penalty is measured from there, follows the reference."""
+    rng = np.random.default_rng(7)
+    value = np.where(rng.uniform(size=(40, 50, 1)) < 1 / 7, rng.uniform(5.0, 15.0, (40, 50, 3)), 0.0)
+    value[:, 35:] = rng.uniform(0.5, 2.0, (40, 15, 3))
+    value = value.astype(np.float32)
+    variance = (0.3 * value ** 2).astype(np.float32)
+    np.testing.assert_allclose(pooled_variance(value, variance), reference_pooled_variance(value, variance),
+                               rtol=1e-5, atol=1e-30)
