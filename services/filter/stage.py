@@ -91,14 +91,24 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
     if not (np.any(value) or any(np.any(v) for v, _ in signals)):
         filtered = np.zeros_like(value)
     else:
-        pooled = pooled_variance(value, variance)
+        brightness = brightness_of(value)
+        pooled = pooled_variance(value, variance, brightness=brightness)
         neighbours = []
         for (frame, motion), (neighbour_value, neighbour_variance) in zip(motions, signals):
-            brightness = brightness_of(neighbour_value)
-            neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance, brightness=brightness)
-            neighbours.append(Neighbour(without_fireflies(neighbour_value, neighbour_pooled, brightness=brightness),
+            neighbour_brightness = brightness_of(neighbour_value)
+            neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance, brightness=neighbour_brightness)
+            neighbours.append(Neighbour(without_fireflies(neighbour_value, neighbour_pooled,
+                                                          brightness=neighbour_brightness),
                                         neighbour_pooled, frame, motion))
-        window = packer.pack(value, variance, pooled, neighbours, radius + params.patch)
+        # A pixel's features are the mean over all of its paths. Where the component
+        # is a scatter of samples among zeros, from 2 spp on, the few paths that gave
+        # it a sample are a minority whose features differ from the rest (a lamp hit
+        # through the glass ball against the wall behind it): compared, the features
+        # told hit pixels from the others and kept each hit as it was. At 1 spp the
+        # one path is the component's own, and its features keep their weight.
+        spp = int(centre.render.attributes.get("spp") or 1)
+        window = packer.pack(value, variance, pooled, neighbours, radius + params.patch,
+                             without_features=brightness.scattered if spp > 1 else None)
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon)
     if centre.render.is_diffuse(component):
         filtered = filtered * centre.render.layers[f"{component}.albedo"]

@@ -276,17 +276,34 @@ def _any_positive(array):
 
 @dataclass(frozen=True)
 class Brightness:
-    """A signal's luminance (H, W) and its 3x3 median, which fireflies do not move:
-    what the pooled variance is guided by and the neighbours' fireflies are found
-    with, computed once for both."""
+    """A signal's luminance (H, W), its 3x3 median, which fireflies do not move, the
+    floor of the log guide, and the brightness of each pixel's surroundings (the
+    median, or a scatter's level, `_scatter_level`): what the pooled variance is
+    guided by and the neighbours' fireflies are found with, computed once for both."""
 
     luminance: np.ndarray
     median: np.ndarray
+    floor: np.float32
+    surroundings: np.ndarray
+
+    @property
+    def scattered(self) -> np.ndarray:
+        """Where the signal is a scatter of samples among zeros (H, W), bool."""
+        return (self.median < self.floor) & (self.surroundings > self.median)
 
 
 def brightness_of(value: np.ndarray) -> Brightness:
     luminance = _luminance(np.asarray(value, np.float32))
-    return Brightness(luminance, cv2.medianBlur(luminance, 3) if min(luminance.shape) >= 3 else luminance)
+    median = cv2.medianBlur(luminance, 3) if min(luminance.shape) >= 3 else luminance
+    # The floor from the median too: one 1e6 firefly would otherwise raise the mean,
+    # and with it the floor, above every other pixel; from the luminance where every
+    # median is 0 (a component of isolated samples).
+    level = float(median.mean(dtype=np.float64)) or float(luminance.mean(dtype=np.float64))
+    floor = np.float32(max(GUIDE_FLOOR * level, float(np.finfo(np.float32).tiny)))
+    below_floor = np.where(median < floor, luminance, np.float32(0))
+    occupied = cv2.boxFilter(below_floor, -1, (2 * SCATTER_RADIUS + 1,) * 2, normalize=False,
+                             borderType=cv2.BORDER_CONSTANT)
+    return Brightness(luminance, median, floor, _scatter_level(luminance, median, floor, occupied, SCATTER_RADIUS))
 
 
 def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL_SIGMA,
@@ -299,18 +316,9 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     if not _any_positive(variance):
         return np.zeros_like(variance)
     brightness = brightness_of(value) if brightness is None else brightness
-    luminance, median = brightness.luminance, brightness.median
-    # The floor from the median too: one 1e6 firefly would otherwise raise the mean,
-    # and with it the floor, above every other pixel; from the luminance where every
-    # median is 0 (a component of isolated samples).
-    level = float(median.mean(dtype=np.float64)) or float(luminance.mean(dtype=np.float64))
-    floor = np.float32(max(GUIDE_FLOOR * level, float(np.finfo(np.float32).tiny)))
-    below_floor = np.where(median < floor, luminance, np.float32(0))
-    occupied = cv2.boxFilter(below_floor, -1, (2 * SCATTER_RADIUS + 1,) * 2, normalize=False,
-                             borderType=cv2.BORDER_CONSTANT)
+    luminance, median, floor = brightness.luminance, brightness.median, brightness.floor
     guide = np.log(median + floor)
-    surroundings = np.log(_scatter_level(luminance, median, floor, occupied, SCATTER_RADIUS) + floor)
-    above = np.maximum(np.log(luminance + floor) - surroundings, 0)
+    above = np.maximum(np.log(luminance + floor) - np.log(brightness.surroundings + floor), 0)
     offsets = np.arange(-radius, radius + 1)
     spatial = np.exp(-offsets * offsets / (2.0 * sigma * sigma)).astype(np.float32)
     step = _TABLE_SIZE / _TABLE_END

@@ -198,10 +198,11 @@ class WindowPacker:
         return self._buffers
 
     def pack(self, value: np.ndarray, variance: np.ndarray, pooled: np.ndarray, neighbours: list[Neighbour],
-             pad: int) -> PackedWindow:
+             pad: int, without_features: np.ndarray | None = None) -> PackedWindow:
         """A component's window: frame t's signal (value, its own variance and its
         pooled variance, `variance.py`) as centres and as candidates, then each
-        neighbour warped to t."""
+        neighbour warped to t. Centres where `without_features` (H, W) is set are
+        weighed by colour alone (their 1 / ‖∇f‖² terms 0, so every Φ_j² is 0)."""
         names = self.compared_features(neighbours)
         buffers = self._buffers_for(value.shape[-1], names, pad)
         frames = 2 + len(neighbours)
@@ -221,6 +222,9 @@ class WindowPacker:
                        np.ascontiguousarray(neighbour.variance, np.float32), feature_stack, feature_variance_stack,
                        stack_first, group_start, np.ascontiguousarray(neighbour.motion.vectors, np.float32),
                        np.ascontiguousarray(neighbour.motion.valid, np.float32), pad)
+        inv_feature_norm = buffers.inv_feature_norm
+        if without_features is not None and names and np.any(without_features):
+            inv_feature_norm = np.where(without_features, np.float32(0), inv_feature_norm)
         return PackedWindow(buffers.values[:frames], buffers.variances[:frames], buffers.valid[:frames],
                             buffers.features[:frames], buffers.feature_variances[:frames], group_start,
-                            buffers.inv_feature_norm, buffers.height, buffers.width, pad)
+                            inv_feature_norm, buffers.height, buffers.width, pad)

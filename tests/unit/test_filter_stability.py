@@ -157,20 +157,29 @@ def test_fireflies_stay_finite_and_are_not_spread(tmp_path):
         assert np.isfinite(layers["color"]).all()
 
 
-def test_a_scatter_of_samples_among_zeros_is_filtered_to_its_level(tmp_path):
+@pytest.mark.parametrize("features_mark_the_hits", [False, True])
+def test_a_scatter_of_samples_among_zeros_is_filtered_to_its_level(tmp_path, features_mark_the_hits):
     """The residual of a lamp seen through glass at 2 spp: each sample is 14.7 with
     probability 1/14, one pixel in 7 has a hit and every 3x3 median is 0. These hits
     are the signal's noise, not fireflies: they are averaged to their level, about
     1.05, in frame t and in its warped neighbours, and nothing of their light is
     lost. (With the zeros' noise taken for every pixel, nothing was filtered and the
-    neighbours' hits were removed as fireflies: the mean fell to 0.4.)"""
+    neighbours' hits were removed as fireflies: the mean fell to 0.4.) So too where
+    the pixel's features, the mean of its paths', are the lamp's (albedo 0) for the
+    path that hit it and the wall's for the other, as behind glass: compared, they
+    kept each hit as it was."""
     rng = np.random.default_rng(8)
     frames = []
     for t in range(3):
         layers, attributes = contract_frame(48, 64, value=0.2, variance=0.005, t=t)
-        samples = np.where(rng.uniform(size=(2, 48, 64, 1)) < 1 / 14, 14.7, 0.0)
+        hits = rng.uniform(size=(2, 48, 64, 1)) < 1 / 14
+        samples = np.where(hits, 14.7, 0.0)
         layers["residual"] = np.repeat(samples.mean(axis=0), 3, axis=2).astype(np.float32)
         layers["residual.var"] = np.repeat(samples.var(axis=0, ddof=1) / 2, 3, axis=2).astype(np.float32)
+        if features_mark_the_hits:
+            albedo = np.where(hits, 0.0, 0.6)
+            layers["albedo"] = np.repeat(albedo.mean(axis=0), 3, axis=2).astype(np.float32)
+            layers["albedo.var"] = np.repeat(albedo.var(axis=0, ddof=1) / 2, 3, axis=2).astype(np.float32)
         layers["color"] = np.sum([layers[c] for c in COMPONENTS], axis=0)
         frames.append((layers, {**attributes, "spp": "2"}))
     _, results = run_job(tmp_path, frames)
