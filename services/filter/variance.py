@@ -279,7 +279,8 @@ class Brightness:
     """A signal's luminance (H, W), its 3x3 median, which fireflies do not move, the
     floor of the log guide, and the brightness of each pixel's surroundings (the
     median, or a scatter's level, `_scatter_level`): what the pooled variance is
-    guided by and the neighbours' fireflies are found with, computed once for both."""
+    guided by, the neighbours' fireflies are found with and frame t's scatter is
+    told by, computed once for all of them."""
 
     luminance: np.ndarray
     median: np.ndarray
