@@ -66,7 +66,9 @@ NEIGHBOUR_FIREFLY_SIGMAS = 10.0  # see without_fireflies; 5 and 20 measured the 
 # among near-black pixels would be large differences in log space.
 GUIDE_FLOOR = 1e-3
 # Where most pixels around are 0, outliers are measured from the level of the
-# scatter of samples over the 7x7 pixels around (see _scatter_level).
+# scatter of samples over the 7x7 pixels around (see _scatter_level). 15x15 took in
+# sparser scatters but measured within 3% of it (cornell-glass, 640x360, 1-256 spp)
+# at 4.6x the taps.
 SCATTER_RADIUS = 3
 _TABLE_SIZE = 1024
 _TABLE_END = 16.0  # exp(−16) ≈ 1e-7: beyond that a tap weighs nothing
