@@ -106,9 +106,8 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # through the glass ball against the wall behind it): compared, the features
         # told hit pixels from the others and kept each hit as it was. At 1 spp the
         # one path is the component's own, and its features keep their weight.
-        spp = int(centre.render.attributes.get("spp") or 1)
         window = packer.pack(value, variance, pooled, neighbours, radius + params.patch,
-                             without_features=brightness.scattered if spp > 1 else None)
+                             without_features=brightness.scattered if centre.render.spp > 1 else None)
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon)
     if centre.render.is_diffuse(component):
         filtered = filtered * centre.render.layers[f"{component}.albedo"]
@@ -167,8 +166,7 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
         scale = depth_scale(centre.layers)
         frames = {}
         for s, render in renders.items():
-            features, variances = prefiltered_features(render.layers, feature_names, params, scale,
-                                                       int(render.attributes.get("spp") or 1))
+            features, variances = prefiltered_features(render.layers, feature_names, params, scale, render.spp)
             gradients = {n: feature_gradient_norm(features[n]) for n in feature_names} if s == t else {}
             frames[s] = PreparedFrame(s, render, features, variances, gradients)
         seconds["prefilter"] = time.perf_counter() - started

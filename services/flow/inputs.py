@@ -66,6 +66,11 @@ class RenderFrame:
         frame = self.attributes.get("frame")
         return int(frame) if frame not in (None, "") else None
 
+    @property
+    def spp(self) -> int:
+        """The render's samples per pixel; 1 where a file does not say."""
+        return int(self.attributes.get("spp") or 1)
+
     def is_diffuse(self, component: str) -> bool:
         return component in self.diffuse_components
 

@@ -337,6 +337,7 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
     add_equal_error(results, reference_error)
     plots = _plots(out, results, reference_error)
     rows = [_row(r) for r in results]
+    verdicts = _verdicts(results, reference_error)
     notes = "\n".join([
         f"Scene {config.scene}, {config.width}x{config.height}, frames 0-{config.frames - 1}; reference "
         f"{config.reference_spp} spp ({config.reference_factor}x the largest), its own relMSE "
@@ -344,14 +345,14 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
         "of frame-to-frame differences; eq_spp_x is the equal-error spp over the spp used, against the noise-free "
         "image (the reference's own relMSE taken off every relMSE), and as measured. Times are seconds per "
         "frame (flow: the pairs' total over the frames).",
-        "", *_verdicts(results, reference_error), "", "Plots: " + ", ".join(p.name for p in plots),
+        "", *verdicts, "", "Plots: " + ", ".join(p.name for p in plots),
         "", "Where the error is, by component: each component's share of the colour's relMSE (its squared error "
         "over the colour reference's square, metrics.component_rel_mse), noisy -> filtered, and how much the "
         "filter takes off it.", "", markdown_table(_component_rows(results))])
     payload = {"config": {**asdict(config), "reference_spp": config.reference_spp},
                "reference_relmse": reference_error,
                "results": [asdict(r) for r in results], "plots": [p.name for p in plots],
-               "verdicts": _verdicts(results, reference_error), "wall_s": time.perf_counter() - started}
+               "verdicts": verdicts, "wall_s": time.perf_counter() - started}
     return write_benchmark(out, "tradeoff", payload, rows, "Speed/accuracy trade", notes=notes)
 
 
