@@ -30,6 +30,8 @@ QUEUES = (POST_QUEUE, RENDER_QUEUE)  # a worker of both serves post first, at ea
 TASK_NAMES = {"render": "pathfarm.render", "flow": "pathfarm.flow", "filter": "pathfarm.filter",
               "finalize": "pathfarm.finalize"}
 MAX_PRIORITY = 9
+SEP = ":"  # kombu names a queue's priority lists `post`, `post:1`, ... `post:9`
+UNACKED_KEY = "unacked"  # kombu's hash of delivered, unacknowledged messages (workers/broker.py reads it)
 
 
 def redis_url() -> str:
@@ -66,7 +68,8 @@ def make_app() -> Celery:
             "visibility_timeout": visibility,
             "queue_order_strategy": "priority",
             "priority_steps": list(range(MAX_PRIORITY + 1)),
-            "sep": ":",
+            "sep": SEP,
+            "unacked_key": UNACKED_KEY,
             # look for messages of vanished workers often enough that a short
             # visibility timeout (tests, small farms) is honoured to within seconds
             "unacked_restore_interval": max(1, min(10, visibility // 5)),

@@ -1,7 +1,7 @@
 """The farm's scheduler glue: put a job's stage graph into Redis and publish what is
 ready, publish dependents as inputs land, cancel, retry, rebuild after Redis lost its
-data, and read a job's status. Used by the API, `pathfarm run` (with a farm) and the
-tasks themselves."""
+data or a message, and read a job's status. Used by the API, `pathfarm run` (with a
+farm) and the tasks themselves."""
 from __future__ import annotations
 
 import logging
@@ -13,8 +13,10 @@ from pathlib import Path
 
 from services.pipeline.graph import StageGraph, TaskKey
 from services.pipeline.jobs import Job, clear_cancelled, iter_jobs, mark_cancelled
-from services.pipeline.state import TERMINAL_JOB_STATES, job_state, load_record, now, rebuild_records, remaining_inputs
+from services.pipeline.state import (TERMINAL_JOB_STATES, TaskRecord, job_state, load_record, now, rebuild_records,
+                                     remaining_inputs)
 from services.pipeline.status import summarize
+from workers.broker import message_id, messages_present
 from workers.celery_app import TASK_NAMES, app, broker_priority, queue_for, redis_url
 from workers.ledger import Ledger, connect
 
@@ -22,6 +24,9 @@ log = logging.getLogger("pathfarm.scheduler")
 RECONCILE_LOCK = "pathfarm:reconcile"
 STALE_READY_S = 30.0  # publishing takes milliseconds; a claim this old lost its publisher
 CONFIRM_FORGOTTEN_S = 5.0  # a job its creator is submitting right now shows in Redis by then
+# A message is out of the broker's keys only between a worker's BRPOP and its write to
+# `unacked`, milliseconds: one still missing this much later was lost.
+CONFIRM_LOST_S = 5.0
 
 _ledger: Ledger | None = None
 _ledger_lock = threading.Lock()
@@ -38,7 +43,7 @@ def ledger() -> Ledger:
 def publish(job_id: str, root: str, priority: int, gen: str, keys: tuple[TaskKey, ...] | list[TaskKey]) -> None:
     """Send one message per stage instance, then record them as queued."""
     for key in keys:
-        app.send_task(TASK_NAMES[key.stage], args=[job_id, root, key.t, gen],
+        app.send_task(TASK_NAMES[key.stage], args=[job_id, root, key.t, gen], task_id=message_id(job_id, gen, key),
                       queue=queue_for(key.stage), priority=broker_priority(priority))
     ledger().mark_sent(job_id, gen, list(keys))
 
@@ -133,32 +138,32 @@ def _finished_on_disk(job: Job) -> bool:
 
 
 def reconcile_all(store: Path | None = None) -> list[str]:
-    """Repair what a dead process left undone, under a Redis lock (one at a time):
-    resubmit every unfinished job of the store that Redis knows nothing of (Redis
-    lost its data, or the API died between creating and submitting a job), and
-    publish stages claimed `ready` long ago whose publisher died before sending them.
-    A job is taken as forgotten only when Redis still lacks it CONFIRM_FORGOTTEN_S
-    after first seen so: a job being created has its files a moment before its state.
-    Returns the ids of the jobs it touched."""
+    """Repair what a dead process or a lost message left undone, under a Redis lock
+    (one at a time), and return the ids of the jobs it touched:
+    - resubmit every unfinished job of the store that Redis knows nothing of (Redis
+      lost its data, or the API died between creating and submitting a job). A job is
+      taken as forgotten only when Redis still lacks it CONFIRM_FORGOTTEN_S after first
+      seen so: a job being created has its files a moment before its state;
+    - send again the message of every stage the broker lost (`queued`, or claimed
+      `ready` long ago by a publisher that died), when it is still missing
+      CONFIRM_LOST_S after first seen missing. One that is there is never sent twice:
+      a second message for a running stage would count its worker as lost."""
     client = ledger().redis
     if not client.set(RECONCILE_LOCK, "1", nx=True, ex=120):
         return []
     touched = []
     try:
-        forgotten = []
+        forgotten, waiting = [], {}
         for job in iter_jobs(store):
             live = ledger().read(job.id)
             if live is None:
                 if not _finished_on_disk(job):
                     forgotten.append(job)
                 continue
-            meta, records = live
-            stale = [key for key, record in records.items()
-                     if record.state == "ready" and record.ready_at is not None and now() - record.ready_at > STALE_READY_S]
-            if stale and meta.get("cancelled") != "1":
-                log.warning("publishing %s of job %s, claimed but never sent", ", ".join(map(str, stale)), job.id)
-                publish(job.id, meta["root"], job.spec.priority, meta["gen"], stale)
-                touched.append(job.id)
+            keys = _awaiting_a_worker(*live)
+            if keys:
+                waiting[job.id] = (job, live[0], keys)
+        touched += _resend_lost(waiting)
         if forgotten:
             time.sleep(CONFIRM_FORGOTTEN_S)
         for job in forgotten:
@@ -170,3 +175,44 @@ def reconcile_all(store: Path | None = None) -> list[str]:
     finally:
         client.delete(RECONCILE_LOCK)
     return touched
+
+
+def _awaiting_a_worker(meta: dict[str, str], records: dict[TaskKey, TaskRecord]) -> list[TaskKey]:
+    """The stages whose message should be in the broker: queued ones, and those claimed
+    `ready` longer ago than a publisher takes (a younger claim is being published now)."""
+    if meta.get("cancelled") == "1":
+        return []
+    return [key for key, record in records.items()
+            if record.state == "queued"
+            or (record.state == "ready" and record.ready_at is not None and now() - record.ready_at > STALE_READY_S)]
+
+
+def _resend_lost(waiting: dict[str, tuple[Job, dict[str, str], list[TaskKey]]]) -> list[str]:
+    missing = _missing_messages(waiting)
+    if not missing:
+        return []
+    time.sleep(CONFIRM_LOST_S)
+    still = _missing_messages({job_id: waiting[job_id] for job_id in missing})
+    touched = []
+    for job_id, keys in missing.items():
+        job, meta, _ = waiting[job_id]
+        live = ledger().read(job_id)  # after the broker's answer: a stage done meanwhile is no longer waiting
+        if live is None or live[0].get("gen") != meta["gen"]:
+            continue
+        lost = [key for key in _awaiting_a_worker(*live) if key in keys and key in still.get(job_id, ())]
+        if lost:
+            log.warning("sending %s of job %s again: the broker lost its message", ", ".join(map(str, lost)), job_id)
+            publish(job_id, meta["root"], job.spec.priority, meta["gen"], lost)
+            touched.append(job_id)
+    return touched
+
+
+def _missing_messages(waiting: dict[str, tuple[Job, dict[str, str], list[TaskKey]]]) -> dict[str, list[TaskKey]]:
+    ids = {message_id(job_id, meta["gen"], key): (job_id, key)
+           for job_id, (_, meta, keys) in waiting.items() for key in keys}
+    present = messages_present(ledger().redis, list(ids))
+    missing: dict[str, list[TaskKey]] = {}
+    for id_, (job_id, key) in ids.items():
+        if id_ not in present:
+            missing.setdefault(job_id, []).append(key)
+    return missing

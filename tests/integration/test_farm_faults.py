@@ -1,11 +1,13 @@
 """Faults on the real farm: a worker SIGKILLed mid-render, redis-server restarted
-mid-job, cancel mid-job, a forced failure then retry, and a poisoned frame that
-kills its worker process every time it runs."""
+mid-job, a message the broker lost, cancel mid-job, a forced failure then retry, and a
+poisoned frame that kills its worker process every time it runs."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import time
+from collections import Counter
 
 import httpx
 import numpy as np
@@ -16,6 +18,7 @@ from services.pipeline.spec import JobSpec
 from services.pipeline.state import load_record
 from services.store.exr import read_exr
 from tests.integration.conftest import wait_until
+from workers.broker import message_id, priority_lists
 
 pytestmark = pytest.mark.integration
 
@@ -70,6 +73,36 @@ def test_restart_redis_mid_job_and_the_job_completes(farm, api_server):
     records = farm.records(job_id)
     assert all(record["runs"] == 1 for record in records.values()), {n: r["runs"] for n, r in records.items()}
     _every_output_finite(farm, job_id, range(6))
+
+
+def _queued_message_ids(client) -> Counter:
+    return Counter(json.loads(raw)["headers"]["id"] for name in priority_lists() for raw in client.lrange(name, 0, -1))
+
+
+def test_a_message_the_broker_lost_is_sent_again_and_no_other_twice(farm):
+    """What a Redis restart can do: a worker's BRPOP pops a message, and Redis goes away
+    before the worker records it as delivered. Made here by deleting one waiting render's
+    message while no worker runs; the API's reconcile sends that one again, and only it."""
+    farm.workers.stop_all()
+    job_id = farm.submit(frames="0:3")
+    client = farm.redis_server.client()
+    gen = client.hget(f"pathfarm:job:{job_id}", "gen")
+    ids = [message_id(job_id, gen, TaskKey("render", t)) for t in range(3)]
+    wait_until(lambda: all(_queued_message_ids(client)[i] == 1 for i in ids), 10, what="the renders' messages")
+    lost = ids[1]
+    for name in priority_lists():
+        for raw in client.lrange(name, 0, -1):
+            if json.loads(raw)["headers"]["id"] == lost:
+                assert client.lrem(name, 1, raw) == 1
+    assert _queued_message_ids(client)[lost] == 0
+    wait_until(lambda: _queued_message_ids(client)[lost] == 1, 45, interval=0.5, what="the lost message sent again")
+    time.sleep(2.0)
+    assert [_queued_message_ids(client)[i] for i in ids] == [1, 1, 1], "a message that was there was sent twice"
+    farm.workers.ensure(2)
+    final = farm.wait(job_id, "done", timeout=120)
+    assert final["errors"] == []
+    records = farm.records(job_id)
+    assert all(r["attempts"] == 1 and r["runs"] == 1 for r in records.values()), records
 
 
 def test_cancel_mid_job_stops_queued_and_running_work(farm, alice):
