@@ -16,7 +16,7 @@ from services.filter.kernel import joint_nlmeans_kernel
 class NLMeansParams:
     """The paper's parameters (seed-notes §4)."""
 
-    radius: int = 5  # r with the temporal window
+    radius: int = 5  # r with the temporal window of three frames
     spatial_radius: int = 10  # r when only one frame is available
     patch: int = 3  # f: patches of side 2f+1
     k_c: float = 0.45
@@ -36,6 +36,25 @@ class NLMeansParams:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"NL-means {name} must be positive and finite, got {value!r}")
+
+    def radius_for(self, frames: int) -> int:
+        """r for a window of `frames` frames. The paper gives three frames r = 5 (363
+        candidates) and one frame r = 10 (441). Two frames, at a job's first and last
+        frame or where a component's motion is known one way only, get the smallest r
+        with at least the three frames' candidates (r = 7: 450), at most the one
+        frame's r. With r = 5 they had 242 candidates: on cornell-glass, whose flicker
+        is measured over frames 0-2, those end frames were worse than the spatial
+        filter alone at 1-4 spp, and r = 7 took 5-21% off the flicker at 1-16 spp at
+        640x360 (README, "bench tradeoff")."""
+        if frames >= 3:
+            return self.radius
+        if frames <= 1:
+            return self.spatial_radius
+        candidates = 3 * (2 * self.radius + 1) ** 2
+        radius = self.radius
+        while frames * (2 * radius + 1) ** 2 < candidates and radius < self.spatial_radius:
+            radius += 1
+        return radius
 
 
 @dataclass

@@ -84,7 +84,7 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         described.append(f"{s}:no motion" if motion is None else f"{s}:{motion.source}")
         if motion is not None:
             motions.append((frames[s], motion))
-    radius = params.radius if motions else params.spatial_radius
+    radius = params.radius_for(1 + len(motions))
     signals = [frame.render.filtered_signal(component) for frame, _ in motions]
     # Checked before any of the window is made: the warp of zeros is zero, and so is
     # the weighted mean of a window of zeros, exactly.

@@ -186,12 +186,17 @@ def _solvers() -> tuple[cv2.DISOpticalFlow, cv2.VariationalRefinement]:
 
 
 def estimate_flow(grey_0: np.ndarray, grey_1: np.ndarray, params: FlowParams = FlowParams(),
-                  dis_inputs: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                  dis_inputs: tuple[np.ndarray, np.ndarray] | None = None,
+                  initial: np.ndarray | None = None) -> np.ndarray:
     """Motion v with grey_1(x + v(x)) ≈ grey_0(x), (H, W, 2) float32, x right, y down.
-    `dis_inputs` are the 8-bit copies of the two greys, when the caller has them."""
+    `dis_inputs` are the 8-bit copies of the two greys, when the caller has them.
+    `initial` (H, W, ≥2), where given, is the start the refinement minimises the
+    energy from, instead of DIS's."""
     height, width = grey_0.shape
     dis, refine = _solvers()
-    if min(height, width) >= DIS_MIN_SIDE:
+    if initial is not None:
+        flow = np.array(initial[..., :2], np.float32)
+    elif min(height, width) >= DIS_MIN_SIDE:
         dis.setFinestScale(params.dis_finest_scale)
         dis.setPatchStride(params.dis_patch_stride)
         bytes_0, bytes_1 = dis_inputs or (_dis_input(grey_0), _dis_input(grey_1))
@@ -286,16 +291,22 @@ os.register_at_fork(after_in_child=_new_backward_pass)
 
 def flow_between(image_t: np.ndarray, image_t1: np.ndarray,
                  var_t: np.ndarray | None = None, var_t1: np.ndarray | None = None,
-                 params: FlowParams = FlowParams()) -> FlowResult:
+                 params: FlowParams = FlowParams(),
+                 initial: tuple[np.ndarray, np.ndarray] | None = None) -> FlowResult:
     """Forward and backward flow of one component between frames t and t+1, with
     their occlusion masks. The variances, when given, set the pre-smoothing that keeps
-    sampling noise from being read as motion at low spp."""
+    sampling noise from being read as motion at low spp. `initial`, where given, is
+    (forward, backward) to start from instead of DIS (`estimate_flow`)."""
     grey_t, grey_t1, noise = log_grey(image_t, image_t1, var_t, var_t1)
     sigma = presmooth_sigma(noise, params)
     grey_t, grey_t1 = _blur(grey_t, sigma), _blur(grey_t1, sigma)
-    bytes_t, bytes_t1 = _dis_input(grey_t), _dis_input(grey_t1)
-    backward_job = _BACKWARD_PASS.submit(estimate_flow, grey_t1, grey_t, params, (bytes_t1, bytes_t))
-    forward = estimate_flow(grey_t, grey_t1, params, (bytes_t, bytes_t1))
+    if initial is None:
+        bytes_t, bytes_t1 = _dis_input(grey_t), _dis_input(grey_t1)
+        backward_job = _BACKWARD_PASS.submit(estimate_flow, grey_t1, grey_t, params, (bytes_t1, bytes_t))
+        forward = estimate_flow(grey_t, grey_t1, params, (bytes_t, bytes_t1))
+    else:
+        backward_job = _BACKWARD_PASS.submit(estimate_flow, grey_t1, grey_t, params, None, initial[1])
+        forward = estimate_flow(grey_t, grey_t1, params, None, initial[0])
     backward = backward_job.result()
     return FlowResult(forward, backward, consistency_mask(forward, backward),
                       consistency_mask(backward, forward), sigma)

@@ -13,6 +13,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
+
 from services.flow.estimate import CAUSTIC_SMOOTHNESS, FlowParams, flow_between
 from services.flow.inputs import RenderFrame
 from services.store.exr import write_exr
@@ -31,6 +33,29 @@ def smoothness_for(component: str, frame: RenderFrame, params: FlowParams) -> fl
     if component == CAUSTIC_CARRIER and any(c in frame.components for c in SPECULAR_COMPONENTS):
         return CAUSTIC_SMOOTHNESS
     return params.smoothness
+
+
+def render_start(component: str, frame_t: RenderFrame, frame_t1: RenderFrame
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where the flow of a diffuse component's irradiance starts: the render's motion
+    of the primary hit, forward from t and backward from t+1, which the refinement
+    then corrects where the lighting moves otherwise (a shadow, a caustic). None:
+    start from DIS. Lighting mostly moves with the surface it falls on, and irradiance
+    is smooth, with little texture for DIS to match: on cornell-glass (camera
+    drifting about a pixel a frame) DIS's start was 3 px off the primary motion (the
+    median, indirect irradiance, even at 256 spp), and only 18-40% of the pixels
+    passed the forward-backward test, so the filter had frame t alone for the rest.
+    From the render's motion 98% pass; at 640x360 the indirect irradiance's flicker
+    fell 2.9x at 1 spp and 1.6x at 16, the frame's flicker by 10-19% at 1-16 spp
+    (README, "bench tradeoff"). Choosing per pixel between this and DIS's flow, by
+    which warps the grey image closer, measured worse than DIS alone. Not for the
+    residual, which has no motion of its own from the render."""
+    if not frame_t.is_diffuse(component):
+        return None
+    ahead, behind = frame_t.motion(component, "next"), frame_t1.motion(component, "prev")
+    if ahead is None or behind is None:
+        return None
+    return ahead[0], behind[0]
 
 
 def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams = FlowParams()
@@ -55,12 +80,14 @@ def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams 
             image_t, var_t = frame_t.filtered_signal(c)
             image_t1, var_t1 = frame_t1.filtered_signal(c)
         component_params = replace(params, smoothness=smoothness_for(c, frame_t, params))
-        result = flow_between(image_t, image_t1, var_t, var_t1, component_params)
+        initial = render_start(c, frame_t, frame_t1)
+        result = flow_between(image_t, image_t1, var_t, var_t1, component_params, initial)
         layers[f"{c}.flow_fwd"] = result.forward
         layers[f"{c}.flow_bwd"] = result.backward
         layers[f"{c}.flow_fwd_valid"] = result.forward_valid
         layers[f"{c}.flow_bwd_valid"] = result.backward_valid
         attributes[f"flow.{c}.source"] = "irradiance" if frame_t.is_diffuse(c) else "color"
+        attributes[f"flow.{c}.start"] = "render motion" if initial is not None else "DIS"
         attributes[f"flow.{c}.smoothness"] = f"{component_params.smoothness:g}"
         attributes[f"flow.{c}.presmooth_sigma"] = f"{result.presmooth_sigma:.3f}"
         attributes[f"flow.{c}.fwd_valid_fraction"] = f"{float(result.forward_valid.mean()):.4f}"

@@ -189,6 +189,14 @@ def test_parameters_are_validated():
         NLMeansParams(radius=-1)
 
 
+def test_the_radius_keeps_at_least_the_three_frame_window_s_candidates():
+    params = NLMeansParams()
+    assert [params.radius_for(frames) for frames in (1, 2, 3)] == [10, 7, 5]  # 441, 450, 363 candidates
+    assert NLMeansParams(radius=0, spatial_radius=0).radius_for(2) == 0  # never beyond the one-frame r
+    assert NLMeansParams(radius=3, spatial_radius=4).radius_for(2) == 4
+    assert NLMeansParams(radius=6, spatial_radius=2).radius_for(2) == 6  # nor below the three-frame r
+
+
 def test_feature_layouts_the_kernel_has_no_slot_for_are_refused():
     rng = np.random.default_rng(3)
     window = random_window(rng, 6, 7, 1)
@@ -239,7 +247,8 @@ def test_ends_clamp_and_spatial_only_uses_the_wider_window(tmp_path):
     scene = SyntheticScene(24, 32)
     layout, spec = _job(tmp_path / "temporal", scene, 2, spp=8)
     _, first = read_exr(filter_frame(layout, spec, 0))
-    assert first["filter.residual.window"] == "0,1:flow"
+    # two frames: r = 7, 2 x 15² candidates, at least the 3 x 11² of three frames
+    assert first["filter.residual.window"] == "0,1:flow" and first["filter.residual.radius"] == "7"
     layout, spec = _job(tmp_path / "spatial", scene, 2, spp=8, filter_spec=FilterSpec(temporal=False))
     _, spatial = read_exr(filter_frame(layout, spec, 1))
     assert spatial["filter.residual.window"] == "1" and spatial["filter.residual.radius"] == "10"

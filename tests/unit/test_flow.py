@@ -208,3 +208,30 @@ def test_a_pair_whose_components_all_have_render_motion_still_gets_its_file(tmp_
     layers, attributes = read_exr(flow_pair(layout, 0))
     assert attributes["flowed_components"] == ""
     assert set(layers) == {"color.flow_fwd", "color.flow_bwd", "color.flow_fwd_valid", "color.flow_bwd_valid"}
+
+
+def test_irradiance_flow_starts_from_the_render_motion_where_lighting_has_no_texture(tmp_path):
+    """Lighting is smooth and mostly moves with the surface it falls on: here a broad
+    glow the camera drifts across by (2, 1) px, at 4 spp. DIS finds little to match in
+    it, so the flow starts from the render's primary motion and refines that (from
+    DIS's start: 2.3 px off, 14% of the pixels consistent)."""
+    height, width, motion = 64, 96, np.array([2.0, 1.0], np.float32)
+    rng = np.random.default_rng(3)
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    layout = JobLayout(tmp_path)
+    scene = SyntheticScene(height, width, components=("diffuse_direct", "residual"), diffuse=("diffuse_direct",))
+    for t in (0, 1):
+        layers, attributes = scene.noisy(t, 4)
+        glow = 0.2 + np.exp(-((xx - 40 - motion[0] * t) ** 2 + (yy - 30 - motion[1] * t) ** 2) / (2 * 30.0 ** 2))
+        variance = np.repeat((0.8 * glow[..., None]) ** 2 / 4, 3, axis=-1).astype(np.float32)
+        irradiance = glow[..., None] + np.sqrt(variance) * rng.standard_normal((height, width, 3)).astype(np.float32)
+        layers["diffuse_direct.irradiance"], layers["diffuse_direct.irradiance.var"] = irradiance, variance
+        layers["diffuse_direct.motion"] = np.broadcast_to(motion, (height, width, 2)).copy()
+        layers["diffuse_direct.motion_prev"] = np.broadcast_to(-motion, (height, width, 2)).copy()
+        write_exr(layout.render(t), layers, attributes)
+    layers, attributes = read_exr(flow_pair(layout, 0))
+    assert attributes["flow.diffuse_direct.start"] == "render motion"
+    assert attributes["flow.residual.start"] == "DIS"  # the render gives the residual no motion
+    truth = np.broadcast_to(motion, (height, width, 2))
+    assert endpoint_error(layers["diffuse_direct.flow_fwd"], truth, 8) < 0.2
+    assert layers["diffuse_direct.flow_fwd_valid"].mean() > 0.9
