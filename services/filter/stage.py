@@ -21,7 +21,7 @@ import numpy as np
 from services.flow.inputs import RenderFrame
 from services.filter.features import available_features, depth_scale, prefiltered_features
 from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, filter_packed
-from services.filter.variance import brightness_of, pooled_variance, without_fireflies
+from services.filter.variance import CENTRE_FIREFLY_SIGMAS, brightness_of, pooled_variance, without_fireflies
 from services.filter.window import Neighbour, PreparedFrame, WindowPacker, motion_to_neighbour
 from services.pipeline.spec import JobSpec
 from services.store.exr import read_exr, sanitize, write_exr
@@ -101,13 +101,18 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
                                                           brightness=neighbour_brightness),
                                         neighbour_pooled, frame, motion))
         # A pixel's features are the mean over all of its paths. Where the component
-        # is a scatter of samples among zeros, from 2 spp on, the few paths that gave
-        # it a sample are a minority whose features differ from the rest (a lamp hit
-        # through the glass ball against the wall behind it): compared, the features
-        # told hit pixels from the others and kept each hit as it was. At 1 spp the
-        # one path is the component's own, and its features keep their weight.
+        # is a scatter of samples among zeros, or a firefly, from 2 spp on, the few
+        # paths that gave it a sample are a minority whose features differ from the
+        # rest (a lamp hit through the glass ball against the wall behind it):
+        # compared, the features told hit pixels from the others and kept each hit as
+        # it was (a 4-spp firefly of 7 where the truth is 0.2 came out 7.0; by colour
+        # alone its own variance lets it take its neighbours' mean). At 1 spp the one
+        # path is the component's own, and its features keep their weight.
+        by_colour_alone = None
+        if centre.render.spp > 1:
+            by_colour_alone = brightness.scattered | brightness.fireflies(pooled, CENTRE_FIREFLY_SIGMAS)
         window = packer.pack(value, variance, pooled, neighbours, radius + params.patch,
-                             without_features=brightness.scattered if centre.render.spp > 1 else None)
+                             without_features=by_colour_alone)
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon)
     if centre.render.is_diffuse(component):
         filtered = filtered * centre.render.layers[f"{component}.albedo"]

@@ -62,6 +62,10 @@ POOL_RANGE = 1.0
 # too, 10% of it was lost and relMSE at 16 spp doubled.
 OUTLIER_RANGE = 4.0
 NEIGHBOUR_FIREFLY_SIGMAS = 10.0  # see without_fireflies; 5 and 20 measured the same
+# Centres this many pooled standard deviations above their median are weighed by colour
+# alone (filter/stage.py). At 640x360 on cornell-glass, 3 took 35% off the flicker at
+# 4 spp and 5% at 2; 10 took 30% and 2%; 2 was 4% better at 4 spp and 3% worse at 2.
+CENTRE_FIREFLY_SIGMAS = 3.0
 # The log guide's floor, relative to the frame's mean luminance: without it, noise
 # among near-black pixels would be large differences in log space.
 GUIDE_FLOOR = 1e-3
@@ -294,6 +298,11 @@ class Brightness:
         """Where the signal is a scatter of samples among zeros (H, W), bool."""
         return (self.median < self.floor) & (self.surroundings > self.median)
 
+    def fireflies(self, pooled: np.ndarray, kappa: float) -> np.ndarray:
+        """Pixels whose brightness lies more than κ pooled standard deviations above
+        their 3x3 median (H, W), bool."""
+        return _firefly_mask(self.luminance, self.median, np.asarray(pooled, np.float32), np.float32(kappa))
+
 
 def brightness_of(value: np.ndarray) -> Brightness:
     luminance = _luminance(np.asarray(value, np.float32))
@@ -355,7 +364,7 @@ def without_fireflies(value: np.ndarray, pooled: np.ndarray, kappa: float = NEIG
         return value
     brightness = brightness_of(value) if brightness is None else brightness
     luminance, median = brightness.luminance, brightness.median
-    firefly = _firefly_mask(luminance, median, np.asarray(pooled, np.float32), np.float32(kappa))
+    firefly = brightness.fireflies(pooled, kappa)
     if not np.any(firefly):
         return value
     scale = np.where(firefly, median / np.where(firefly, luminance, 1.0), 1.0).astype(np.float32)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.filter.variance import centre_variance, pooled_variance, without_fireflies
+from services.filter.variance import (CENTRE_FIREFLY_SIGMAS, brightness_of, centre_variance, pooled_variance,
+                                      without_fireflies)
 
 
 def test_noise_in_proportion_to_the_signal_pools_to_itself():
@@ -133,3 +134,18 @@ def test_a_neighbours_firefly_becomes_its_median_and_nothing_else_changes():
     assert 0.0 < cleaned[5, 7].mean() < 0.5
     cleaned[5, 7] = value[5, 7]
     assert np.array_equal(cleaned, value)
+
+
+def test_a_centre_firefly_is_told_from_noise_three_pooled_sigmas_above_its_median():
+    """What the filter weighs by colour alone (filter/stage.py): a 4-spp firefly of 8.2
+    on cornell-glass, two lamp hits among four paths, and nothing of ordinary noise."""
+    rng = np.random.default_rng(6)
+    value = (0.2 + 0.07 * rng.standard_normal((32, 40, 3))).astype(np.float32)
+    variance = np.full_like(value, 0.07 ** 2)
+    brightness = brightness_of(value)
+    assert not brightness.fireflies(pooled_variance(value, variance, brightness=brightness),
+                                    CENTRE_FIREFLY_SIGMAS)[2:-2, 2:-2].any()
+    value[9, 30], variance[9, 30] = 8.2, 22.3
+    brightness = brightness_of(value)
+    fireflies = brightness.fireflies(pooled_variance(value, variance, brightness=brightness), CENTRE_FIREFLY_SIGMAS)
+    assert fireflies[9, 30] and fireflies.sum() == 1
