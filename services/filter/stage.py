@@ -105,9 +105,10 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # paths that gave it a sample are a minority whose features differ from the
         # rest (a lamp hit through the glass ball against the wall behind it):
         # compared, the features told hit pixels from the others and kept each hit as
-        # it was (a 4-spp firefly of 7 where the truth is 0.2 came out 7.0; by colour
-        # alone its own variance lets it take its neighbours' mean). At 1 spp the one
-        # path is the component's own, and its features keep their weight.
+        # it was (a 4-spp firefly of 8.2 in red where the truth is 0.2 came out as it
+        # was; by colour alone its own variance lets it take its neighbours' mean:
+        # 0.12). At 1 spp the one path is the component's own, and its features keep
+        # their weight.
         by_colour_alone = None
         if centre.render.spp > 1:
             by_colour_alone = brightness.scattered | brightness.fireflies(pooled, CENTRE_FIREFLY_SIGMAS)
