@@ -108,10 +108,16 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # it was (a 4-spp firefly of 8.2 in red where the truth is 0.2 came out as it
         # was; by colour alone its own variance lets it take its neighbours' mean:
         # 0.12). At 1 spp the one path is the component's own, and its features keep
-        # their weight.
-        by_colour_alone = None
+        # their weight, but for a hole, at every spp: a pixel far darker than its
+        # neighbours, whose paths missed what lights them and whose features are of
+        # where they went instead (inside the lamp's image through the glass, the wall
+        # behind it). Compared, they matched that surface and kept the hole dark, a new
+        # hole every frame: by colour alone, at 640x360 the flicker fell 9% at 1 and 2
+        # spp and the relMSE 1-4% (README, "bench tradeoff").
+        by_colour_alone = brightness.holes
         if centre.render.spp > 1:
-            by_colour_alone = brightness.scattered | brightness.fireflies(pooled, CENTRE_FIREFLY_SIGMAS)
+            by_colour_alone = (by_colour_alone | brightness.scattered
+                               | brightness.fireflies(pooled, CENTRE_FIREFLY_SIGMAS))
         window = packer.pack(value, variance, pooled, neighbours, radius + params.patch,
                              without_features=by_colour_alone)
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon)

@@ -66,6 +66,10 @@ NEIGHBOUR_FIREFLY_SIGMAS = 10.0  # see without_fireflies; 5 and 20 measured the 
 # alone (filter/stage.py). At 640x360 on cornell-glass, 3 took 35% off the flicker at
 # 4 spp and 5% at 2; 10 took 30% and 2%; 2 was 4% better at 4 spp and 3% worse at 2.
 CENTRE_FIREFLY_SIGMAS = 3.0
+# A centre darker than this fraction of its 3x3 median is a hole: its paths missed what
+# lights its neighbours, and its features are of the surfaces they went to instead
+# (filter/stage.py). 0.5 measured the same as 0.25 (cornell-glass, 640x360, 1-4 spp).
+HOLE_FRACTION = 0.25
 # The log guide's floor, relative to the frame's mean luminance: without it, noise
 # among near-black pixels would be large differences in log space.
 GUIDE_FLOOR = 1e-3
@@ -297,6 +301,12 @@ class Brightness:
     def scattered(self) -> np.ndarray:
         """Where the signal is a scatter of samples among zeros (H, W), bool."""
         return (self.median < self.floor) & (self.surroundings > self.median)
+
+    @property
+    def holes(self) -> np.ndarray:
+        """Pixels darker than HOLE_FRACTION of their 3x3 median, where that is above the
+        floor (H, W), bool."""
+        return (self.luminance < np.float32(HOLE_FRACTION) * self.median) & (self.median > self.floor)
 
     def fireflies(self, pooled: np.ndarray, kappa: float) -> np.ndarray:
         """Pixels whose brightness lies more than κ pooled standard deviations above

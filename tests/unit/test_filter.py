@@ -310,3 +310,34 @@ def test_same_inputs_give_the_same_pixels(tmp_path):
         np.testing.assert_array_equal(first[name], again[name])
     for name in first_flow:
         np.testing.assert_array_equal(first_flow[name], again_flow[name])
+
+
+def test_a_centre_whose_paths_missed_the_component_takes_its_neighbours_light(tmp_path):
+    """The lamp seen through glass (the residual) at 2 spp: inside its image a few
+    pixels' paths both went elsewhere (the wall behind), so their residual is 0 and
+    their features are the wall's. Compared by features they matched the wall around
+    the lamp and stayed dark, a hole that moves every frame; such holes are weighed
+    by colour alone, and take the lamp's light."""
+    scene = SyntheticScene(32, 32, components=("diffuse_direct", "residual"), diffuse=("diffuse_direct",))
+    layout, spec = _job(tmp_path, scene, 1, spp=2, filter_spec=FilterSpec(temporal=False))
+    layers, attributes = read_exr(layout.render(0))
+    y, x = np.mgrid[:32, :32]
+    lamp = (y - 16) ** 2 + (x - 16) ** 2 < 8 ** 2
+    holes = lamp & ((y * 7 + x * 3) % 11 == 0)
+    lit = lamp & ~holes
+    wall, glass = np.float32(0.6), np.float32(0.05)
+    layers["residual"] = np.where(lit[..., None], np.float32(10.0), np.float32(0.0)) * np.ones(3, np.float32)
+    # the variance of a mean of 2 paths that hit the lamp or not: of the order of its square
+    layers["residual.var"] = np.where(lit[..., None], np.float32(50.0), np.float32(0.0)) * np.ones(3, np.float32)
+    for name in ("albedo", "normal"):
+        layers[name] = np.where(lit[..., None], glass, wall) * np.ones(3, np.float32)
+        layers[f"{name}.var"] = np.zeros_like(layers[name])
+    layers["color"] = layers["diffuse_direct"] + layers["residual"]
+    write_exr(layout.render(0), layers, attributes)
+    filtered, _ = read_exr(filter_frame(layout, spec, 0))
+    inner = holes & ((y - 16) ** 2 + (x - 16) ** 2 < 5 ** 2)  # whose patches lie inside the lamp's image
+    assert inner.sum() >= 5
+    # by features the inner holes came out as low as 2.2, all holes 3.5 on average
+    assert filtered["residual"][inner].min() > 6.0
+    assert filtered["residual"][holes].mean() > 4.5
+    assert np.all(filtered["residual"][(y - 16) ** 2 + (x - 16) ** 2 > 11 ** 2] < 0.5)
