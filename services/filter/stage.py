@@ -112,8 +112,8 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # neighbours, whose paths missed what lights them and whose features are of
         # where they went instead (inside the lamp's image through the glass, the wall
         # behind it). Compared, they matched that surface and kept the hole dark, a new
-        # hole every frame: by colour alone, at 640x360 the flicker fell 9% at 1 and 2
-        # spp and the relMSE 1-4% (README, "bench tradeoff").
+        # hole every frame: by colour alone, at 640x360 the flicker fell 6% at 2 spp
+        # and the relMSE 4% at 1 (README, "bench tradeoff").
         by_colour_alone = brightness.holes
         if centre.render.spp > 1:
             by_colour_alone = (by_colour_alone | brightness.scattered
