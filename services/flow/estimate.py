@@ -300,13 +300,13 @@ def flow_between(image_t: np.ndarray, image_t1: np.ndarray,
     grey_t, grey_t1, noise = log_grey(image_t, image_t1, var_t, var_t1)
     sigma = presmooth_sigma(noise, params)
     grey_t, grey_t1 = _blur(grey_t, sigma), _blur(grey_t1, sigma)
-    if initial is None:
+    start_forward, start_backward = initial or (None, None)
+    dis_forward = dis_backward = None
+    if initial is None:  # DIS starts both ways, from the same 8-bit copies
         bytes_t, bytes_t1 = _dis_input(grey_t), _dis_input(grey_t1)
-        backward_job = _BACKWARD_PASS.submit(estimate_flow, grey_t1, grey_t, params, (bytes_t1, bytes_t))
-        forward = estimate_flow(grey_t, grey_t1, params, (bytes_t, bytes_t1))
-    else:
-        backward_job = _BACKWARD_PASS.submit(estimate_flow, grey_t1, grey_t, params, None, initial[1])
-        forward = estimate_flow(grey_t, grey_t1, params, None, initial[0])
+        dis_forward, dis_backward = (bytes_t, bytes_t1), (bytes_t1, bytes_t)
+    backward_job = _BACKWARD_PASS.submit(estimate_flow, grey_t1, grey_t, params, dis_backward, start_backward)
+    forward = estimate_flow(grey_t, grey_t1, params, dis_forward, start_forward)
     backward = backward_job.result()
     return FlowResult(forward, backward, consistency_mask(forward, backward),
                       consistency_mask(backward, forward), sigma)
