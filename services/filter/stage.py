@@ -103,15 +103,15 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # A pixel's features are the mean over all of its paths. Where the component
         # is a scatter of samples among zeros, or a firefly, from 2 spp on, the few
         # paths that gave it a sample are a minority whose features differ from the
-        # rest (a lamp hit through the glass ball against the wall behind it):
+        # rest (the lamp reflected by the glass ball, against what the ball refracts):
         # compared, the features told hit pixels from the others and kept each hit as
         # it was (a 4-spp firefly of 8.2 in red where the truth is 0.2 came out as it
         # was; by colour alone its own variance lets it take its neighbours' mean:
         # 0.12). At 1 spp the one path is the component's own, and its features keep
         # their weight, but for a hole, at every spp: a pixel far darker than its
         # neighbours, whose paths missed what lights them and whose features are of
-        # where they went instead (inside the lamp's image through the glass, the wall
-        # behind it). Compared, they matched that surface and kept the hole dark, a new
+        # where they went instead (at the edge of the lamp's highlight in the metal
+        # ball, the ceiling beside the lamp). Compared, they matched that surface and kept the hole dark, a new
         # hole every frame: by colour alone, at 640x360 the flicker fell 6% at 2 spp
         # and the relMSE 4% at 1 (README, "bench tradeoff").
         by_colour_alone = brightness.holes

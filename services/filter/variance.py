@@ -207,7 +207,7 @@ def _scatter_level(luminance, median, floor, occupied, radius):
     """The brightness of a pixel's surroundings (H, W), which its outlier penalty is
     measured from: its 3x3 median, except where that is below the floor because
     most pixels around are 0. A component of scattered samples among zeros (the
-    lamp seen through a glass ball at 2 spp: one pixel in 7 a hit of 7 or 15, the
+    lamp reflected by a glass ball at 2 spp: one pixel in 7 a hit of 7 or 15, the
     truth about 1) is such a place everywhere. Measured from the median's floor,
     every hit was an outlier: the pooled variance was the zeros' 0, each patch of
     hits then far from every other, nothing filtered, and the neighbours' hits
