@@ -111,9 +111,9 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # their weight, but for a hole, at every spp: a pixel far darker than its
         # neighbours, whose paths missed what lights them and whose features are of
         # where they went instead (at the edge of the lamp's highlight in the metal
-        # ball, the ceiling beside the lamp). Compared, they matched that surface and kept the hole dark, a new
-        # hole every frame: by colour alone, at 640x360 the flicker fell 6% at 2 spp
-        # and the relMSE 4% at 1 (README, "bench tradeoff").
+        # ball, the ceiling beside the lamp). Compared, they matched that surface and
+        # kept the hole dark, a new hole every frame: by colour alone, at 640x360 the
+        # flicker fell 6% at 2 spp and the relMSE 4% at 1 (README, "bench tradeoff").
         by_colour_alone = brightness.holes
         if centre.render.spp > 1:
             by_colour_alone = (by_colour_alone | brightness.scattered
