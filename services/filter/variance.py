@@ -19,7 +19,14 @@ So the filter uses two variances, as RKZ12/RMZ13 smooth theirs:
   Carlo noise grows with the signal, and a dark pixel beside brighter ones keeps a
   darker pixel's noise. (The variance averaged as it is cost 15% relMSE on the
   synthetic frames of `bench filter`, whose variance is exact and ∝ value²; on
-  cornell-glass it was 15% better at 2 and 8 spp, within 5% elsewhere.) Where the
+  cornell-glass it was 15% better at 2 and 8 spp, within 5% elsewhere.) At 1 spp
+  it is averaged as it is: there a pixel's variance is the spread of its 3x3
+  neighbourhood (render/stage.py), which at the edge of a light holds the edge's
+  contrast, and relative to the dark side's brightness that was many times the
+  bright side's relative noise. Scaled back by a bright pixel's brightness², it put
+  the pooled variance inside the metal ball's highlight at 113 where the pixels'
+  own were 5-50; every candidate of a hole's window then matched it, the dark
+  ceiling's too (README, "bench tradeoff"). Where the
   3x3 median is 0 because the component is a scatter of samples among zeros, "far
   brighter" is measured from the scatter's level instead (`_scatter_level`): its
   hits are its noise. Pixels darker than that are never weighed down: a zero
@@ -112,11 +119,12 @@ def _tap_weights(w, index, guide_p, guide_q, penalty_q, spatial_k, table, guide_
 
 
 @njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
-def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound):
+def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound, relative_to_brightness):
     """The first separable pass, along the rows, of the variance relative to the
     brightness: r = max(variance, 0) / exp(2 g) (in float64, where huge variances
     meet tiny brightness, and at most `bound`, so that no sum of taps overflows: an
-    inf times a weight of 0 is NaN), made a row at a time from variance (H, W, C);
+    inf times a weight of 0 is NaN; max(variance, 0) itself where not
+    `relative_to_brightness`), made a row at a time from variance (H, W, C);
     out(y, x) = Σ_k w_k r(y, x+k) / Σ_k w_k (C, H, W), w_k = spatial_k · exp(−(g(y,
     x+k) − g(y, x))² / (2h²) − penalty(y, x+k)), g the guide, both terms in units of
     the table's step (guide_scale folds 1/(2h²) in); the table's last entry is 0. Taps
@@ -134,7 +142,7 @@ def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound):
     for y in prange(height):
         relative = np.empty((channels, width), np.float32)
         for x in range(width):
-            inverse = np.exp(-2.0 * np.float64(guide[y, x]))
+            inverse = np.exp(-2.0 * np.float64(guide[y, x])) if relative_to_brightness else 1.0
             for c in range(channels):
                 relative[c, x] = min(max(np.float64(variance[y, x, c]), 0.0) * inverse, bound)
         zero_rows[y] = not np.any(relative.view(np.uint32))
@@ -169,10 +177,10 @@ def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound):
 
 
 @njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
-def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale):
+def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale, relative_to_brightness):
     """The second pass, down the columns of `_pool_rows`' output (C, H, W), weighed
-    by the guide alone (no tap is one pixel any more), and scaled back by exp(2 g):
-    (H, W, C), at most the largest float32. Where every row of a pixel's taps is
+    by the guide alone (no tap is one pixel any more), and scaled back by exp(2 g)
+    where `relative_to_brightness`: (H, W, C), at most the largest float32. Where every row of a pixel's taps is
     +0 (`zero_rows`), so is its pooled value, which is then only scaled back."""
     channels, height, width = rows.shape
     radius = spatial.shape[0] // 2
@@ -195,7 +203,7 @@ def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale):
                     for x in range(width):
                         acc[x] += w[x] * plane[x]
         for x in range(width):
-            scale = np.exp(2.0 * np.float64(guide[y, x]))
+            scale = np.exp(2.0 * np.float64(guide[y, x])) if relative_to_brightness else 1.0
             for c in range(channels):
                 pooled = numerator[c, x] / denominator[x] if denominator[x] > 0 else rows[c, y, x]
                 out[y, x, c] = min(np.float64(pooled) * scale, _FLOAT32_MAX)
@@ -330,10 +338,12 @@ def brightness_of(value: np.ndarray) -> Brightness:
 
 def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL_SIGMA,
                     radius: int = POOL_RADIUS, range_sigma: float = POOL_RANGE,
-                    brightness: Brightness | None = None) -> np.ndarray:
+                    brightness: Brightness | None = None, from_spread: bool = False) -> np.ndarray:
     """The per-pixel variance (H, W, C) pooled over pixels of like brightness around
     each pixel (see the module's docstring); same shape, ≥ 0, finite. `brightness`
-    is `brightness_of(value)` where the caller has it already."""
+    is `brightness_of(value)` where the caller has it already. `from_spread`: the
+    variance is a 1-spp render's 3x3 spread, pooled as it is, not relative to the
+    brightness (the module's docstring)."""
     variance = np.asarray(variance, np.float32)
     if not _any_positive(variance):
         return np.zeros_like(variance)
@@ -349,9 +359,10 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     # Pooled relative to the square of each pixel's brightness, exp(2 g) = (median +
     # floor)², along rows first with the outliers weighed down; after that pass no
     # tap is one pixel, so the pass down the columns weighs by the guide alone.
+    relative_to_brightness = not from_spread
     rows, zero_rows = _pool_rows(variance, guide, penalty, spatial, _RANGE_TABLE, guide_scale,
-                                 _FLOAT32_MAX / np.float32(2 * radius + 2))
-    return _pool_columns(rows, zero_rows, guide, spatial, _RANGE_TABLE, guide_scale)
+                                 _FLOAT32_MAX / np.float32(2 * radius + 2), relative_to_brightness)
+    return _pool_columns(rows, zero_rows, guide, spatial, _RANGE_TABLE, guide_scale, relative_to_brightness)
 
 
 def centre_variance(variance: np.ndarray, pooled: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:

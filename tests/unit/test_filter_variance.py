@@ -21,6 +21,20 @@ def test_noise_in_proportion_to_the_signal_pools_to_itself():
     np.testing.assert_allclose(pooled_variance(value, variance), variance, rtol=1e-4)
 
 
+def test_a_one_spp_spread_is_pooled_as_it_is():
+    """At 1 spp a pixel's variance is the spread of its 3x3 neighbourhood, which beside
+    the edge of a light holds the edge's contrast, the same on both sides of it. The
+    two sides, 10 and 4, are alike enough in brightness to pool together; relative to
+    the dark side's brightness² and scaled back by the bright side's, that spread came
+    out as 2.9x itself at the bright side's last pixel: pooled as it is, it stays
+    itself."""
+    value = np.full((30, 40, 3), 10.0, np.float32)
+    value[:, 20:] = 4.0
+    spread = np.full_like(value, 20.0)
+    np.testing.assert_allclose(pooled_variance(value, spread, from_spread=True), spread, rtol=1e-4)
+    assert pooled_variance(value, spread)[:, 17:20].mean() > 2.0 * 20.0
+
+
 def test_pooling_steadies_a_two_sample_variance():
     """From 2 samples a pixel's variance has one degree of freedom (relative spread
     sqrt(2)); pooled over ~80 pixels it is within a few percent of the truth."""

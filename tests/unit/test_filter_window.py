@@ -21,12 +21,12 @@ K_F, TAU = 0.6, 0.001
 
 
 def render_of(rng, t, component_scale=1.0):
-    """A render of one component, `light`."""
+    """A render of one component, `light`, at 4 spp: its variance a sample variance."""
     light = (component_scale * rng.uniform(0.1, 2.0, SHAPE + (3,))).astype(np.float32)
     variance = rng.uniform(0, 0.05, SHAPE + (3,)).astype(np.float32)
     variance.flat[::7], variance.flat[3::11], variance.flat[5::13] = 0.0, -0.0, -1e-3  # as a render may give them
     layers = {"light": light, "light.var": variance, "color": light}
-    return RenderFrame.from_layers(layers, {"components": "light", "frame": str(t)})
+    return RenderFrame.from_layers(layers, {"components": "light", "frame": str(t), "spp": "4"})
 
 
 def prepared(rng, t, visibility=None, component_scale=1.0):
@@ -176,10 +176,11 @@ def reference_scatter_level(luminance, median, floor, radius):
     return np.where(median < floor, level, median).astype(np.float32)
 
 
-def reference_pooled_variance(value, variance, sigma=5.0, radius=10, h=1.0):
+def reference_pooled_variance(value, variance, sigma=5.0, radius=10, h=1.0, from_spread=False):
     """The pooled variance of `variance.py` written out in numpy: the separable
-    bilateral of the relative variance (rows with the outlier penalty, then columns),
-    the same tabled weights, sums in float64."""
+    bilateral of the relative variance (of the variance as it is, `from_spread`; rows
+    with the outlier penalty, then columns), the same tabled weights, sums in
+    float64."""
     import cv2
 
     from services.filter import variance as pooling
@@ -211,13 +212,15 @@ def reference_pooled_variance(value, variance, sigma=5.0, radius=10, h=1.0):
             denominator[:, p] += w
         return np.where(denominator[..., None] > 0, numerator / np.maximum(denominator, 1e-300)[..., None], signal)
 
-    relative = np.maximum(variance, 0) / np.exp(2.0 * guide.astype(np.float64))[..., None]
+    brightness_squared = np.ones_like(guide, np.float64) if from_spread else np.exp(2.0 * guide.astype(np.float64))
+    relative = np.maximum(variance, 0) / brightness_squared[..., None]
     rows = pool(relative, guide, penalty)
     columns = pool(rows.transpose(1, 0, 2), guide.T, np.zeros_like(penalty.T)).transpose(1, 0, 2)
-    return columns * np.exp(2.0 * guide.astype(np.float64))[..., None]
+    return columns * brightness_squared[..., None]
 
 
-def test_pooled_variance_of_a_sparse_component_is_the_bilateral_written_out():
+@pytest.mark.parametrize("from_spread", [False, True])
+def test_pooled_variance_of_a_sparse_component_is_the_bilateral_written_out(from_spread):
     """A mirror-like component: a lit band of rows, nothing elsewhere, with variance
     in part of the band only. Rows without variance are skipped by the pass along
     rows; the pass down the columns must still pool those near the variance."""
@@ -226,8 +229,8 @@ def test_pooled_variance_of_a_sparse_component_is_the_bilateral_written_out():
     variance = np.zeros_like(value)
     value[10:46, 10:50] = rng.uniform(0.5, 2.0, (36, 40, 3))
     variance[20:31, 10:50] = 0.01 * value[20:31, 10:50] ** 2
-    pooled = pooled_variance(value, variance)
-    expected = reference_pooled_variance(value, variance)
+    pooled = pooled_variance(value, variance, from_spread=from_spread)
+    expected = reference_pooled_variance(value, variance, from_spread=from_spread)
     np.testing.assert_allclose(pooled, expected, rtol=1e-5, atol=1e-30)
     assert np.all(pooled[12:20, 12:48] > 0) and np.all(pooled[31:39, 12:48] > 0)  # rows pooled from their taps
     assert np.all(pooled[:10] == 0) and np.all(pooled[46:] == 0)  # no tap reaches the light: nothing pooled
