@@ -180,8 +180,9 @@ def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound, rel
 def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale, relative_to_brightness):
     """The second pass, down the columns of `_pool_rows`' output (C, H, W), weighed
     by the guide alone (no tap is one pixel any more), and scaled back by exp(2 g)
-    where `relative_to_brightness`: (H, W, C), at most the largest float32. Where every row of a pixel's taps is
-    +0 (`zero_rows`), so is its pooled value, which is then only scaled back."""
+    where `relative_to_brightness`: (H, W, C), at most the largest float32. Where
+    every row of a pixel's taps is +0 (`zero_rows`), so is its pooled value, which is
+    then only scaled back."""
     channels, height, width = rows.shape
     radius = spatial.shape[0] // 2
     no_penalty = np.zeros(width, np.float32)
@@ -357,12 +358,12 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     guide_scale = np.float32(step / (2.0 * range_sigma * range_sigma))
     penalty = above * above * np.float32(step / (2.0 * OUTLIER_RANGE * OUTLIER_RANGE))
     # Pooled relative to the square of each pixel's brightness, exp(2 g) = (median +
-    # floor)², along rows first with the outliers weighed down; after that pass no
-    # tap is one pixel, so the pass down the columns weighs by the guide alone.
-    relative_to_brightness = not from_spread
+    # floor)² (a 1-spp spread as it is), along rows first with the outliers weighed
+    # down; after that pass no tap is one pixel, so the pass down the columns weighs
+    # by the guide alone.
     rows, zero_rows = _pool_rows(variance, guide, penalty, spatial, _RANGE_TABLE, guide_scale,
-                                 _FLOAT32_MAX / np.float32(2 * radius + 2), relative_to_brightness)
-    return _pool_columns(rows, zero_rows, guide, spatial, _RANGE_TABLE, guide_scale, relative_to_brightness)
+                                 _FLOAT32_MAX / np.float32(2 * radius + 2), not from_spread)
+    return _pool_columns(rows, zero_rows, guide, spatial, _RANGE_TABLE, guide_scale, not from_spread)
 
 
 def centre_variance(variance: np.ndarray, pooled: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
