@@ -92,12 +92,12 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         filtered = np.zeros_like(value)
     else:
         brightness = brightness_of(value)
-        pooled = pooled_variance(value, variance, brightness=brightness, from_spread=centre.render.spp == 1)
+        pooled = pooled_variance(value, variance, brightness=brightness, from_spread=centre.render.variance_is_spread)
         neighbours = []
         for (frame, motion), (neighbour_value, neighbour_variance) in zip(motions, signals):
             neighbour_brightness = brightness_of(neighbour_value)
             neighbour_pooled = pooled_variance(neighbour_value, neighbour_variance, brightness=neighbour_brightness,
-                                               from_spread=frame.render.spp == 1)
+                                               from_spread=frame.render.variance_is_spread)
             neighbours.append(Neighbour(without_fireflies(neighbour_value, neighbour_pooled,
                                                           brightness=neighbour_brightness),
                                         neighbour_pooled, frame, motion))

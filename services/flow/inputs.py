@@ -71,6 +71,12 @@ class RenderFrame:
         """The render's samples per pixel; 1 where a file does not say."""
         return int(self.attributes.get("spp") or 1)
 
+    @property
+    def variance_is_spread(self) -> bool:
+        """Whether the components' variance is each pixel's 3x3 spread rather than a
+        sample variance: at 1 spp a pixel has none (render/stage.variance_of_mean)."""
+        return self.spp == 1
+
     def is_diffuse(self, component: str) -> bool:
         return component in self.diffuse_components
 
