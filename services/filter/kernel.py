@@ -43,13 +43,16 @@ from numba.extending import intrinsic
 # Δ² and Φ² above this are "no resemblance at all"; the cap keeps inf and NaN (from
 # absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
 _DISTANCE_CAP = np.float32(1e4)
-# Tiles of 16 rows: many enough that the threads share them evenly (12 tiles of 64
-# rows left one of two cores half idle at 720 rows: 2.0 s against 1.45 s). With each
-# step one loop over the tile, the shape matters little: from 16 x 96 to 48 x 256
-# and 16 x 640 they measured within 15% of 16 x 320 (1280x720, 3 frames, 4
-# features); full-width tiles, whose copies (6 MB) overflow a core's L2 (1 MB
-# here), took 1.5x the CPU time when the loops ran per row.
-_TILE_ROWS = 16
+# Tiles of 32 rows: Δ² is computed for the 2f rows of patch above and below the
+# tile as well, 38% more than the tile's pixels at 16 rows and 19% at 32, and 92
+# tiles still share out evenly between the threads (12 tiles of 64 rows left one of
+# two cores half idle at 720 rows: 2.0 s against 1.45 s). On an AMD EPYC (Zen 3,
+# AVX2, 512 KB L2 a core), one dense 1280x720 component (3 frames, 4 features):
+# 32 x 320 0.79-0.80 s, 16 x 320 0.88-0.95 s, 32 x 160 0.87-0.98 s, 48 x 320
+# 0.84-0.93 s. On an AVX-512 Xeon (1 MB L2) 16 x 96 to 48 x 256 measured within
+# 15% of 16 x 320; full-width tiles, whose copies (6 MB) overflow L2, took 1.5x the
+# CPU time when the loops ran per row.
+_TILE_ROWS = 32
 _TILE_COLUMNS = 320
 
 _LN2_HI = np.float32(0.693145751953125)  # ln 2 split in two (Cody and Waite) so that
@@ -67,30 +70,35 @@ def _float32_from_bits(typingctx, bits):
     return types.float32(types.int32), codegen
 
 
-@njit(inline="always", fastmath=False, cache=True, error_model="numpy")
+# fastmath={"contract"} throughout: a multiply and the add that takes its product
+# may be one fused multiply-add (one rounding instead of two; every result within
+# float32 rounding of the unfused one). Nothing else of fast-math: the caps below
+# rely on comparisons with NaN and Inf being false, which "nnan"/"ninf" would let
+# LLVM drop. The kernel of one dense 1280x720 component took 10% less time with it.
+@njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
 def exp_neg(d):
-    """exp(−d) for d ≥ 0 to float32 precision (~4e-7 relative), 0 for d ≥ 87 (below
+    """exp(−d) for d ≥ 0 to float32 precision (< 2e-7 relative), 0 for d ≥ 87 (below
     the smallest normal float32). Numba has no vector exp without SVML, and a scalar
     exp per pixel and offset was most of the filter's time; this vectorises. Range
-    reduction d = k ln 2 + r, r in [0, ln 2); exp(−r) by its Taylor series to r⁸
-    (error < 1.5e-7); 2^−k written straight into a float's exponent bits."""
+    reduction d = k ln 2 − r with k the nearest integer, |r| ≤ ln 2 / 2; exp(r) by its
+    Taylor series to r⁷ (error < 1e-8), evaluated by Estrin's scheme, whose chain of
+    dependent operations is three multiply-adds long where Horner's is seven (the
+    vectorised loop waited on that chain); 2^−k written straight into a float's
+    exponent bits."""
     limited = d < _EXP_LIMIT
     d = min(max(d, np.float32(0.0)), _EXP_LIMIT)
-    k = np.floor(d * _INV_LN2)
-    r = -((d - k * _LN2_HI) - k * _LN2_LO)
-    p = np.float32(1.0 / 40320.0)
-    p = p * r + np.float32(1.0 / 5040.0)
-    p = p * r + np.float32(1.0 / 720.0)
-    p = p * r + np.float32(1.0 / 120.0)
-    p = p * r + np.float32(1.0 / 24.0)
-    p = p * r + np.float32(1.0 / 6.0)
-    p = p * r + np.float32(0.5)
-    p = p * r + np.float32(1.0)
-    p = p * r + np.float32(1.0)
+    k = np.floor(d * _INV_LN2 + np.float32(0.5))
+    r = (k * _LN2_HI - d) + k * _LN2_LO
+    r2 = r * r
+    p01 = np.float32(1.0) + r
+    p23 = np.float32(1.0 / 2.0) + np.float32(1.0 / 6.0) * r
+    p45 = np.float32(1.0 / 24.0) + np.float32(1.0 / 120.0) * r
+    p67 = np.float32(1.0 / 720.0) + np.float32(1.0 / 5040.0) * r
+    p = (p01 + p23 * r2) + (p45 + p67 * r2) * (r2 * r2)
     return p * _float32_from_bits((np.int32(127) - np.int32(k)) << np.int32(23)) if limited else np.float32(0.0)
 
 
-@njit(inline="always", fastmath=False, cache=True, error_model="numpy")
+@njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
 def _delta2(u_p, u_q, var_p, var_q, k_c2, eps):
     """Δ_i²(p,q) of one channel, capped both ways (NaN fails the tests and goes to the
     cap: no resemblance)."""
@@ -160,7 +168,7 @@ def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_be
 # error_model="numpy": Python's error model checks every division for zero, which
 # stops LLVM from vectorising the inner loops (4x slower); here a zero denominator
 # cannot occur (ε > 0, the centre weight is 1).
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+@njit(parallel=True, fastmath={"contract"}, cache=True, error_model="numpy")
 def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, group_start, inv_feature_norm,
                          height, width, pad, r, f, k_c, epsilon, want_variance):
     frames, channels = values.shape[0], values.shape[1]
@@ -292,7 +300,10 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                         #             · norm_j(p),
                         # Var_j the variance summed over the feature's channels (the expected
                         # noise in a squared vector difference), each capped at the cap;
-                        # min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²))
+                        # min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²)). Two loops,
+                        # the 3-channel slots (into w) and then the rest: in one, the 30
+                        # arrays it reads outnumbered the registers that hold their
+                        # addresses (4% slower).
                         a_p, a_q = p_features[0, p0:p0 + n], q_features[0, q0:q0 + n]
                         b_p, b_q = p_features[1, p0:p0 + n], q_features[1, q0:q0 + n]
                         c_p, c_q = p_features[2, p0:p0 + n], q_features[2, q0:q0 + n]
@@ -311,12 +322,13 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                             phi2_0 = (da * da + db * db + dc * dc - (v0_p[i] + min(v0_p[i], v0_q[i]))) * norm_0[i]
                             da, db, dc = d_p[i] - d_q[i], e_p[i] - e_q[i], g_p[i] - g_q[i]
                             phi2_1 = (da * da + db * db + dc * dc - (v1_p[i] + min(v1_p[i], v1_q[i]))) * norm_1[i]
+                            w[i] = max(phi2_0 if phi2_0 < cap else cap, phi2_1 if phi2_1 < cap else cap)
+                        for i in range(n):
                             da = h_p[i] - h_q[i]
                             phi2_2 = (da * da - (v2_p[i] + min(v2_p[i], v2_q[i]))) * norm_2[i]
                             da = k_p[i] - k_q[i]
                             phi2_3 = (da * da - (v3_p[i] + min(v3_p[i], v3_q[i]))) * norm_3[i]
-                            phi2 = max(max(phi2_0 if phi2_0 < cap else cap, phi2_1 if phi2_1 < cap else cap),
-                                       max(phi2_2 if phi2_2 < cap else cap, phi2_3 if phi2_3 < cap else cap))
+                            phi2 = max(w[i], max(phi2_2 if phi2_2 < cap else cap, phi2_3 if phi2_3 < cap else cap))
                             # w = exp(−distance), 0 where the candidate may not contribute
                             w[i] = exp_neg(max(max(np.float32(0.0), distance[i] * patch_norm), phi2)) * contributes[i]
                     if channels == 3 and not want_variance:  # the common case, fused
