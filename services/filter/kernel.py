@@ -7,10 +7,13 @@
     Var_i[q,p] = min(Var_i[q], Var_i[p])
     d_c²(P(p),P(q)) = 1 / (C (2f+1)²) · Σ_i Σ_{n∈P(0)} Δ_i²(p+n, q+n),   w_c = exp(−max(0, d_c²))
 
-    Φ_j²(p,q) = Σ_k [(f_jk(p) − f_jk(q))² − (Var_jk[p] + min(Var_jk[p], Var_jk[q]))]
+    Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))]
                 / (k_f² · max(τ, ‖∇f_j[p]‖², s Var_j[p])),         w_f = exp(−max_j Φ_j²)
+    Var_j = Σ_k Var_jk, the variance summed over the feature's channels k
 
-(s Var_j[p], the feature's own noise, is this project's: `NLMeansParams.feature_variance_scale`.)
+(s Var_j[p], the feature's own noise, is this project's: `NLMeansParams.feature_variance_scale`.
+The min is taken of the summed variances, not channel by channel as Δ_i² takes it:
+one per feature keeps Φ² to one min per slot.)
 
 Since exp is decreasing, min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²)): one exp.
 
