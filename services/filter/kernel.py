@@ -52,9 +52,9 @@ _DISTANCE_CAP = np.float32(1e4)
 # two cores half idle at 720 rows: 2.0 s against 1.45 s). On an AMD EPYC (Zen 3,
 # AVX2, 512 KB L2 a core), one dense 1280x720 component (3 frames, 4 features):
 # 32 x 320 0.79-0.80 s, 16 x 320 0.88-0.95 s, 32 x 160 0.87-0.98 s, 48 x 320
-# 0.84-0.93 s. On an AVX-512 Xeon (1 MB L2) 16 x 96 to 48 x 256 measured within
-# 15% of 16 x 320; full-width tiles, whose copies (6 MB) overflow L2, took 1.5x the
-# CPU time when the loops ran per row.
+# 0.84-0.93 s. On an AVX-512 Xeon 16 x 96 to 48 x 256 measured within 15% of
+# 16 x 320; full-width tiles, whose copies (6 MB) overflow L2, took 1.5x the CPU
+# time when the loops ran per row.
 _TILE_ROWS = 32
 _TILE_COLUMNS = 320
 
