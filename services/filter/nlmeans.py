@@ -160,7 +160,8 @@ def feature_gradient_norm(feature: np.ndarray) -> np.ndarray:
 def inverse_feature_norm(gradient: np.ndarray, summed_variance: np.ndarray, k_f: float, tau: float,
                          variance_scale: float) -> np.ndarray:
     """1 / (k_f² max(τ, ‖∇f_j[p]‖², s Var_j[p])), the scale of Φ_j² at each pixel p of
-    frame t, (H, W); `summed_variance` is Var_j, the plane the window packs for Φ²."""
+    frame t, elementwise: (F, H, W) for the window's F features, or (H, W) for one;
+    `summed_variance` is Var_j, the planes the window packs for Φ²."""
     noise = variance_scale * summed_variance
     return (1.0 / (k_f * k_f * np.maximum(tau, np.maximum(gradient, noise)))).astype(np.float32)
 
@@ -202,11 +203,10 @@ def pack_window(window: list[WindowFrame], pad: int, k_f: float, tau: float,
                                             for frame in window], pad, summed=True)
         group_start = group_starts([centre.features[n].shape[-1] for n in feature_names])
         gradients = centre.feature_gradients or {}
-        inv_feature_norm = np.stack([inverse_feature_norm(gradients[n] if n in gradients
-                                                          else feature_gradient_norm(centre.features[n]),
-                                                          feature_variances[0, j, pad:pad + height, pad:pad + width],
-                                                          k_f, tau, feature_variance_scale)
-                                     for j, n in enumerate(feature_names)])
+        inv_feature_norm = inverse_feature_norm(
+            np.stack([gradients[n] if n in gradients else feature_gradient_norm(centre.features[n])
+                      for n in feature_names]),
+            feature_variances[0, :, pad:pad + height, pad:pad + width], k_f, tau, feature_variance_scale)
     else:
         features = np.zeros((len(window), 0) + values.shape[2:], np.float32)
         feature_variances = features

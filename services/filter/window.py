@@ -186,11 +186,9 @@ class WindowPacker:
                           pad, True)
             features[1] = features[0]
             feature_variances[1] = feature_variances[0]
-            interior = (slice(pad, pad + height), slice(pad, pad + width))
-            inv_feature_norm = np.stack([inverse_feature_norm(centre.feature_gradients[n],
-                                                              feature_variances[0, j][interior],
-                                                              self.k_f, self.tau, self.feature_variance_scale)
-                                         for j, n in enumerate(names)])
+            inv_feature_norm = inverse_feature_norm(np.stack([centre.feature_gradients[n] for n in names]),
+                                                    feature_variances[0, :, pad:pad + height, pad:pad + width],
+                                                    self.k_f, self.tau, self.feature_variance_scale)
         else:
             features = np.zeros((self.slots, 0) + padded, np.float32)
             feature_variances = features
