@@ -28,7 +28,7 @@ from workers import scheduler
 
 API_PREFIX = "/api/v1"
 JOB_ID_PATH = r"^[0-9a-f]{12}$"
-LOG_NAME_PATH = r"^((render|flow|filter)-\d{4}|finalize)$"
+LOG_NAME_PATH = r"^((render|flow|filter)-\d{4,}|finalize)$"  # TTTT pads to four digits, never cuts
 SSE_POLL_S = 0.25
 SSE_KEEPALIVE_S = 15.0
 
@@ -285,6 +285,7 @@ def retry(job: Job = Depends(owned_job)) -> JobStatus:
 def delete(request: Request, job: Job = Depends(owned_job)) -> Response:
     """Stop the job and remove its files."""
     scheduler.forget(job)
-    delete_job(job)
+    if not delete_job(job):  # another request deleted it since `owned_job` found it
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job.id}")
     request.app.state.live.forget(job.id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

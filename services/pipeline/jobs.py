@@ -7,6 +7,7 @@ scene filled in, depth limits applied), `scene/` its own copy of the bundle.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import shutil
@@ -69,18 +70,16 @@ def _copy_xml_bundle(xml_path: Path, dest: Path) -> Path:
     root = document.bundle_root
     dest.mkdir(parents=True, exist_ok=True)
     shutil.copy2(document.xml_path, dest / document.xml_path.name)
-    for path in document.files:
+    for path in document.files:  # includes beside the scene too: job.json names which .xml it is
         relative = path.relative_to(root)
-        if relative.parent == Path(".") and relative.suffix.lower() == ".xml":
-            raise JobError("bundle", f"included file {relative} sits beside {xml_path.name}; a bundle holds exactly one "
-                                     f".xml at its root, so move includes into a subfolder")
         (dest / relative).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(path, dest / relative)
     return dest / document.xml_path.name
 
 
-def _intake_scene(scene: str | Path, layout: JobLayout):
-    """Put the scene where the render stage reads it; return a SceneSource for it."""
+def _intake_scene(scene: str | Path, dest: Path):
+    """Put the scene's bundle into `dest` (a new folder; nothing for a built-in);
+    return a SceneSource for it."""
     from services.scene.bundle import SceneSource, check_references, extract_zip, resolve_scene
 
     text = str(scene)
@@ -89,15 +88,44 @@ def _intake_scene(scene: str | Path, layout: JobLayout):
     path = Path(scene)
     suffix = path.suffix.lower()
     if suffix == ".zip":
-        xml_path = extract_zip(path, layout.scene_dir)
+        xml_path = extract_zip(path, dest)
     elif suffix == ".xml":
         if not path.is_file():
             raise JobError("bundle", f"scene file {path} does not exist")
-        xml_path = _copy_xml_bundle(path, layout.scene_dir)
+        xml_path = _copy_xml_bundle(path, dest)
     else:
         raise JobError("bundle", f"scene {text!r} is neither an .xml file, a .zip bundle nor builtin:NAME")
-    check_references(xml_path, layout.scene_dir)  # the copy is what workers load: check it too
-    return SceneSource(xml_path=xml_path, bundle_root=layout.scene_dir)
+    check_references(xml_path, dest)  # the copy is what workers load: check it too
+    return SceneSource(xml_path=xml_path, bundle_root=dest)
+
+
+def _scene_digest(scene: str | Path) -> str | None:
+    """What the scene's files hold, as a digest (None for a built-in): a .zip's bytes,
+    or an .xml's and every file it references, with their paths in the bundle. A job
+    resumed from the same folder must be of the same scene, not of an edited one."""
+    from services.scene.bundle import check_references
+
+    if str(scene).startswith(BUILTIN_PREFIX):
+        return None
+    path = Path(scene)
+    digest = hashlib.sha256()
+    if path.suffix.lower() == ".zip":
+        digest.update(path.read_bytes())
+    else:
+        document = check_references(path, path.parent)
+        for file in [document.xml_path, *sorted(document.files)]:
+            digest.update(str(file.relative_to(document.bundle_root)).encode() + b"\0")
+            digest.update(file.read_bytes())
+    return digest.hexdigest()
+
+
+def _asks_for(existing: JobSpec, requested: JobSpec) -> bool:
+    """Whether `requested` is the spec of the job that runs with `existing`: the fields
+    a job fills in (a built-in's own animation, the scene's depth) count where given."""
+    filled = {"scene", "animation", "max_depth"}
+    return existing.model_dump(exclude=filled) == requested.model_dump(exclude=filled) and all(
+        getattr(requested, field) is None or getattr(requested, field) == getattr(existing, field)
+        for field in ("animation", "max_depth"))
 
 
 def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
@@ -127,9 +155,19 @@ def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
         if depth < 0 or depth > limits.max_depth:
             data["max_depth"] = limits.max_depth  # an unbounded or too deep scene renders at the limit
     try:
-        return JobSpec.model_validate(data)
+        completed = JobSpec.model_validate(data)
     except ValidationError as error:  # frames past the end of the scene's own animation
         raise JobError("spec.frames", "; ".join(e["msg"].removeprefix("Value error, ") for e in error.errors())) from None
+    _check_limits(completed)  # the frames of a built-in's own animation count too
+    return completed
+
+
+def _check_limits(spec: JobSpec) -> None:
+    try:
+        spec.check_limits(get_settings().limits)
+    except ValueError as error:
+        field = str(error).split()[0]
+        raise JobError(f"spec.{field if field in JobSpec.model_fields else 'frames'}", str(error)) from None
 
 
 def create_job(
@@ -151,41 +189,63 @@ def create_job(
     scene = scene if scene is not None else spec.scene
     if scene is None:
         raise JobError("spec.scene", "no scene: upload a bundle or give scene as builtin:NAME")
-    try:
-        spec.check_limits(get_settings().limits)
-    except ValueError as error:
-        field = str(error).split()[0]
-        raise JobError(f"spec.{field if field in JobSpec.model_fields else 'frames'}", str(error)) from None
-
+    _check_limits(spec)
     job_id = job_id or new_job_id()
     layout = JobLayout(Path(root) if root is not None else store_root() / job_id)
     scene_label, builtin = _scene_label(scene), str(scene).startswith(BUILTIN_PREFIX)
+    if layout.root.exists() and not layout.root.is_dir():
+        raise JobError("out", f"{layout.root} is a file, not a folder for the job")
     if layout.meta.exists():
-        existing = load_job(layout.root)
-        held_scene = json.loads(layout.meta.read_text())["scene"]
-        if held_scene != scene_label:
-            raise JobError("out", f"{layout.root} already holds job {existing.id} of scene {held_scene}, "
-                                  f"not {scene_label}; use a new folder or delete that one")
-        if existing.spec.model_dump(exclude={"scene", "animation", "max_depth"}) == spec.model_dump(
-                exclude={"scene", "animation", "max_depth"}):
-            return existing
-        raise JobError("out", f"{layout.root} already holds job {existing.id} with another spec; "
-                              "use a new folder or delete that one")
+        return _existing_job(layout, spec, scene, scene_label)
+    clashing = [path.name for path in layout.job_entries if path.exists()]
+    if clashing:  # another job's leftovers, or the user's own: neither is to be mixed in or replaced
+        raise JobError("out", f"{layout.root} holds no job but has {', '.join(clashing)} where the job would write "
+                              "its own; use a new folder")
     created_root = not layout.root.exists()
     layout.root.mkdir(parents=True, exist_ok=True)
+    # The bundle is unpacked beside scene/ and renamed into place once the job is
+    # sound: a failure then removes only what this call made, never a user's files
+    # (the scene itself may live in the folder, or its bundle be that folder's scene/).
+    staging = layout.root / f".scene-{uuid.uuid4().hex[:8]}"
     try:
-        source = _intake_scene(scene, layout)
+        source = _intake_scene(scene, staging)
         completed = _complete_spec(spec, source, scene_label if builtin else None)
         write_bytes_atomic(layout.spec, completed.model_dump_json(indent=2).encode())
-        meta = {"id": job_id, "owner": owner, "created": time.time(), "scene": scene_label}
+        if staging.exists():
+            staging.rename(layout.scene_dir)
+        meta = {"id": job_id, "owner": owner, "created": time.time(), "scene": scene_label,
+                "scene_digest": _scene_digest(scene)}
         write_bytes_atomic(layout.meta, json.dumps(meta, indent=2).encode())
     except SceneError as error:
-        _discard(layout, created_root)
+        _discard(layout, created_root, staging)
         raise JobError("spec.scene" if builtin else "bundle", str(error)) from None
     except BaseException:
-        _discard(layout, created_root)
+        _discard(layout, created_root, staging)
         raise
     return Job(job_id, layout, completed, owner, meta["created"])
+
+
+def _existing_job(layout: JobLayout, spec: JobSpec, scene: str | Path, scene_label: str) -> Job:
+    """The job a folder already holds, if it is the one asked for (so `pathfarm run`
+    resumes); JobError naming what differs otherwise."""
+    existing = load_job(layout.root)
+    meta = json.loads(layout.meta.read_text())
+    if meta["scene"] != scene_label:
+        raise JobError("out", f"{layout.root} already holds job {existing.id} of scene {meta['scene']}, "
+                              f"not {scene_label}; use a new folder or delete that one")
+    if not _asks_for(existing.spec, spec):
+        raise JobError("out", f"{layout.root} already holds job {existing.id} with another spec; "
+                              "use a new folder or delete that one")
+    from services.scene.bundle import SceneError
+
+    try:
+        digest = _scene_digest(scene)
+    except SceneError as error:
+        raise JobError("bundle", str(error)) from None
+    if meta.get("scene_digest") is not None and meta["scene_digest"] != digest:
+        raise JobError("out", f"{layout.root} already holds job {existing.id} of another version of {scene_label} "
+                              "(its files have changed since); use a new folder or delete that one")
+    return existing
 
 
 def _scene_label(scene: str | Path) -> str:
@@ -193,11 +253,14 @@ def _scene_label(scene: str | Path) -> str:
     return str(scene) if str(scene).startswith(BUILTIN_PREFIX) else Path(str(scene)).name
 
 
-def _discard(layout: JobLayout, created_root: bool) -> None:
+def _discard(layout: JobLayout, created_root: bool, staging: Path) -> None:
+    """Remove what a failed create_job made: the folder if it made it, else the
+    files it wrote there."""
     if created_root:
         shutil.rmtree(layout.root, ignore_errors=True)
-    else:
-        shutil.rmtree(layout.scene_dir, ignore_errors=True)
+        return
+    shutil.rmtree(staging, ignore_errors=True)
+    layout.spec.unlink(missing_ok=True)
 
 
 def load_job(root: Path) -> Job:
@@ -241,8 +304,13 @@ def clear_cancelled(job: Job) -> None:
     job.layout.cancelled_marker.unlink(missing_ok=True)
 
 
-def delete_job(job: Job) -> None:
-    """Remove the job's folder. Renamed first, so readers never see half of it."""
+def delete_job(job: Job) -> bool:
+    """Remove the job's folder; False if it was gone already (deleted by another
+    request meanwhile). Renamed first, so readers never see half of it."""
     doomed = job.layout.root.with_name(f".deleted-{job.layout.root.name}-{uuid.uuid4().hex[:6]}")
-    job.layout.root.rename(doomed)
+    try:
+        job.layout.root.rename(doomed)
+    except FileNotFoundError:
+        return False
     shutil.rmtree(doomed, ignore_errors=True)
+    return True

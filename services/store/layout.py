@@ -69,6 +69,12 @@ class JobLayout:
     def animation_mp4(self) -> Path:
         return self.root / "preview" / "animation.mp4"
 
+    @property
+    def job_entries(self) -> list[Path]:
+        """What a job writes at the top of its folder, job.json aside."""
+        return [self.spec, self.state_dir, self.scene_dir, self.report, self.logs_dir, self.render(0).parent,
+                self.flow(0).parent, self.filtered(0).parent, self.preview(0).parent]
+
     def log(self, stage: str, t: int | None = None) -> Path:
         name = stage if t is None else f"{stage}-{t:04d}"
         return self.logs_dir / f"{name}.log"

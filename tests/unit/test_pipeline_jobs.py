@@ -1,0 +1,118 @@
+"""Making a job folder: a job that cannot be made leaves the user's files as they were
+(the scene itself may live in the folder), and a folder is resumed only by the job it
+holds: the same spec, animation and scene files."""
+from __future__ import annotations
+
+import shutil
+import zipfile
+from pathlib import Path
+
+import pytest
+
+from services.pipeline.jobs import JobError, create_job, delete_job
+from services.pipeline.spec import JobSpec
+from services.render.stage import scene_argument
+from services.scene.animation import AnimationSpec
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "scenes" / "cornell-xml"
+TINY = {"frames": "0:1", "spp": 1, "resolution": (8, 8)}
+
+
+def _animation(x: float) -> AnimationSpec:
+    return AnimationSpec.model_validate({"frames": 2, "tracks": [
+        {"target": "floor", "keys": [{"frame": 0}, {"frame": 1, "translate": [x, 0, 0]}]}]})
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_a_bundle_in_the_folders_scene_subfolder_is_refused_and_kept(tmp_path):
+    project = tmp_path / "project"
+    shutil.copytree(DATA, project / "scene")
+    before = _files(project)
+    with pytest.raises(JobError) as error:
+        create_job(JobSpec(**TINY), project / "scene" / "scene.xml", root=project)
+    assert error.value.field == "out" and "has scene where the job would write" in str(error.value)
+    assert _files(project) == before
+    (tmp_path / "leftovers" / "render").mkdir(parents=True)  # another job's, its job.json gone
+    with pytest.raises(JobError, match="has render where"):
+        create_job(JobSpec(**TINY), "builtin:diffuse-box", root=tmp_path / "leftovers")
+
+
+def test_a_job_that_cannot_be_made_leaves_the_folders_files(tmp_path):
+    project = tmp_path / "project"
+    shutil.copytree(DATA, project / "assets")
+    (project / "notes.txt").write_text("mine")
+    before = _files(project)
+    bad = AnimationSpec.model_validate({"frames": 2, "tracks": [{"target": "nosuch", "keys": [{"frame": 0}]}]})
+    with pytest.raises(JobError) as error:
+        create_job(JobSpec(animation=bad, **TINY), project / "assets" / "scene.xml", root=project)
+    assert error.value.field == "spec.animation" and "'nosuch'" in str(error.value) and "'sensor'" in str(error.value)
+    assert _files(project) == before and sorted(p.name for p in project.iterdir()) == ["assets", "notes.txt"]
+
+    bundle = tmp_path / "bundle.zip"
+    with zipfile.ZipFile(bundle, "w") as archive:
+        for path in DATA.rglob("*"):
+            if path.is_file():
+                archive.write(path, path.relative_to(DATA))
+    job = create_job(JobSpec(**TINY), bundle, root=project)  # a folder with files of its own is fine
+    assert (job.layout.scene_dir / "scene.xml").is_file() and (project / "notes.txt").read_text() == "mine"
+    assert not list(project.glob(".scene-*"))
+
+
+def test_a_folder_is_resumed_only_by_the_job_it_holds(tmp_path):
+    scene = tmp_path / "src"
+    shutil.copytree(DATA, scene)
+    out = tmp_path / "job"
+    first = create_job(JobSpec(animation=_animation(0.3), **TINY), scene / "scene.xml", root=out)
+    assert create_job(JobSpec(animation=_animation(0.3), **TINY), scene / "scene.xml", root=out).id == first.id
+    with pytest.raises(JobError, match="another spec"):
+        create_job(JobSpec(animation=_animation(0.6), **TINY), scene / "scene.xml", root=out)
+    (scene / "scene.xml").write_text((scene / "scene.xml").read_text().replace("<scene", "<!-- edited -->\n<scene", 1))
+    with pytest.raises(JobError, match="another version of scene.xml"):
+        create_job(JobSpec(animation=_animation(0.3), **TINY), scene / "scene.xml", root=out)
+    assert out.joinpath("spec.json").is_file() and (out / "scene" / "scene.xml").is_file()
+
+
+def test_an_out_that_is_a_file_is_refused(tmp_path):
+    out = tmp_path / "afile"
+    out.write_text("not a folder")
+    with pytest.raises(JobError, match="is a file"):
+        create_job(JobSpec(**TINY), "builtin:diffuse-box", root=out)
+    assert out.read_text() == "not a folder"
+
+
+def test_a_job_deleted_twice_is_gone_the_second_time(tmp_path):
+    job = create_job(JobSpec(**TINY), "builtin:diffuse-box", root=tmp_path / "job")
+    assert delete_job(job) and not job.layout.root.exists()
+    assert not delete_job(job)
+
+
+def test_a_builtins_own_animation_counts_against_the_frame_limit(tmp_path, monkeypatch):
+    monkeypatch.setenv("PATHFARM_LIMIT_FRAMES", "10")
+    from services.settings import get_settings
+    get_settings.cache_clear()
+    try:
+        with pytest.raises(JobError) as error:
+            create_job(JobSpec(spp=1, resolution=(8, 8)), "builtin:cornell-glass", root=tmp_path / "job")
+        assert error.value.field == "spec.frames" and "over the limit of 10" in str(error.value)
+        assert not (tmp_path / "job").exists()
+    finally:
+        get_settings.cache_clear()
+
+
+def test_an_xml_whose_includes_sit_beside_it_and_an_upper_case_suffix_are_the_jobs_scene(tmp_path):
+    beside = tmp_path / "beside"
+    shutil.copytree(DATA, beside)
+    (beside / "parts" / "materials.xml").rename(beside / "materials.xml")
+    (beside / "scene.xml").write_text((beside / "scene.xml").read_text().replace("parts/materials.xml", "materials.xml"))
+    job = create_job(JobSpec(**TINY), beside / "scene.xml", root=tmp_path / "job")
+    assert scene_argument(job.layout, job.spec) == str(job.layout.scene_dir / "scene.xml")
+    assert (job.layout.scene_dir / "materials.xml").is_file()
+
+    upper = tmp_path / "upper"
+    shutil.copytree(DATA, upper)
+    (upper / "scene.xml").rename(upper / "Scene.XML")
+    job = create_job(JobSpec(**TINY), upper / "Scene.XML", root=tmp_path / "upper-job")
+    assert scene_argument(job.layout, job.spec) == str(job.layout.scene_dir / "Scene.XML")
