@@ -46,6 +46,9 @@ DEFAULT_COMPONENTS: list[tuple[str, str]] = [
 # Component names become EXR layer names (`<name>.R`, `<name>.var.R`), so they must
 # not contain dots and must not collide with the frame file's other layers.
 RESERVED_NAMES = frozenset({RESIDUAL, "color", "albedo", "normal", "position", "depth", "visibility"})
+# Layer names whose channels the frame files fix (XY: store/exr.py's channel_letters),
+# so a component of three (RGB) could not be written under them.
+_CHANNEL_NAMES = frozenset({"motion", "motion_prev", "flow_fwd", "flow_bwd"})
 _NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
@@ -449,6 +452,9 @@ def _validate(components: list[tuple[str, str]]) -> list[tuple[str, str, object]
         if name in RESERVED_NAMES:
             reason = "it is always the last component" if name == RESIDUAL else "the frame file has a layer of that name"
             raise LPEError(f"component name {name!r} is reserved: {reason}")
+        if name in _CHANNEL_NAMES:
+            raise LPEError(f"component name {name!r} is reserved: the frame files give a layer of that name the "
+                           "two channels of a motion (XY)")
         if name in seen:
             raise LPEError(f"component name {name!r} is used twice")
         seen.add(name)
