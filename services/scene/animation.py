@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 
 def _finite(values):
@@ -139,12 +139,31 @@ class AnimationSpec(BaseModel):
             seen.add(track.target)
         return self
 
+    @model_validator(mode="after")
+    def _cameras_between_keys(self):
+        """Each key's look_at is checked alone; between two sound keys the camera can
+        still pass through origin = target (keys that swap them) or a zero or parallel
+        up (keys that flip it), and every frame's render would fail there: refused
+        here, naming the frame."""
+        for track in self.tracks:
+            if not track.uses_look_at:
+                continue
+            for t in range(self.frames):
+                origin, target, up = track_pose(track, t).look_at
+                try:
+                    LookAt(origin=tuple(origin), target=tuple(target), up=tuple(up))
+                except ValidationError as error:
+                    reason = error.errors()[0]["msg"].removeprefix("Value error, ")
+                    raise ValueError(f"sensor track at frame {t}, between its keys: {reason}") from None
+        return self
+
     def check_targets(self, scene_ids: set[str]) -> None:
         """Reject tracks whose target the scene does not have (names what it has)."""
         for track in self.tracks:
             if track.target != "sensor" and track.target not in scene_ids:
                 known = ", ".join(sorted(scene_ids)) or "none"
-                raise ValueError(f"animation target {track.target!r} is not an object of the scene (ids: {known})")
+                raise ValueError(f"animation target {track.target!r} is not an object of the scene (ids: {known}; "
+                                 "the camera is 'sensor')")
 
     def track_for(self, target: str) -> Track | None:
         return next((track for track in self.tracks if track.target == target), None)

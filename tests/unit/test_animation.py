@@ -56,6 +56,14 @@ def rotation_angle(r: np.ndarray) -> float:
         {"frame": 0, "look_at": {"origin": [0, 0, 1], "target": [0, 0, 0]}}, {"frame": 3}]}]},
      "every key needs a look_at once one has it (missing at frames [3])"),
     ({"tracks": [{"target": "sensor", "keys": [{"frame": 0, "scale": 2}]}]}, "scale does not apply to a camera"),
+    ({"frames": 3, "tracks": [{"target": "sensor", "keys": [  # origin and target swap places through frame 1
+        {"frame": 0, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0]}},
+        {"frame": 2, "look_at": {"origin": [0, 0, 0], "target": [0, 0, 4]}}]}]},
+     "sensor track at frame 1, between its keys: look_at origin and target coincide"),
+    ({"frames": 3, "tracks": [{"target": "sensor", "keys": [
+        {"frame": 0, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0]}},
+        {"frame": 2, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0], "up": [0, -1, 0]}}]}]},
+     "sensor track at frame 1, between its keys: look_at up is the zero vector"),
     ({"tracks": [{"target": "ball", "keys": [{"frame": 0}]}, {"target": "ball", "keys": [{"frame": 1}]}]},
      "two tracks animate 'ball'"),
     ({"tracks": [{"target": "ball", "keys": [{"frame": 0, "spin": 3}]}]}, "Extra inputs are not permitted"),
@@ -267,11 +275,12 @@ def test_a_frame_that_cannot_be_evaluated_leaves_the_scene_untouched():
     through_target = spec(
         {"target": "sensor", "keys": [
             {"frame": 0, "look_at": {"origin": [0, 0, 3], "target": [0, 0, 0]}},
-            {"frame": 2, "look_at": {"origin": [0, 0, -3], "target": [0, 0, 0]}}]},
-        {"target": "glass_ball", "keys": [{"frame": 0}, {"frame": 2, "translate": [0.5, 0, 0]}]})
+            {"frame": 3, "look_at": {"origin": [0, 0, -3], "target": [0, 0, 0]}}]},
+        {"target": "glass_ball", "keys": [{"frame": 0}, {"frame": 3, "translate": [0.5, 0, 0]}]})
     ball_before = np.array(loaded.params["glass_ball.to_world"].matrix)
+    # sound at every frame (the spec checks those), through the target half-way between 1 and 2
     with pytest.raises(ValueError, match="look_at origin and target coincide at \\[0.0, 0.0, 0.0\\]"):
-        loaded.set_frame(through_target, 1)
+        loaded.set_frame(through_target, 1.5)
     np.testing.assert_array_equal(np.array(loaded.params["glass_ball.to_world"].matrix), ball_before)
-    loaded.set_frame(through_target, 2)
+    loaded.set_frame(through_target, 3)
     np.testing.assert_allclose(np.array(loaded.sensor.world_transform().matrix).reshape(4, 4)[:3, 3], [0, 0, -3], atol=1e-6)
