@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from pydantic import ValidationError
 
-from services.pipeline.spec import DEFAULT_SPP, FilterSpec, JobSpec
+from services.pipeline.spec import DEFAULT_SPP, JobSpec
 from services.scene.animation import AnimationSpec
 from services.scene.bundle import BUILTIN_PREFIX
 
@@ -69,7 +69,7 @@ def job_spec_from_options(scene: str, animation: Optional[Path], frames: Optiona
         "resolution": (width, height) if width else None,
     }
     if filter_method is not None:
-        fields["filter"] = FilterSpec(method=filter_method)
+        fields["filter"] = {"method": filter_method}
     try:
         return JobSpec.model_validate(fields)
     except ValidationError as e:

@@ -104,7 +104,9 @@ def finalize(layout: JobLayout, spec: JobSpec) -> dict:
     rows, cols = contact_sheet(previews, layout.contact_sheet)
     fps = spec.animation.fps if spec.animation else 24.0
     video = animation_video(layout, frames, fps)
-    records = rebuild_records(layout, graph)
+    # The stages this one reports on: a redelivered finalize would otherwise find its
+    # own first run's record and write other bytes.
+    records = {key: record for key, record in rebuild_records(layout, graph).items() if key.stage != "finalize"}
     meta = json.loads(layout.meta.read_text()) if layout.meta.exists() else {}
     finished = [r.finished for r in records.values() if r.finished is not None]
     started = [r.started for r in records.values() if r.started is not None]

@@ -68,6 +68,12 @@ def test_contact_sheet_video_and_report(finished_stages):
                                  "final": False}]
     assert report["wall_s"] == pytest.approx((101.0 + 6) - (100.0 + 2))  # first start to last finish
     assert json.loads(layout.report.read_text())["frames"] == [2, 7]
+    # redelivered: the first run's own record is no input of the report, so the same bytes
+    first = layout.report.read_bytes()
+    save_record(layout, TaskKey("finalize"), TaskRecord(state="done", seconds=0.2, started=120.0, finished=120.2,
+                                                        attempts=1, runs=1))
+    finalize(layout, spec)
+    assert layout.report.read_bytes() == first
 
 
 @pytest.mark.skipif(shutil.which("ffmpeg") is None or shutil.which("ffprobe") is None, reason="ffmpeg is a make setup package")
