@@ -11,9 +11,10 @@ import threading
 from contextlib import asynccontextmanager
 
 import redis
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from api.live import LiveStatus
 from api.routes import jobs, system
@@ -55,8 +56,9 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def upload_invalid(request: Request, exc: UploadError):
         return _error(exc.status_code, [(exc.field, exc.detail)])
 
-    @app.exception_handler(HTTPException)
-    async def http_error(request: Request, exc: HTTPException):
+    # Starlette's own, which FastAPI's subclasses: so routing's 404 and 405 have the same body
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
         return _error(exc.status_code, [("", str(exc.detail))], headers=getattr(exc, "headers", None))
 
     @app.exception_handler(redis.RedisError)

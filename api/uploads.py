@@ -3,7 +3,7 @@ bundle never sits in memory, and an oversize one is cut off at the limit (413)."
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from fastapi import HTTPException, Request
@@ -25,7 +25,6 @@ class UploadError(HTTPException):
 class UploadedForm:
     bundle: Path | None = None
     spec_text: str | None = None
-    ignored: list[str] = field(default_factory=list)
 
 
 def _bundle_filename(filename: str | None) -> str:
@@ -47,6 +46,7 @@ class _FormReader:
         self._spec = bytearray()
         self._target: str | None = None
         self._bundle_bytes = 0
+        self.ended = False  # the closing boundary was read
 
     def callbacks(self) -> dict:
         return {
@@ -57,6 +57,7 @@ class _FormReader:
             "on_headers_finished": self._headers_finished,
             "on_part_data": self._part_data,
             "on_part_end": self._part_end,
+            "on_end": self._end,
         }
 
     def _add(self, data: bytes, attribute: str) -> None:
@@ -81,8 +82,9 @@ class _FormReader:
             self._target = "bundle"
         elif name == "spec":
             self._target = "spec"
-        else:
-            self.form.ignored.append(name)
+        else:  # a misspelt field would otherwise be lost without a word
+            raise UploadError(422, name or "body", f"unknown form field {name!r}: a job upload has a 'bundle' "
+                                                   "and optionally a 'spec'")
 
     def _part_data(self, data: bytes, start: int, end: int) -> None:
         chunk = data[start:end]
@@ -106,6 +108,9 @@ class _FormReader:
             except UnicodeDecodeError:
                 raise UploadError(422, "spec", "spec is not UTF-8 text") from None
         self._target = None
+
+    def _end(self) -> None:
+        self.ended = True
 
     def close(self) -> None:
         if self._sink is not None:
@@ -135,6 +140,8 @@ async def read_form(request: Request, folder: Path, limit: int) -> UploadedForm:
                 raise UploadError(413, "bundle", f"upload is over the limit of {limit} bytes")
             parser.write(chunk)
         parser.finalize()
+        if not reader.ended:  # a body cut short: its last part (the spec, say) would be lost
+            raise UploadError(422, "body", "multipart body ends before its closing boundary")
     except FormParserError as error:
         raise UploadError(422, "body", f"malformed multipart body: {error}") from None
     finally:

@@ -63,7 +63,7 @@ class Settings(BaseSettings):
             line = line.strip()
             if not line or line.startswith("#"):
                 continue
-            token, sep, owner = line.partition(":")
+            token, sep, owner = (part.strip() for part in line.partition(":"))
             if not sep or not token or not owner:
                 raise ValueError(f"PATHFARM_TOKENS entry {line!r} is not token:owner")
             pairs[token] = owner

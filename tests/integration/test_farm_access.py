@@ -113,6 +113,11 @@ def test_tokens_and_owners(farm, alice, bob, anonymous, api_server):
     ({"max_depth": 1000}, "spec.max_depth", "over the limit"),
     ({"priority": 12}, "spec.priority", "less than or equal to 9"),
     ({"colour": "red"}, "spec.colour", "extra"),
+    ({"frames": None}, "spec.frames", "24 frames is over the limit"),  # the built-in's own animation
+    ({"components": [{"name": "x", "expression": "((("}]}, "spec.components", "empty alternative"),
+    ({"components": [{"name": "a", "expression": "EDL"}, {"name": "a", "expression": "ERL"}]}, "spec.components",
+     "used twice"),
+    ({"components": [{"name": "motion", "expression": "EDL"}]}, "spec.components", "reserved"),
     ({"scene": "builtin:no-such-scene"}, "spec.scene", "unknown built-in scene"),
     ({"scene": "scene.xml"}, "spec.scene", "builtin:NAME"),
     ({"animation": {"frames": 2, "tracks": [{"target": "teapot", "keys": [{"frame": 0}]}]}},
@@ -196,4 +201,24 @@ def test_uploads_over_the_limit_are_413_and_leave_nothing(alice, store):
     _refused(streamed, 413, "bundle", "limit")
     assert _jobs_on_disk(store) == before
     assert _uploads_left(store) == []
-    _refused(alice.post("/jobs", files={"other": ("x.txt", b"x")}), 422, "bundle", "file field named bundle")
+    _refused(alice.post("/jobs", files={"other": ("x.txt", b"x")}), 422, "other", "unknown form field 'other'")
+    _refused(alice.post("/jobs", files={"spec": (None, "{}")}), 422, "bundle", "file field named bundle")
+
+
+def test_a_misspelt_field_or_a_body_cut_short_is_422_not_a_job_with_defaults(alice, store):
+    before = _jobs_on_disk(store)
+    data = _zip({"scene.xml": SCENE_XML.format(texture="t.png").encode(), "t.png": _png()})
+    misspelt = alice.post("/jobs", files={"bundle": ("good.zip", data)}, data={"spce": json.dumps({"spp": 7})})
+    _refused(misspelt, 422, "spce", "unknown form field 'spce'")
+    boundary = b"xyzzy"
+    cut = (b"--" + boundary + b'\r\nContent-Disposition: form-data; name="bundle"; filename="good.zip"\r\n\r\n' + data
+           + b"\r\n--" + boundary + b'\r\nContent-Disposition: form-data; name="spec"\r\n\r\n{"spp": 7}')
+    response = alice.post("/jobs", content=cut, headers={"content-type": "multipart/form-data; boundary=xyzzy"})
+    _refused(response, 422, "body", "closing boundary")
+    assert _jobs_on_disk(store) == before
+    assert _uploads_left(store) == []
+
+
+def test_unknown_routes_and_methods_have_the_error_body(alice):
+    _refused(alice.get("/nope"), 404, "", "not found")
+    _refused(alice.request("PATCH", "/jobs"), 405, "", "method not allowed")

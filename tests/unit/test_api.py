@@ -40,6 +40,12 @@ def test_tokens_map_to_owners(settings_env):
     assert owner_for_token("") is None and owner_for_token(None) is None
 
 
+def test_spaces_around_a_tokens_colon_are_not_part_of_it():
+    from services.settings import Settings
+
+    assert Settings.parse_tokens(" tok-a : alice , tok-b:bob") == {"tok-a": "alice", "tok-b": "bob"}
+
+
 def test_no_or_unknown_token_is_401(client):
     for headers in ({}, {"Authorization": "Bearer nope"}, {"Authorization": "Basic tok-a"}):
         response = client.get("/api/v1/jobs", headers=headers)
