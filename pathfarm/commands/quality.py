@@ -11,12 +11,22 @@ import typer
 def bench_flow(
     size: int = typer.Option(512, "--size", min=16, help="width and height of the synthetic pair"),
     repeats: int = typer.Option(15, "--repeats", min=1, help="warm repeats; the best is reported"),
+    scene: str = typer.Option(None, "--scene",
+                              help="also the flow stage on frames 0-1 of this SCENE (builtin:NAME, .xml or .zip)"),
+    width: int = typer.Option(640, "--width", min=1, help="the --scene's render size"),
+    height: int = typer.Option(360, "--height", min=1),
+    spp: int = typer.Option(16, "--spp", min=1, help="the --scene's samples per pixel"),
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
-    """Time per pair and endpoint error on synthetic pairs with known motion."""
+    """Time per pair and endpoint error on synthetic pairs with known motion (and a scene's pair)."""
+    from pathfarm.commands.options import fail
     from services.quality.bench import run_flow_benchmark
 
-    result = run_flow_benchmark(out, size=size, repeats=repeats)
+    try:
+        result = run_flow_benchmark(out, size=size, repeats=repeats, scene=scene, scene_size=(width, height),
+                                    scene_spp=spp)
+    except ValueError as error:
+        raise fail(str(error)) from None
     typer.echo(result.markdown)
     typer.echo(f"wrote {result.json_path} and {result.markdown_path}")
 

@@ -52,7 +52,11 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15) -> BenchmarkOutput:
+def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str | None = None,
+                       scene_size: tuple[int, int] = (640, 360), scene_spp: int = 16) -> BenchmarkOutput:
+    """The synthetic pairs (known motion: endpoint error); with `scene`, also the flow
+    stage on frames 0-1 of that scene rendered at `scene_size`, whose motion nobody
+    knows: there each flowed component's warp error says how well it is followed."""
     params = FlowParams()
     rng = np.random.default_rng(0)
     cases = {
@@ -118,7 +122,42 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15) -> Benchma
     result_json = {"size": size, "repeats": repeats, "load_average": load, "load_average_end": load_end,
                    "opencv_threads": cv2.getNumThreads(), "params": asdict(params), "breakdown": breakdown,
                    "targets": {"ms_per_pair": FLOW_TARGET_MS, "epe_px": FLOW_TARGET_EPE}, "met": met, "rows": rows}
-    return write_benchmark(out, "flow", result_json, rows, "Flow: time per pair and endpoint error", notes=notes)
+    columns = list(rows[0])
+    if scene is not None:
+        scene_rows, result_json["scene"] = _flow_scene_rows(Path(out) / "bench-flow-scene", scene, scene_size,
+                                                            scene_spp, repeats)
+        rows += scene_rows
+        columns += ["warp_error", "still_error"]
+        notes += (f"\n{scene}: the flow stage on frames 0-1 (read, every flowed component, write). Its motion "
+                  "is not known, so no EPE: warp_error is mean |I_t − I_t+1(p + forward flow)| / mean I_t over "
+                  "the pixels the flow calls valid, still_error the same without motion (each component's "
+                  "signal as the flow sees it: diffuse ones as irradiance).")
+    return write_benchmark(out, "flow", result_json, rows, "Flow: time per pair and endpoint error",
+                           columns=columns, notes=notes)
+
+
+def _flow_scene_rows(root: Path, scene: str, size: tuple[int, int], spp: int, repeats: int
+                     ) -> tuple[list[dict], dict]:
+    from services.flow.inputs import RenderFrame
+    from services.flow.warp import warp
+
+    layout, spec, _ = _rendered_job(root, scene, size[0], size[1], spp)
+    timing, _ = timed(lambda: flow_pair(layout, 0), repeats)
+    name = f"{scene} ({size[0]}x{size[1]}, {spp} spp)"
+    rows = [{"pair": f"{name}: flow stage, frames 0-1", "ms_per_pair": 1e3 * timing["best_s"],
+             "median_ms": 1e3 * timing["median_s"], "cpu_ms": 1e3 * timing["cpu_s"]}]
+    frame_t, frame_t1 = RenderFrame.read(layout.render(0)), RenderFrame.read(layout.render(1))
+    flow, attributes = read_exr(layout.flow(0))
+    for component in filter(None, attributes["flowed_components"].split(",")):
+        image_t, _ = frame_t.filtered_signal(component)
+        image_t1, _ = frame_t1.filtered_signal(component)
+        valid = flow[f"{component}.flow_fwd_valid"][..., 0] > 0
+        warped, _ = warp(image_t1, flow[f"{component}.flow_fwd"])
+        scale = float(np.abs(image_t[valid]).mean()) if valid.any() else 0.0
+        error = lambda other: float(np.abs(image_t - other)[valid].mean()) / scale if scale > 0 else None
+        rows.append({"pair": f"{name}: {component}", "valid_fraction": float(valid.mean()),
+                     "warp_error": error(warped), "still_error": error(image_t1)})
+    return rows, {"scene": scene, "size": list(size), "spp": spp, "stage_ms": 1e3 * timing["best_s"]}
 
 
 def _flow_pairs(layout: JobLayout, frames: int) -> float:

@@ -21,6 +21,18 @@ def test_flow_benchmark_writes_times_and_endpoint_errors(tmp_path):
     assert len(data["rows"]) == 4
 
 
+def test_flow_benchmark_on_a_scene_measures_how_well_each_component_is_followed(tmp_path):
+    result = run_flow_benchmark(tmp_path, size=48, repeats=1, scene="builtin:cornell-glass", scene_size=(48, 32),
+                                scene_spp=4)
+    data = json.loads(result.json_path.read_text())
+    scene_rows = {row["pair"].split(": ")[1]: row for row in data["rows"][4:]}
+    assert scene_rows["flow stage, frames 0-1"]["ms_per_pair"] > 0
+    assert {"diffuse_direct", "diffuse_indirect", "residual"} <= set(scene_rows)
+    for row in (scene_rows[c] for c in ("diffuse_direct", "diffuse_indirect", "residual")):
+        assert 0 < row["valid_fraction"] <= 1 and row["warp_error"] >= 0 and row["still_error"] >= 0
+    assert "warp_error" in result.markdown and data["scene"]["size"] == [48, 32]
+
+
 def test_filter_benchmark_compares_against_oidn(tmp_path):
     result = run_filter_benchmark(tmp_path, width=48, height=32, spp=8, repeats=1)
     data = json.loads(result.json_path.read_text())
