@@ -240,6 +240,17 @@ def connect(url: str) -> redis.Redis:
     )
 
 
+def unreachable(url: str, timeout_s: float = 1.0) -> str | None:
+    """Why Redis at `url` does not answer a ping within `timeout_s`, or None if it
+    does: a client of its own, for checks that must answer fast rather than ride out
+    an outage as `connect`'s do."""
+    try:
+        redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s).ping()
+    except redis.RedisError as error:
+        return str(error)
+    return None
+
+
 class Ledger:
     def __init__(self, client: redis.Redis):
         self.redis = client

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 
-import redis
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
@@ -14,19 +13,14 @@ from services.pipeline.jobs import iter_jobs, store_root
 from services.pipeline.state import JOB_STATES
 from workers import scheduler
 from workers.celery_app import redis_url
-from workers.ledger import DURATION_BUCKETS
+from workers.ledger import DURATION_BUCKETS, unreachable
 
 router = APIRouter(tags=["system"])
 
 
 def health() -> tuple[Health, int]:
-    try:
-        # a client of its own: a health check must answer fast, not ride out an outage
-        client = redis.Redis.from_url(redis_url(), socket_timeout=1, socket_connect_timeout=1)
-        client.ping()
-        redis_state = "ok"
-    except redis.RedisError as error:
-        redis_state = f"unreachable: {error}"
+    problem = unreachable(redis_url())
+    redis_state = "ok" if problem is None else f"unreachable: {problem}"
     store = store_root()
     store_state = "ok" if store.is_dir() and os.access(store, os.W_OK) else f"{store} is not a writable folder"
     ok = redis_state == "ok" and store_state == "ok"

@@ -48,11 +48,19 @@ def run_pipeline(scene: str, spec, out: Path) -> None:
     from services.pipeline.jobs import JobError, create_job
     from services.settings import get_settings
 
+    redis_url = get_settings().redis_url
+    if redis_url:  # asked before the job folder is made, and without a minute of retries
+        from workers.ledger import unreachable
+
+        problem = unreachable(redis_url, timeout_s=3.0)
+        if problem is not None:
+            raise fail(f"the farm's Redis at {redis_url} does not answer ({problem}); start it, or unset "
+                       "PATHFARM_REDIS_URL to run in-process")
     try:
         job = create_job(spec, scene, root=out, owner="cli")
     except JobError as error:
         raise fail(f"{error.field}: {error}") from None
-    if get_settings().redis_url:
+    if redis_url:
         state = _run_on_farm(job)
     else:
         state = _run_in_process(job)

@@ -72,3 +72,13 @@ def test_bad_options_end_with_a_message(pathfarm_cli, tmp_path, args, words):
     result = _run(pathfarm_cli, *args)
     assert result.returncode == 2, result.stdout + result.stderr
     assert words in result.stderr and "Traceback" not in result.stderr
+
+
+def test_an_unreachable_farm_is_an_error_line_and_no_job_folder(pathfarm_cli, tmp_path):
+    out = tmp_path / "job"
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("PATHFARM_")},
+           "PATHFARM_REDIS_URL": "redis://127.0.0.1:1/0"}
+    result = subprocess.run([*pathfarm_cli, "run", *TINY, "--out", str(out)], env=env, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 2 and "does not answer" in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()
