@@ -70,8 +70,11 @@ def _copy_xml_bundle(xml_path: Path, dest: Path) -> Path:
     root = document.bundle_root
     dest.mkdir(parents=True, exist_ok=True)
     shutil.copy2(document.xml_path, dest / document.xml_path.name)
-    for path in document.files:  # includes beside the scene too: job.json names which .xml it is
+    for path in document.files:
         relative = path.relative_to(root)
+        if relative.parent == Path(".") and relative.suffix.lower() == ".xml":
+            raise JobError("bundle", f"included file {relative} sits beside {xml_path.name}; a bundle holds exactly one "
+                                     f".xml at its root, so move includes into a subfolder")
         (dest / relative).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(path, dest / relative)
     return dest / document.xml_path.name
@@ -100,22 +103,23 @@ def _intake_scene(scene: str | Path, dest: Path):
 
 
 def _scene_digest(scene: str | Path) -> str | None:
-    """What the scene's files hold, as a digest (None for a built-in): a .zip's bytes,
-    or an .xml's and every file it references, with their paths in the bundle. A job
-    resumed from the same folder must be of the same scene, not of an edited one."""
+    """What the scene's files hold, as a digest: a .zip's bytes, or an .xml's and every
+    file it references, with their paths in the bundle; None for a built-in or a file
+    that is not there (gone since the job was made: the job's copy is what it runs).
+    A job resumed from the same folder must be of the same scene, not of an edited one."""
     from services.scene.bundle import check_references
 
-    if str(scene).startswith(BUILTIN_PREFIX):
-        return None
     path = Path(scene)
-    digest = hashlib.sha256()
-    if path.suffix.lower() == ".zip":
-        digest.update(path.read_bytes())
-    else:
+    if str(scene).startswith(BUILTIN_PREFIX) or not path.is_file():
+        return None
+    files = [(path.name, path)]
+    if path.suffix.lower() != ".zip":
         document = check_references(path, path.parent)
-        for file in [document.xml_path, *sorted(document.files)]:
-            digest.update(str(file.relative_to(document.bundle_root)).encode() + b"\0")
-            digest.update(file.read_bytes())
+        files = [(str(f.relative_to(document.bundle_root)), f) for f in [document.xml_path, *sorted(document.files)]]
+    digest = hashlib.sha256()
+    for name, file in files:
+        with file.open("rb") as handle:  # in chunks: a bundle may be hundreds of MB
+            digest.update(name.encode() + b"\0" + hashlib.file_digest(handle, "sha256").digest())
     return digest.hexdigest()
 
 
@@ -159,6 +163,13 @@ def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
     except ValidationError as error:  # frames past the end of the scene's own animation
         raise JobError("spec.frames", "; ".join(e["msg"].removeprefix("Value error, ") for e in error.errors())) from None
     _check_limits(completed)  # the frames of a built-in's own animation count too
+    if completed.animation is not None:
+        frames = completed.frame_range  # with the neighbours their motion is rendered from
+        try:
+            completed.animation.check_cameras(range(max(frames.start - 1, 0),
+                                                    min(frames.stop + 1, completed.animation.frames)))
+        except ValueError as error:
+            raise JobError("spec.animation", str(error)) from None
     return completed
 
 
@@ -201,26 +212,33 @@ def create_job(
     if clashing:  # another job's leftovers, or the user's own: neither is to be mixed in or replaced
         raise JobError("out", f"{layout.root} holds no job but has {', '.join(clashing)} where the job would write "
                               "its own; use a new folder")
-    created_root = not layout.root.exists()
-    layout.root.mkdir(parents=True, exist_ok=True)
+    try:
+        layout.root.mkdir(parents=True)
+        created_root = True
+    except FileExistsError:  # the user's folder, or one another call for it made a moment ago
+        created_root = False
     # The bundle is unpacked beside scene/ and renamed into place once the job is
     # sound: a failure then removes only what this call made, never a user's files
     # (the scene itself may live in the folder, or its bundle be that folder's scene/).
     staging = layout.root / f".scene-{uuid.uuid4().hex[:8]}"
+    renamed = False
     try:
+        # Hashed before it is copied, and only for a folder a later call may resume
+        # (the store's jobs are never made twice).
+        digest = _scene_digest(scene) if root is not None else None
         source = _intake_scene(scene, staging)
         completed = _complete_spec(spec, source, scene_label if builtin else None)
         write_bytes_atomic(layout.spec, completed.model_dump_json(indent=2).encode())
         if staging.exists():
             staging.rename(layout.scene_dir)
-        meta = {"id": job_id, "owner": owner, "created": time.time(), "scene": scene_label,
-                "scene_digest": _scene_digest(scene)}
+            renamed = True
+        meta = {"id": job_id, "owner": owner, "created": time.time(), "scene": scene_label, "scene_digest": digest}
         write_bytes_atomic(layout.meta, json.dumps(meta, indent=2).encode())
     except SceneError as error:
-        _discard(layout, created_root, staging)
+        _discard(layout, created_root, staging, renamed)
         raise JobError("spec.scene" if builtin else "bundle", str(error)) from None
     except BaseException:
-        _discard(layout, created_root, staging)
+        _discard(layout, created_root, staging, renamed)
         raise
     return Job(job_id, layout, completed, owner, meta["created"])
 
@@ -242,7 +260,7 @@ def _existing_job(layout: JobLayout, spec: JobSpec, scene: str | Path, scene_lab
         digest = _scene_digest(scene)
     except SceneError as error:
         raise JobError("bundle", str(error)) from None
-    if meta.get("scene_digest") is not None and meta["scene_digest"] != digest:
+    if None not in (meta.get("scene_digest"), digest) and meta["scene_digest"] != digest:
         raise JobError("out", f"{layout.root} already holds job {existing.id} of another version of {scene_label} "
                               "(its files have changed since); use a new folder or delete that one")
     return existing
@@ -253,14 +271,17 @@ def _scene_label(scene: str | Path) -> str:
     return str(scene) if str(scene).startswith(BUILTIN_PREFIX) else Path(str(scene)).name
 
 
-def _discard(layout: JobLayout, created_root: bool, staging: Path) -> None:
-    """Remove what a failed create_job made: the folder if it made it, else the
-    files it wrote there."""
+def _discard(layout: JobLayout, created_root: bool, staging: Path, renamed: bool) -> None:
+    """Remove what a failed create_job made: the folder if it made it, else what it
+    wrote there (spec.json unless another call's job now owns it)."""
     if created_root:
         shutil.rmtree(layout.root, ignore_errors=True)
         return
     shutil.rmtree(staging, ignore_errors=True)
-    layout.spec.unlink(missing_ok=True)
+    if renamed:
+        shutil.rmtree(layout.scene_dir, ignore_errors=True)
+    if not layout.meta.exists():
+        layout.spec.unlink(missing_ok=True)
 
 
 def load_job(root: Path) -> Job:

@@ -71,14 +71,9 @@ def forget_prepared_scenes() -> None:
 
 
 def scene_argument(layout: JobLayout, spec: JobSpec) -> str:
-    """The SCENE a job renders: its builtin, the .xml it was made from (job.json names
-    it; its includes may sit beside it), or the one .xml at the root of its bundle (a
-    .zip's)."""
+    """The SCENE a job renders: its builtin, or the one .xml at the root of its bundle."""
     if spec.scene and spec.scene.startswith("builtin:"):
         return spec.scene
-    label = json.loads(layout.meta.read_text()).get("scene", "") if layout.meta.exists() else ""
-    if label.lower().endswith(".xml") and (layout.scene_dir / label).is_file():
-        return str(layout.scene_dir / label)
     # the suffix in any case, as the job's intake took it (Scene.XML)
     xmls = sorted(p for p in layout.scene_dir.glob("*") if p.suffix.lower() == ".xml" and p.is_file())
     if len(xmls) != 1:

@@ -139,23 +139,23 @@ class AnimationSpec(BaseModel):
             seen.add(track.target)
         return self
 
-    @model_validator(mode="after")
-    def _cameras_between_keys(self):
-        """Each key's look_at is checked alone; between two sound keys the camera can
-        still pass through origin = target (keys that swap them) or a zero or parallel
-        up (keys that flip it), and every frame's render would fail there: refused
-        here, naming the frame."""
+    def check_cameras(self, frames: range) -> None:
+        """Raise ValueError naming the frame where a look_at sensor track is degenerate
+        at one of `frames`. Each key's look_at is checked alone; between two sound keys
+        the camera can still pass through origin = target (keys that swap them) or a
+        zero up (keys that flip it), and every frame's render would fail there. The
+        job's frames (and their neighbours) are what is checked, never the whole
+        animation, whose length no limit bounds."""
         for track in self.tracks:
             if not track.uses_look_at:
                 continue
-            for t in range(self.frames):
+            for t in frames:
                 origin, target, up = track_pose(track, t).look_at
                 try:
                     LookAt(origin=tuple(origin), target=tuple(target), up=tuple(up))
                 except ValidationError as error:
                     reason = error.errors()[0]["msg"].removeprefix("Value error, ")
                     raise ValueError(f"sensor track at frame {t}, between its keys: {reason}") from None
-        return self
 
     def check_targets(self, scene_ids: set[str]) -> None:
         """Reject tracks whose target the scene does not have (names what it has)."""

@@ -56,14 +56,6 @@ def rotation_angle(r: np.ndarray) -> float:
         {"frame": 0, "look_at": {"origin": [0, 0, 1], "target": [0, 0, 0]}}, {"frame": 3}]}]},
      "every key needs a look_at once one has it (missing at frames [3])"),
     ({"tracks": [{"target": "sensor", "keys": [{"frame": 0, "scale": 2}]}]}, "scale does not apply to a camera"),
-    ({"frames": 3, "tracks": [{"target": "sensor", "keys": [  # origin and target swap places through frame 1
-        {"frame": 0, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0]}},
-        {"frame": 2, "look_at": {"origin": [0, 0, 0], "target": [0, 0, 4]}}]}]},
-     "sensor track at frame 1, between its keys: look_at origin and target coincide"),
-    ({"frames": 3, "tracks": [{"target": "sensor", "keys": [
-        {"frame": 0, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0]}},
-        {"frame": 2, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0], "up": [0, -1, 0]}}]}]},
-     "sensor track at frame 1, between its keys: look_at up is the zero vector"),
     ({"tracks": [{"target": "ball", "keys": [{"frame": 0}]}, {"target": "ball", "keys": [{"frame": 1}]}]},
      "two tracks animate 'ball'"),
     ({"tracks": [{"target": "ball", "keys": [{"frame": 0, "spin": 3}]}]}, "Extra inputs are not permitted"),
@@ -73,6 +65,18 @@ def test_bad_specs_are_rejected_with_a_clear_message(document, expected):
     with pytest.raises(ValidationError) as error:
         AnimationSpec.model_validate(document)
     assert expected in str(error.value)
+
+
+@pytest.mark.parametrize("second_key, words", [
+    ({"origin": [0, 0, 0], "target": [0, 0, 4]}, "look_at origin and target coincide"),  # swapped through frame 1
+    ({"origin": [0, 0, 4], "target": [0, 0, 0], "up": [0, -1, 0]}, "look_at up is the zero vector"),  # flipped
+])
+def test_a_camera_degenerate_between_sound_keys_is_refused_naming_the_frame(second_key, words):
+    animation = AnimationSpec.model_validate({"frames": 3, "tracks": [{"target": "sensor", "keys": [
+        {"frame": 0, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0]}}, {"frame": 2, "look_at": second_key}]}]})
+    animation.check_cameras(range(0, 1))  # frame 1 is no frame of these
+    with pytest.raises(ValueError, match=f"sensor track at frame 1, between its keys: {words}"):
+        animation.check_cameras(range(0, 3))
 
 
 def test_non_finite_numbers_in_json_text_are_rejected():

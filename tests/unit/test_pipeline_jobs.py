@@ -102,17 +102,58 @@ def test_a_builtins_own_animation_counts_against_the_frame_limit(tmp_path, monke
         get_settings.cache_clear()
 
 
-def test_an_xml_whose_includes_sit_beside_it_and_an_upper_case_suffix_are_the_jobs_scene(tmp_path):
-    beside = tmp_path / "beside"
-    shutil.copytree(DATA, beside)
-    (beside / "parts" / "materials.xml").rename(beside / "materials.xml")
-    (beside / "scene.xml").write_text((beside / "scene.xml").read_text().replace("parts/materials.xml", "materials.xml"))
-    job = create_job(JobSpec(**TINY), beside / "scene.xml", root=tmp_path / "job")
-    assert scene_argument(job.layout, job.spec) == str(job.layout.scene_dir / "scene.xml")
-    assert (job.layout.scene_dir / "materials.xml").is_file()
-
+def test_an_upper_case_suffix_is_the_jobs_scene_and_includes_beside_it_are_refused(tmp_path):
     upper = tmp_path / "upper"
     shutil.copytree(DATA, upper)
     (upper / "scene.xml").rename(upper / "Scene.XML")
     job = create_job(JobSpec(**TINY), upper / "Scene.XML", root=tmp_path / "upper-job")
     assert scene_argument(job.layout, job.spec) == str(job.layout.scene_dir / "Scene.XML")
+
+    beside = tmp_path / "beside"  # a bundle is one .xml at its root, here as in an uploaded .zip
+    shutil.copytree(DATA, beside)
+    (beside / "parts" / "materials.xml").rename(beside / "materials.xml")
+    (beside / "scene.xml").write_text((beside / "scene.xml").read_text().replace("parts/materials.xml", "materials.xml"))
+    with pytest.raises(JobError, match="sits beside scene.xml"):
+        create_job(JobSpec(**TINY), beside / "scene.xml", root=tmp_path / "beside-job")
+    assert not (tmp_path / "beside-job").exists()
+
+
+def test_a_job_whose_scene_is_gone_since_resumes_from_its_copy(tmp_path):
+    bundle = tmp_path / "bundle.zip"
+    with zipfile.ZipFile(bundle, "w") as archive:
+        for path in DATA.rglob("*"):
+            if path.is_file():
+                archive.write(path, path.relative_to(DATA))
+    first = create_job(JobSpec(**TINY), bundle, root=tmp_path / "job")
+    bundle.unlink()
+    assert create_job(JobSpec(**TINY), bundle, root=tmp_path / "job").id == first.id
+
+
+def test_a_camera_degenerate_at_a_jobs_frame_is_refused_with_the_job(tmp_path):
+    swapped = AnimationSpec.model_validate({"frames": 3, "tracks": [{"target": "sensor", "keys": [
+        {"frame": 0, "look_at": {"origin": [0, 0, 4], "target": [0, 0, 0]}},
+        {"frame": 2, "look_at": {"origin": [0, 0, 0], "target": [0, 0, 4]}}]}]})
+    with pytest.raises(JobError) as error:  # frame 1 is the neighbour frame 0's motion is rendered from
+        create_job(JobSpec(animation=swapped, frames="0:1", spp=1, resolution=(8, 8)), DATA / "scene.xml",
+                   root=tmp_path / "job")
+    assert error.value.field == "spec.animation" and "at frame 1" in str(error.value)
+    assert not (tmp_path / "job").exists()
+
+
+def test_a_job_interrupted_at_its_last_step_leaves_only_the_users_files(tmp_path, monkeypatch):
+    import services.pipeline.jobs as jobs
+
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "notes.txt").write_text("mine")
+    real_write = jobs.write_bytes_atomic
+
+    def interrupted(path, data):
+        if path.name == "job.json":
+            raise KeyboardInterrupt
+        real_write(path, data)
+
+    monkeypatch.setattr(jobs, "write_bytes_atomic", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        create_job(JobSpec(**TINY), DATA / "scene.xml", root=project)
+    assert sorted(p.name for p in project.iterdir()) == ["notes.txt"]
