@@ -245,9 +245,15 @@ def unreachable(url: str, timeout_s: float = 1.0) -> str | None:
     does: a client of its own, for checks that must answer fast rather than ride out
     an outage as `connect`'s do."""
     try:
-        redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s).ping()
+        client = redis.Redis.from_url(url, socket_timeout=timeout_s, socket_connect_timeout=timeout_s)
+    except ValueError as error:  # not a redis:// URL at all
+        return str(error)
+    try:
+        client.ping()
     except redis.RedisError as error:
         return str(error)
+    finally:
+        client.close()
     return None
 
 
