@@ -246,6 +246,8 @@ def create_job(
 def _existing_job(layout: JobLayout, spec: JobSpec, scene: str | Path, scene_label: str) -> Job:
     """The job a folder already holds, if it is the one asked for (so `pathfarm run`
     resumes); JobError naming what differs otherwise."""
+    from services.scene.bundle import SceneError
+
     existing = load_job(layout.root)
     meta = json.loads(layout.meta.read_text())
     if meta["scene"] != scene_label:
@@ -254,8 +256,6 @@ def _existing_job(layout: JobLayout, spec: JobSpec, scene: str | Path, scene_lab
     if not _asks_for(existing.spec, spec):
         raise JobError("out", f"{layout.root} already holds job {existing.id} with another spec; "
                               "use a new folder or delete that one")
-    from services.scene.bundle import SceneError
-
     try:
         digest = _scene_digest(scene)
     except SceneError as error:
