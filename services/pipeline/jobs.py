@@ -173,6 +173,20 @@ def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
     return completed
 
 
+def _check_components(spec: JobSpec) -> None:
+    """The component list compiled as the render will compile it, so that a bad one is
+    refused with the job instead of failing every render. Here, once, and not in the
+    spec's own validation, which every stage task and every job listing repeats."""
+    if spec.components is None:
+        return
+    from services.render.lpe import LPEError, compile_components
+
+    try:
+        compile_components([(c.name, c.expression) for c in spec.components])
+    except LPEError as error:
+        raise JobError("spec.components", str(error)) from None
+
+
 def _check_limits(spec: JobSpec) -> None:
     try:
         spec.check_limits(get_settings().limits)
@@ -201,6 +215,7 @@ def create_job(
     if scene is None:
         raise JobError("spec.scene", "no scene: upload a bundle or give scene as builtin:NAME")
     _check_limits(spec)
+    _check_components(spec)
     job_id = job_id or new_job_id()
     layout = JobLayout(Path(root) if root is not None else store_root() / job_id)
     scene_label, builtin = _scene_label(scene), str(scene).startswith(BUILTIN_PREFIX)

@@ -46,20 +46,6 @@ class JobSpec(BaseModel):
                 raise ValueError(f"frames {value!r} is empty or reversed (stop is exclusive)")
         return value
 
-    @field_validator("components")
-    @classmethod
-    def _components_compile(cls, value):
-        """Each name and expression checked as the render compiles them, so that a
-        bad list is refused with the job instead of failing every render."""
-        if value is not None:
-            from services.render.lpe import LPEError, compile_components
-
-            try:
-                compile_components([(c.name, c.expression) for c in value])
-            except LPEError as error:
-                raise ValueError(str(error)) from None
-        return value
-
     @field_validator("resolution")
     @classmethod
     def _resolution_positive(cls, value):
