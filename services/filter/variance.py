@@ -119,14 +119,14 @@ def _tap_weights(w, index, guide_p, guide_q, penalty_q, spatial_k, table, guide_
 
 
 @njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
-def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound, relative_to_brightness):
+def _pool_rows(variance, level, guide, penalty, spatial, table, guide_scale, bound, relative_to_brightness):
     """The first separable pass, along the rows, of the variance relative to the
-    brightness: r = max(variance, 0) / exp(2 g) (in float64, where huge variances
+    brightness: r = max(variance, 0) / level² (in float64, where huge variances
     meet tiny brightness, and at most `bound`, so that no sum of taps overflows: an
     inf times a weight of 0 is NaN; max(variance, 0) itself where not
     `relative_to_brightness`), made a row at a time from variance (H, W, C);
     out(y, x) = Σ_k w_k r(y, x+k) / Σ_k w_k (C, H, W), w_k = spatial_k · exp(−(g(y,
-    x+k) − g(y, x))² / (2h²) − penalty(y, x+k)), g the guide, both terms in units of
+    x+k) − g(y, x))² / (2h²) − penalty(y, x+k)), g = log(level) the guide, both terms in units of
     the table's step (guide_scale folds 1/(2h²) in); the table's last entry is 0. Taps
     outside the image are left out, which the normalisation allows; where every tap
     weighs nothing the pixel keeps its own value. Each offset k is one loop over the
@@ -142,7 +142,7 @@ def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound, rel
     for y in prange(height):
         relative = np.empty((channels, width), np.float32)
         for x in range(width):
-            inverse = np.exp(-2.0 * np.float64(guide[y, x])) if relative_to_brightness else 1.0
+            inverse = 1.0 / np.float64(level[y, x]) ** 2 if relative_to_brightness else 1.0
             for c in range(channels):
                 relative[c, x] = min(max(np.float64(variance[y, x, c]), 0.0) * inverse, bound)
         zero_rows[y] = not np.any(relative.view(np.uint32))
@@ -177,9 +177,9 @@ def _pool_rows(variance, guide, penalty, spatial, table, guide_scale, bound, rel
 
 
 @njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
-def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale, relative_to_brightness):
+def _pool_columns(rows, zero_rows, level, guide, spatial, table, guide_scale, relative_to_brightness):
     """The second pass, down the columns of `_pool_rows`' output (C, H, W), weighed
-    by the guide alone (no tap is one pixel any more), and scaled back by exp(2 g)
+    by the guide alone (no tap is one pixel any more), and scaled back by level²
     where `relative_to_brightness`: (H, W, C), at most the largest float32. Where
     every row of a pixel's taps is +0 (`zero_rows`), so is its pooled value, which is
     then only scaled back."""
@@ -204,7 +204,7 @@ def _pool_columns(rows, zero_rows, guide, spatial, table, guide_scale, relative_
                     for x in range(width):
                         acc[x] += w[x] * plane[x]
         for x in range(width):
-            scale = np.exp(2.0 * np.float64(guide[y, x])) if relative_to_brightness else 1.0
+            scale = np.float64(level[y, x]) ** 2 if relative_to_brightness else 1.0
             for c in range(channels):
                 pooled = numerator[c, x] / denominator[x] if denominator[x] > 0 else rows[c, y, x]
                 out[y, x, c] = min(np.float64(pooled) * scale, _FLOAT32_MAX)
@@ -350,20 +350,22 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
         return np.zeros_like(variance)
     brightness = brightness_of(value) if brightness is None else brightness
     luminance, median, floor = brightness.luminance, brightness.median, brightness.floor
-    guide = np.log(median + floor)
+    level = median + floor
+    guide = np.log(level)
     above = np.maximum(np.log(luminance + floor) - np.log(brightness.surroundings + floor), 0)
     offsets = np.arange(-radius, radius + 1)
     spatial = np.exp(-offsets * offsets / (2.0 * sigma * sigma)).astype(np.float32)
     step = _TABLE_SIZE / _TABLE_END
     guide_scale = np.float32(step / (2.0 * range_sigma * range_sigma))
     penalty = above * above * np.float32(step / (2.0 * OUTLIER_RANGE * OUTLIER_RANGE))
-    # Pooled relative to the square of each pixel's brightness, exp(2 g) = (median +
+    # Pooled relative to the square of each pixel's brightness, level² = (median +
     # floor)² (a 1-spp spread as it is), along rows first with the outliers weighed
     # down; after that pass no tap is one pixel, so the pass down the columns weighs
-    # by the guide alone.
-    rows, zero_rows = _pool_rows(variance, guide, penalty, spatial, _RANGE_TABLE, guide_scale,
+    # by the guide alone. level² rather than exp(2 g), the same to 2e-6: a scalar exp
+    # per pixel and pass took the pooling of five 1280x720 components from 0.20 to 0.24 s.
+    rows, zero_rows = _pool_rows(variance, level, guide, penalty, spatial, _RANGE_TABLE, guide_scale,
                                  _FLOAT32_MAX / np.float32(2 * radius + 2), not from_spread)
-    return _pool_columns(rows, zero_rows, guide, spatial, _RANGE_TABLE, guide_scale, not from_spread)
+    return _pool_columns(rows, zero_rows, level, guide, spatial, _RANGE_TABLE, guide_scale, not from_spread)
 
 
 def centre_variance(variance: np.ndarray, pooled: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
