@@ -31,7 +31,7 @@ def _bundle_filename(filename: str | None) -> str:
     name = SAFE_NAME.sub("_", Path(filename or "").name).lstrip(".")
     suffix = Path(name).suffix.lower()
     if suffix not in (".zip", ".xml"):
-        raise UploadError(422, "bundle", f"bundle {filename!r} must be a .zip (one .xml at its root) or a bare .xml")
+        raise UploadError(422, "bundle", f"bundle {filename!r} must be a .zip (the scene .xml at its root) or a bare .xml")
     return name if len(name) <= 128 else f"scene{suffix}"
 
 

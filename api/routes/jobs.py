@@ -50,7 +50,8 @@ CREATE_BODY = {
                 "required": ["bundle"],
                 "properties": {
                     "bundle": {"type": "string", "format": "binary",
-                               "description": ".zip with one .xml at its root, or a bare .xml"},
+                               "description": ".zip with the scene .xml at its root (beside it only .xml "
+                                              "files it includes), or a bare .xml"},
                     "spec": {"type": "string", "description": "the job spec as JSON (without scene)"},
                 },
             }},

@@ -72,9 +72,6 @@ def _copy_xml_bundle(xml_path: Path, dest: Path) -> Path:
     shutil.copy2(document.xml_path, dest / document.xml_path.name)
     for path in document.files:
         relative = path.relative_to(root)
-        if relative.parent == Path(".") and relative.suffix.lower() == ".xml":
-            raise JobError("bundle", f"included file {relative} sits beside {xml_path.name}; a bundle holds exactly one "
-                                     f".xml at its root, so move includes into a subfolder")
         (dest / relative).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(path, dest / relative)
     return dest / document.xml_path.name
@@ -83,7 +80,8 @@ def _copy_xml_bundle(xml_path: Path, dest: Path) -> Path:
 def _intake_scene(scene: str | Path, dest: Path):
     """Put the scene's bundle into `dest` (a new folder; nothing for a built-in);
     return a SceneSource for it."""
-    from services.scene.bundle import SceneSource, check_references, extract_zip, resolve_scene
+    from services.scene.bundle import (SceneError, SceneSource, check_references, extract_zip, find_scene_xml,
+                                       resolve_scene)
 
     text = str(scene)
     if text.startswith(BUILTIN_PREFIX):
@@ -96,6 +94,14 @@ def _intake_scene(scene: str | Path, dest: Path):
         if not path.is_file():
             raise JobError("bundle", f"scene file {path} does not exist")
         xml_path = _copy_xml_bundle(path, dest)
+        try:  # the scene file the render stage will find in the copy
+            found = find_scene_xml(dest)
+        except SceneError:
+            found = None
+        if found != xml_path:
+            raise JobError("bundle", f"{path.name} names an .xml beside it other than by a plain <include> (one "
+                                     f"whose name uses a $parameter, or a <string> value), so the bundle's scene "
+                                     f"cannot be told from its includes; name it plainly, or move it into a subfolder")
     else:
         raise JobError("bundle", f"scene {text!r} is neither an .xml file, a .zip bundle nor builtin:NAME")
     check_references(xml_path, dest)  # the copy is what workers load: check it too
@@ -206,7 +212,7 @@ def create_job(
     """Make a job folder ready to run: `root` (default: a new folder in the store).
 
     `scene` is builtin:NAME (else `spec.scene`), an .xml file whose folder is its
-    bundle, or a .zip with one .xml at its root. Raises JobError naming the field
+    bundle, or a .zip with the scene .xml at its root. Raises JobError naming the field
     (spec.*, bundle) for anything the job could not run with. A `root` that already
     holds the same job is returned as is, so `pathfarm run` resumes."""
     from services.scene.bundle import SceneError

@@ -28,7 +28,7 @@ from services.render.lpe import compile_components
 from services.render.motion import motion_layers
 from services.scene.analysis import SceneAnalysis, analyze_scene
 from services.scene.animation import AnimationSpec
-from services.scene.bundle import SceneError, resolve_scene
+from services.scene.bundle import find_scene_xml, resolve_scene
 from services.scene.loader import LoadedScene, load_scene
 from services.settings import get_settings
 from services.store.exr import write_exr
@@ -71,14 +71,10 @@ def forget_prepared_scenes() -> None:
 
 
 def scene_argument(layout: JobLayout, spec: JobSpec) -> str:
-    """The SCENE a job renders: its builtin, or the one .xml at the root of its bundle."""
+    """The SCENE a job renders: its builtin, or the scene .xml at the root of its bundle."""
     if spec.scene and spec.scene.startswith("builtin:"):
         return spec.scene
-    # the suffix in any case, as the job's intake took it (Scene.XML)
-    xmls = sorted(p for p in layout.scene_dir.glob("*") if p.suffix.lower() == ".xml" and p.is_file())
-    if len(xmls) != 1:
-        raise SceneError(f"job bundle {layout.scene_dir} must hold exactly one .xml at its root, found {len(xmls)}")
-    return str(xmls[0])
+    return str(find_scene_xml(layout.scene_dir, f"job bundle {layout.scene_dir}"))
 
 
 def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:

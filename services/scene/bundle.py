@@ -111,7 +111,8 @@ def _zip_entry_problem(info: zipfile.ZipInfo) -> str | None:
 
 
 def extract_zip(zip_path: Path, dest: Path, *, max_total_bytes: int | None = None) -> Path:
-    """Unpack a scene bundle into `dest` (missing or empty) and return its one root .xml.
+    """Unpack a scene bundle into `dest` (missing or empty) and return its scene: the
+    one .xml at its root, or of several there the one no other includes.
 
     Rejects entries that are absolute, contain `..`, are links or special files, or
     would land outside `dest`, and bundles whose uncompressed size exceeds
@@ -140,12 +141,10 @@ def extract_zip(zip_path: Path, dest: Path, *, max_total_bytes: int | None = Non
             names.add(key)
         if sum(info.file_size for info in entries) > limit:
             raise SceneError(f"{zip_path.name} unpacks to more than the limit of {limit} bytes")
-        root_xmls = [n for n in names if "/" not in n and n.lower().endswith(".xml")]
-        if len(root_xmls) != 1:
+        if not any("/" not in n and n.lower().endswith(".xml") for n in names):
             nested = sorted(n for n in names if n.lower().endswith(".xml") and "/" in n)
-            found = f"found {sorted(root_xmls)}" if root_xmls else "found none"
-            hint = f" (.xml in subfolders: {nested[:5]})" if nested and not root_xmls else ""
-            raise SceneError(f"{zip_path.name} must hold exactly one .xml at its root; {found}{hint}")
+            hint = f" (.xml in subfolders: {nested[:5]})" if nested else ""
+            raise SceneError(f"{zip_path.name} must hold the scene's .xml at its root; found none{hint}")
 
         dest.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
@@ -166,6 +165,7 @@ def extract_zip(zip_path: Path, dest: Path, *, max_total_bytes: int | None = Non
                         if written > limit:
                             raise SceneError(f"{zip_path.name} unpacks to more than the limit of {limit} bytes")
                         sink.write(chunk)
+            scene_xml = find_scene_xml(staging, zip_path.name).name
             if dest.exists():
                 dest.rmdir()
             os.rename(staging, dest)
@@ -179,7 +179,46 @@ def extract_zip(zip_path: Path, dest: Path, *, max_total_bytes: int | None = Non
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
-    return dest / root_xmls[0]
+    return dest / scene_xml
+
+
+def find_scene_xml(bundle: Path, label: str | None = None) -> Path:
+    """The scene file of a bundle folder: the one .xml at its root (the suffix in any
+    case), or of several there the one that no .xml of the bundle includes (the others
+    are its includes, as `pathfarm submit` packs a scene whose includes lie beside it).
+    An include whose name uses a `$parameter` or leaves the bundle names nothing here;
+    `check_references` judges it later. `label` names the bundle in errors."""
+    bundle = Path(bundle)
+    label = label or str(bundle)
+    root_xmls = sorted(p.name for p in bundle.glob("*") if p.suffix.lower() == ".xml" and p.is_file())
+    if len(root_xmls) == 1:
+        return bundle / root_xmls[0]
+    if not root_xmls:
+        raise SceneError(f"{label} must hold the scene's .xml at its root; found none")
+    real_root = Path(os.path.realpath(bundle))
+    included: set[Path] = set()
+    for xml in real_root.rglob("*"):
+        if xml.suffix.lower() != ".xml" or not xml.is_file():
+            continue
+        try:
+            tree = _parse_with_lines(xml, xml.name, {})
+        except SceneError:
+            continue  # malformed: it includes nothing, and stays a candidate if at the root
+        for element in tree.iter("include"):
+            name = element.get("filename", "").replace("\\", "/")
+            if not name or "$" in name or name.startswith("/") or ".." in PurePosixPath(name).parts:
+                continue
+            for candidate in (xml.parent / name, real_root / name):
+                if candidate.is_file():
+                    included.add(Path(os.path.realpath(candidate)))
+                    break
+    scenes = [n for n in root_xmls if Path(os.path.realpath(real_root / n)) not in included]
+    if len(scenes) != 1:
+        which = (f"{', '.join(scenes)} are each included by no other" if scenes
+                 else "each is included by another (a cycle)")
+        raise SceneError(f"{label} holds {len(root_xmls)} .xml files at its root ({', '.join(root_xmls)}) and "
+                         f"{which}; the scene must be the one .xml at the root that the others do not include")
+    return bundle / scenes[0]
 
 
 # --- XML parsing with source lines ---------------------------------------------------

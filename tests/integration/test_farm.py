@@ -3,7 +3,9 @@ processes, uvicorn; tiny renders of builtin:cornell-glass (32x24, 2 spp)."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +13,7 @@ import pytest
 from services.store.exr import read_exr
 
 pytestmark = pytest.mark.integration
+EXAMPLE = Path(__file__).parents[1] / "data" / "scenes" / "cornell-xml"
 
 
 def _finite_layers(path) -> dict:
@@ -87,6 +90,24 @@ def test_submit_cli_follows_the_event_stream_to_the_result(api_server, two_worke
     assert "report:" in result.stdout
     frame_lines = [line for line in result.stdout.splitlines() if line.startswith("frame ")]
     assert len(frame_lines) == 3 and all("filtered.exr" in line for line in frame_lines)
+
+
+def test_submit_cli_sends_an_xml_whose_include_lies_beside_it(api_server, two_workers, pathfarm_cli, tokens,
+                                                             tmp_path):
+    """`submit` zips the .xml with the files it names at their places: the include lands
+    at the zip's root beside the scene, which the farm tells apart as the one no other
+    .xml includes."""
+    bundle = tmp_path / "beside"
+    shutil.copytree(EXAMPLE, bundle)
+    (bundle / "parts" / "materials.xml").rename(bundle / "materials.xml")
+    scene = bundle / "scene.xml"
+    scene.write_text(scene.read_text().replace("parts/materials.xml", "materials.xml"))
+    result = subprocess.run(
+        [*pathfarm_cli, "submit", str(scene), "--frames", "0:1", "--spp", "1", "--width", "16", "--height", "12",
+         "--api", api_server.url, "--token", tokens["alice"], "--wait"], env=api_server.env, capture_output=True,
+        text=True, timeout=180)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert sum(line.startswith("frame ") for line in result.stdout.splitlines()) == 1
 
 
 def test_sse_stream_reports_changes_and_ends(farm, alice):

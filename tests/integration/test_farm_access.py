@@ -155,8 +155,8 @@ def test_non_finite_numbers_and_broken_bodies(alice):
     ("link.zip", lambda: _zip({"scene.xml": SCENE_XML.format(texture="t.png").encode()}, {"t.png": "/etc/passwd"}),
      "symbolic link"),
     ("escape.zip", lambda: _zip({"scene.xml": SCENE_XML.format(texture="t.png").encode(), "../t.png": _png()}), "'..'"),
-    ("two.zip", lambda: _zip({"a.xml": b"<scene/>", "b.xml": b"<scene/>"}), "exactly one .xml"),
-    ("none.zip", lambda: _zip({"textures/t.png": _png()}), "exactly one .xml"),
+    ("two.zip", lambda: _zip({"a.xml": b"<scene/>", "b.xml": b"<scene/>"}), "included by no other"),
+    ("none.zip", lambda: _zip({"textures/t.png": _png()}), "scene's .xml at its root; found none"),
     ("notazip.zip", lambda: b"PK\x03\x04 this is no zip", "not a readable zip"),
     ("scene.txt", lambda: b"<scene/>", ".zip"),
 ])

@@ -102,20 +102,28 @@ def test_a_builtins_own_animation_counts_against_the_frame_limit(tmp_path, monke
         get_settings.cache_clear()
 
 
-def test_an_upper_case_suffix_is_the_jobs_scene_and_includes_beside_it_are_refused(tmp_path):
+def test_an_upper_case_suffix_is_the_jobs_scene_and_includes_beside_it_are_its_includes(tmp_path):
     upper = tmp_path / "upper"
     shutil.copytree(DATA, upper)
     (upper / "scene.xml").rename(upper / "Scene.XML")
     job = create_job(JobSpec(**TINY), upper / "Scene.XML", root=tmp_path / "upper-job")
     assert scene_argument(job.layout, job.spec) == str(job.layout.scene_dir / "Scene.XML")
 
-    beside = tmp_path / "beside"  # a bundle is one .xml at its root, here as in an uploaded .zip
+    beside = tmp_path / "beside"  # the scene is the root .xml that no other includes
     shutil.copytree(DATA, beside)
     (beside / "parts" / "materials.xml").rename(beside / "materials.xml")
     (beside / "scene.xml").write_text((beside / "scene.xml").read_text().replace("parts/materials.xml", "materials.xml"))
-    with pytest.raises(JobError, match="sits beside scene.xml"):
-        create_job(JobSpec(**TINY), beside / "scene.xml", root=tmp_path / "beside-job")
-    assert not (tmp_path / "beside-job").exists()
+    job = create_job(JobSpec(**TINY), beside / "scene.xml", root=tmp_path / "beside-job")
+    assert scene_argument(job.layout, job.spec) == str(job.layout.scene_dir / "scene.xml")
+    assert (job.layout.scene_dir / "materials.xml").is_file()
+
+    # named by a parameter, the include cannot tell the copy's scene from its include
+    text = (beside / "scene.xml").read_text().replace('filename="materials.xml"', 'filename="$parts.xml"')
+    (beside / "scene.xml").write_text(text.replace("<scene version=\"3.0.0\">",
+                                                   "<scene version=\"3.0.0\"><default name=\"parts\" value=\"materials\"/>"))
+    with pytest.raises(JobError, match="other than by a plain <include>"):
+        create_job(JobSpec(**TINY), beside / "scene.xml", root=tmp_path / "parameter-job")
+    assert not (tmp_path / "parameter-job").exists()
 
 
 def test_a_job_whose_scene_is_gone_since_resumes_from_its_copy(tmp_path):

@@ -57,8 +57,11 @@ def scene_xml_bytes() -> bytes:
     ({"scene.xml": b"<scene/>", "/etc/evil": b"x"}, {}, "'/etc/evil' is an absolute path"),
     ({"scene.xml": b"<scene/>", "C:/evil": b"x"}, {}, "is an absolute path"),
     ({"scene.xml": b"<scene/>"}, {"mesh.obj": "/etc/passwd"}, "'mesh.obj' is a symbolic link"),
-    ({"a.xml": b"<scene/>", "b.xml": b"<scene/>"}, {}, "exactly one .xml at its root; found ['a.xml', 'b.xml']"),
-    ({"mesh.obj": b"v 0 0 0"}, {}, "exactly one .xml at its root; found none"),
+    ({"a.xml": b"<scene/>", "b.xml": b"<scene/>"}, {},
+     "holds 2 .xml files at its root (a.xml, b.xml) and a.xml, b.xml are each included by no other"),
+    ({"a.xml": b'<scene><include filename="b.xml"/></scene>', "b.xml": b'<scene><include filename="a.xml"/></scene>'},
+     {}, "(a.xml, b.xml) and each is included by another (a cycle)"),
+    ({"mesh.obj": b"v 0 0 0"}, {}, "must hold the scene's .xml at its root; found none"),
     ({"inner/scene.xml": b"<scene/>"}, {}, "subfolders: ['inner/scene.xml']"),
     ({"scene.xml": b"<scene/>", "mesh": b"x", "mesh/a.obj": b"x"}, {}, "cannot unpack"),
 ])
@@ -113,6 +116,25 @@ def test_valid_zip_bundle_extracts_and_loads(tmp_path):
     loaded = load_scene(archive, resolution=(16, 12))
     assert loaded.film_size == (16, 12)
     assert {"block", "glass_ball", "sensor"} <= loaded.object_ids
+
+
+def test_a_zip_whose_includes_lie_beside_its_scene_takes_the_one_none_includes(tmp_path):
+    """As `pathfarm submit` packs an .xml whose include sits in the same folder."""
+    entries = {
+        "scene.xml": scene_xml_bytes().replace(b"parts/materials.xml", b"materials.xml"),
+        "materials.xml": (DATA / "parts" / "materials.xml").read_bytes(),
+        "meshes/block.obj": (DATA / "meshes" / "block.obj").read_bytes(),
+        "notes/readme.xml": b"not xml at all",  # malformed, and not at the root: no candidate
+    }
+    archive = make_zip(tmp_path / "beside.zip", entries)
+    assert extract_zip(archive, tmp_path / "bundle") == tmp_path / "bundle" / "scene.xml"
+    loaded = load_scene(archive, resolution=(16, 12))
+    assert {"block", "glass_ball", "sensor"} <= loaded.object_ids
+
+    nested = dict(entries, **{"parts/lights.xml": b'<scene><include filename="materials.xml"/></scene>'})
+    nested["scene.xml"] = entries["scene.xml"].replace(b'"materials.xml"', b'"parts/lights.xml"')
+    archive = make_zip(tmp_path / "nested.zip", nested)  # included from a subfolder, found at the bundle's root
+    assert extract_zip(archive, tmp_path / "nested") == tmp_path / "nested" / "scene.xml"
 
 
 # --- references in the XML -------------------------------------------------------
