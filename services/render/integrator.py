@@ -96,6 +96,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
             mi.UInt32(lobes.symbol),
             mi.UInt32(lobes.has_diffuse),
             mi.UInt32(lobes.smooth_symbol),
+            mi.UInt32(lobes.by_component),
         )
 
     def _plan_for(self, scene) -> RenderPlan:
@@ -120,7 +121,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
     def sample(self, scene, sampler, ray, medium=None, active=True):
         # Plain values only: Dr.Jit would take a dataclass read in the loop for loop state
         start, n_components, n_lobes, split_nee_by_lobe, want_primary_albedo = self._loop_constants(scene)
-        transition, emit, lobe_symbol, lobe_has_diffuse, smooth_symbol = self._tables
+        transition, emit, lobe_symbol, lobe_has_diffuse, smooth_symbol, lobe_by_component = self._tables
         bsdf_ctx = mi.BSDFContext()
 
         # --------------------- Configure loop state ----------------------
@@ -203,14 +204,21 @@ class FSMIntegrator(mi.SamplingIntegrator):
             mis_em = dr.select(ds.delta, 1, _mis_weight(ds.pdf, bsdf_pdf_em))
             weight_em = β * mis_em * em_weight
             if dr.hint(split_nee_by_lobe, mode="scalar"):
-                # Split by lobe: each lobe's share follows its own symbol.
+                # Split by lobe: each lobe's share follows its own symbol. A BSDF whose
+                # eval ignores the lobe asked for gives its whole value by its first
+                # smooth lobe's symbol: the colour stays right, the split does not.
+                by_lobe = active_em & (dr.gather(mi.UInt32, lobe_by_component, bsdf_rid, active_em) != 0)
                 for k in range(n_lobes):
                     lobe_ctx = mi.BSDFContext()
                     lobe_ctx.component = k
-                    lobe_value = bsdf.eval(lobe_ctx, si, wo, active_em)
-                    lobe_sym = dr.gather(mi.UInt32, lobe_symbol, bsdf_rid * n_lobes + k, active_em)
-                    L_c = _route(L_c, dr.select(active_em, weight_em * lobe_value, 0),
-                                 _nee_component(transition, emit, state, lobe_sym, active_em))
+                    lobe_value = bsdf.eval(lobe_ctx, si, wo, by_lobe)
+                    lobe_sym = dr.gather(mi.UInt32, lobe_symbol, bsdf_rid * n_lobes + k, by_lobe)
+                    L_c = _route(L_c, dr.select(by_lobe, weight_em * lobe_value, 0),
+                                 _nee_component(transition, emit, state, lobe_sym, by_lobe))
+                whole = active_em & ~by_lobe
+                lobe_sym = dr.gather(mi.UInt32, smooth_symbol, bsdf_rid, whole)
+                L_c = _route(L_c, dr.select(whole, weight_em * bsdf_value_em, 0),
+                             _nee_component(transition, emit, state, lobe_sym, whole))
             else:
                 lobe_sym = dr.gather(mi.UInt32, smooth_symbol, bsdf_rid, active_em)
                 L_c = _route(L_c, dr.select(active_em, weight_em * bsdf_value_em, 0),

@@ -74,6 +74,44 @@ def scene_bsdfs(scene) -> list:
     return bsdfs
 
 
+# Where `evaluates_by_component` evaluates each BSDF: light arriving from above the
+# surface and leaving on either side, so that reflection and transmission lobes both count.
+_PROBE_WI = (0.3, 0.1, 1.0)
+_PROBE_WO = ((-0.4, 0.2, 1.0), (0.5, -0.3, 0.6), (0.1, 0.7, 0.4), (-0.2, -0.1, -1.0), (0.6, 0.2, -0.5))
+
+
+def evaluates_by_component(bsdfs: list) -> list[bool]:
+    """For each BSDF, whether `eval` with `ctx.component = k` gives lobe k's share
+    alone, so that its lobes' values sum to the whole: next-event estimation splits a
+    BSDF's value by lobe on that. Not every plugin honours the component (principled
+    and principledthin return the whole value for every k, and split by lobe their
+    light was counted once per lobe). One vectorised call per lobe index for all of
+    them, at a few directions."""
+    import drjit as dr
+
+    if not bsdfs:
+        return []
+    lanes = len(_PROBE_WO)
+    pointers = dr.reinterpret_array(mi.BSDFPtr, mi.UInt32(np.repeat([registry_id(b) for b in bsdfs], lanes)))
+    si = dr.zeros(mi.SurfaceInteraction3f, len(bsdfs) * lanes)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    si.n = mi.Vector3f(0, 0, 1)
+    si.wi = dr.normalize(mi.Vector3f(*_PROBE_WI))
+    si.uv = mi.Point2f(0.5, 0.5)
+    si.t = 1.0
+    directions = np.tile(np.array(_PROBE_WO, np.float32), (len(bsdfs), 1))
+    wo = dr.normalize(mi.Vector3f(directions[:, 0], directions[:, 1], directions[:, 2]))
+    whole = np.array(pointers.eval(mi.BSDFContext(), si, wo, True), np.float64)
+    parts = np.zeros_like(whole)
+    for k in range(max(b.component_count() for b in bsdfs)):
+        context = mi.BSDFContext()
+        context.component = k
+        parts += np.array(pointers.eval(context, si, wo, True), np.float64)
+    whole, parts = whole.reshape(-1, len(bsdfs), lanes), parts.reshape(-1, len(bsdfs), lanes)
+    error = np.abs(parts - whole).max(axis=(0, 2))
+    return [bool(e <= 1e-4 * m + 1e-7) for e, m in zip(error, np.abs(whole).max(axis=(0, 2)))]
+
+
 def registry_id(bsdf) -> int:
     """Dr.Jit's instance id of a BSDF: the value a vectorised `BSDFPtr` holds."""
     import drjit as dr
@@ -93,14 +131,18 @@ class LobeTable:
 
     symbol[rid * lobes + k]  symbol id of lobe k (N beyond a BSDF's last lobe)
     has_diffuse[rid]         1 if the BSDF has a D lobe: a non-specular vertex
-    smooth_symbol[rid]       symbol of the BSDF's one non-delta lobe, used for
-                             next-event estimation when no BSDF has several
+    smooth_symbol[rid]       symbol of the BSDF's first non-delta lobe, used for
+                             next-event estimation when no BSDF has several, and
+                             for a BSDF whose `eval` cannot be split by lobe
+    by_component[rid]        1 if the BSDF's `eval` splits by lobe
+                             (`evaluates_by_component`)
     """
 
     lobes: int
     symbol: np.ndarray
     has_diffuse: np.ndarray
     smooth_symbol: np.ndarray
+    by_component: np.ndarray
     several_smooth_lobes: bool
 
     @classmethod
@@ -111,6 +153,7 @@ class LobeTable:
         symbol = np.full(size * lobes, NULL, dtype=np.uint32)
         has_diffuse = np.zeros(size, dtype=np.uint32)
         smooth_symbol = np.full(size, NULL, dtype=np.uint32)
+        by_component = np.ones(size, dtype=np.uint32)
         several = False
         for bsdf in bsdfs:
             rid, symbols = registry_id(bsdf), classify_bsdf(bsdf, threshold)
@@ -120,4 +163,7 @@ class LobeTable:
             several |= len(smooth) > 1
             if smooth:
                 smooth_symbol[rid] = SYMBOL_IDS[symbols[smooth[0]]]
-        return cls(lobes, symbol, has_diffuse, smooth_symbol, several)
+        if several:
+            for bsdf, splits in zip(bsdfs, evaluates_by_component(bsdfs)):
+                by_component[registry_id(bsdf)] = splits
+        return cls(lobes, symbol, has_diffuse, smooth_symbol, by_component, several)

@@ -23,6 +23,9 @@ SCENES = {
     "glass": ({"type": "dielectric"}, {"type": "conductor"}),
     "plastic": ({"type": "plastic"}, {"type": "diffuse"}),
     "mixed": ({"type": "roughplastic", "alpha": 0.05}, {"type": "roughdielectric", "alpha": 0.05}),
+    # principled's eval ignores the lobe asked for: its light must be counted once, not once per lobe
+    "principled": ({"type": "principled", "roughness": 0.2, "metallic": 0.3, "spec_trans": 0.3},
+                   {"type": "roughplastic", "alpha": 0.05}),
 }
 
 
