@@ -45,6 +45,9 @@ VALUE_TAGS = {
     "transform", "translate", "rotate", "scale", "matrix", "lookat",
 }
 STRUCTURE_TAGS = {"scene", "include", "default", "ref", "alias"}
+# Shapes whose shapes `scene.shapes()` does not list: the render stage's lobe and shape
+# tables, indexed by the shapes it lists, would be read out of their range.
+INSTANCING_SHAPES = {"shapegroup", "instance"}
 KNOWN_TAGS = set(PLUGIN_TAGS) | VALUE_TAGS | STRUCTURE_TAGS
 
 # A <string> whose value ends in one of these names a file, whatever its parameter name
@@ -323,6 +326,11 @@ class _Checker:
 
             self._plugin_manager = mitsuba().PluginManager.instance()
         plugin = element.attrib["type"]
+        if element.tag == "shape" and plugin in INSTANCING_SHAPES:
+            raise SceneError(f"{self.where(element)}: <shape type={plugin!r}> (instancing) is not supported: the "
+                             f"light-path components and the motion vectors classify and move each shape of the "
+                             f"scene's top level, and a shape group's shapes are not among them; give each "
+                             f"instance as a shape of its own")
         found = self._plugin_manager.plugin_type(plugin).name
         if found == "Unknown":
             raise SceneError(f"{self.where(element)}: unknown {element.tag} plugin type {plugin!r}")

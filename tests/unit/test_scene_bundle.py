@@ -268,6 +268,10 @@ def test_unknown_plugins_elements_and_parameters_are_named(tmp_path):
         check_references(write_scene(tmp_path / "e", '<path value="/etc"/>'))
     with pytest.raises(SceneError, match=r"uses \$radius, which no <default name='radius'> defines"):
         check_references(write_scene(tmp_path / "d", '<shape type="sphere"><float name="radius" value="$radius"/></shape>'))
+    instanced = ('<shape type="shapegroup" id="g"><shape type="sphere"/></shape>'
+                 '<shape type="instance"><ref id="g"/></shape>')
+    with pytest.raises(SceneError, match=r"line 6: <shape type='shapegroup'> \(instancing\) is not supported"):
+        check_references(write_scene(tmp_path / "f", instanced))
 
 
 def test_mitsuba_load_errors_are_trimmed_to_the_users_line(tmp_path):
