@@ -2,7 +2,8 @@
 
 The scene is rewritten before Mitsuba loads it: the film's reconstruction filter is
 a box whatever the file says (one sample lands in one pixel, or per-pixel variance
-and the filter's statistics are wrong), the resolution may be overridden, and the
+and the filter's statistics are wrong), the sampler independent (`SAMPLER`), the
+resolution may be overridden, and the
 scene's integrator is replaced by the one the job renders with, after its
 `max_depth`, `rr_depth` and `hide_emitters` have been read so that integrator can
 honour them.
@@ -29,6 +30,11 @@ from services.scene.bundle import PLUGIN_TAGS, SceneDocument, SceneError, SceneS
 # Mitsuba's `path` integrator defaults, which a scene without these settings gets.
 PATH_DEFAULTS = {"max_depth": -1, "rr_depth": 5, "hide_emitters": False}
 SENSOR_TARGET = "sensor"
+# Every scene renders with the independent sampler: the variance of a pixel's mean is
+# its samples' variance over their count only for independent samples, and Mitsuba
+# rounds other samplers' counts up (stratified 2 to 4, ldsampler 1 to 4), so the
+# variance was divided by a count other than the samples taken.
+SAMPLER = "independent"
 
 
 @dataclass
@@ -279,6 +285,9 @@ def _rewrite_document(document: SceneDocument, resolution, integrator) -> tuple[
     for rfilter in film.findall("rfilter"):
         film.remove(rfilter)
     ET.SubElement(film, "rfilter", type="box")
+    for sampler in sensor.findall("sampler"):
+        sensor.remove(sampler)
+    ET.SubElement(sensor, "sampler", type=SAMPLER)
     if resolution is not None:
         _set_int(film, "width", resolution[0])
         _set_int(film, "height", resolution[1])
@@ -342,6 +351,7 @@ def _load_builtin(name: str, resolution, integrator):
     sensor = description["sensor"]
     film = sensor.setdefault("film", {"type": "hdrfilm"})
     film["rfilter"] = {"type": "box"}
+    sensor["sampler"] = {"type": SAMPLER}
     if resolution is not None:
         film["width"], film["height"] = int(resolution[0]), int(resolution[1])
     if integrator is not None:

@@ -59,7 +59,7 @@ def write_scene(folder: Path, integrator: str) -> Path:
     path.write_text(f"""<scene version="3.0.0">
     {integrator}
     <sensor type="perspective"><film type="hdrfilm"><integer name="width" value="8"/><integer name="height" value="6"/>
-        <rfilter type="tent"/></film></sensor>
+        <rfilter type="tent"/></film><sampler type="stratified"><integer name="sample_count" value="2"/></sampler></sensor>
     <shape type="sphere" id="ball"/>
 </scene>""")
     return path
@@ -74,6 +74,8 @@ def test_integrator_settings_defaults_and_wrappers(tmp_path):
     loaded = load_scene(write_scene(tmp_path / "aov", wrapped), integrator={"type": "path"})
     assert loaded.integrator_settings == {"max_depth": 4, "rr_depth": 5, "hide_emitters": True}
     assert rfilter_name(loaded) == "BoxFilter"
+    # stratified would take 4 samples for 2, and its samples are not independent
+    assert repr(loaded.sensor.sampler()).startswith("IndependentSampler")
     bad = '<integrator type="path"><integer name="max_depth" value="$depth"/></integrator><default name="depth" value="deep"/>'
     with pytest.raises(SceneError, match=r"scene.xml line 2: <integer name='max_depth' value='deep'> is not an integer"):
         load_scene(write_scene(tmp_path / "bad", bad))
