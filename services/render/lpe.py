@@ -49,6 +49,9 @@ RESERVED_NAMES = frozenset({RESIDUAL, "color", "albedo", "normal", "position", "
 # Layer names whose channels the frame files fix (XY: store/exr.py's channel_letters),
 # so a component of three (RGB) could not be written under them.
 _CHANNEL_NAMES = frozenset({"motion", "motion_prev", "flow_fwd", "flow_bwd"})
+# The integrator's own AOVs (integrator.PRIMARY_ALBEDO): a component of the same name
+# would give the film two layers of one name, which Mitsuba cannot prepare.
+RENDERER_AOV_NAMES = frozenset({"primary_albedo"})
 _NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
@@ -452,6 +455,8 @@ def _validate(components: list[tuple[str, str]]) -> list[tuple[str, str, object]
         if name in RESERVED_NAMES:
             reason = "it is always the last component" if name == RESIDUAL else "the frame file has a layer of that name"
             raise LPEError(f"component name {name!r} is reserved: {reason}")
+        if name in RENDERER_AOV_NAMES:
+            raise LPEError(f"component name {name!r} is reserved: the renderer writes a layer of that name")
         if name in _CHANNEL_NAMES:
             raise LPEError(f"component name {name!r} is reserved: the frame files give a layer of that name the "
                            "two channels of a motion (XY)")

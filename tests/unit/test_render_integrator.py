@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from services.mitsuba_env import mitsuba
-from services.render.integrator import PLUGIN_NAME, RenderPlan
-from services.render.lpe import compile_components
+from services.render.integrator import PLUGIN_NAME, PRIMARY_ALBEDO, RenderPlan
+from services.render.lpe import RENDERER_AOV_NAMES, compile_components
 from services.render.stage import split_aovs
 
 mi = mitsuba()
@@ -74,6 +74,10 @@ def test_same_seed_with_paths_past_the_roulette_depth(name):
     theirs = render(scene, mi.load_dict({"type": "path", "max_depth": 12}), 4, seed=11)
     differing = np.mean(np.abs(ours - theirs).max(axis=-1) > 1e-4)
     assert differing < 0.03, f"{name}: {differing:.1%} of pixels differ from `path`"
+
+
+def test_the_renderers_own_layers_are_reserved_component_names():
+    assert PRIMARY_ALBEDO in RENDERER_AOV_NAMES
 
 
 def test_max_depth_zero_renders_black_as_path_does():
