@@ -162,6 +162,9 @@ def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
                                           f"{limits.resolution} pixels a side; pass a smaller resolution")
     if spec.max_depth is None:
         depth = int(loaded.integrator_settings.get("max_depth", -1))
+        if depth == 0:
+            raise JobError("bundle", "the scene's integrator has max_depth 0, which renders nothing, not even its "
+                                     "lights; set it to -1 (unbounded) or at least 1, or give max_depth in the spec")
         if depth < 0 or depth > limits.max_depth:
             data["max_depth"] = limits.max_depth  # an unbounded or too deep scene renders at the limit
     try:

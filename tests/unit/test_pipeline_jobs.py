@@ -3,6 +3,7 @@
 holds: the same spec, animation and scene files."""
 from __future__ import annotations
 
+import re
 import shutil
 import zipfile
 from pathlib import Path
@@ -165,3 +166,16 @@ def test_a_job_interrupted_at_its_last_step_leaves_only_the_users_files(tmp_path
     with pytest.raises(KeyboardInterrupt):
         create_job(JobSpec(**TINY), DATA / "scene.xml", root=project)
     assert sorted(p.name for p in project.iterdir()) == ["notes.txt"]
+
+
+def test_a_scene_of_max_depth_zero_is_refused_unless_the_spec_gives_a_depth(tmp_path):
+    """Depth 0 renders nothing (Mitsuba's `path` neither), and the scene's analysis has
+    no path to classify: refused at intake rather than failing every frame."""
+    bundle = tmp_path / "flat"
+    shutil.copytree(DATA, bundle)
+    scene = bundle / "scene.xml"
+    scene.write_text(re.sub(r'name="max_depth" value="\d+"', 'name="max_depth" value="0"', scene.read_text()))
+    with pytest.raises(JobError, match="max_depth 0, which renders nothing") as error:
+        create_job(JobSpec(**TINY), scene, root=tmp_path / "job")
+    assert error.value.field == "bundle" and not (tmp_path / "job").exists()
+    assert create_job(JobSpec(**TINY, max_depth=2), scene, root=tmp_path / "deep").spec.max_depth == 2
