@@ -172,6 +172,13 @@ def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
     except ValidationError as error:  # frames past the end of the scene's own animation
         raise JobError("spec.frames", "; ".join(e["msg"].removeprefix("Value error, ") for e in error.errors())) from None
     _check_limits(completed)  # the frames of a built-in's own animation count too
+    if len(completed.frame_range) > 1:  # the render stage's motion vectors project through the camera
+        from services.render.motion import PinholeCamera
+
+        try:
+            PinholeCamera.from_sensor(loaded.sensor)
+        except ValueError as error:
+            raise JobError("bundle", f"{error}; a job of one frame needs no motion") from None
     if completed.animation is not None:
         frames = completed.frame_range  # with the neighbours their motion is rendered from
         try:

@@ -152,7 +152,10 @@ class PinholeCamera:
         if to_world is None:
             to_world = np.array(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
         to_world = np.asarray(to_world, dtype=np.float64)
-        offset = np.array([float(params["principal_point_offset_x"][0]), float(params["principal_point_offset_y"][0])])
+        # As the sensor shifts its samples: the offset is a fraction of the film, the
+        # sample one of the crop window.
+        offset = (np.array([float(params["principal_point_offset_x"][0]), float(params["principal_point_offset_y"][0])])
+                  * np.array(film.size(), np.float64) / np.array(film.crop_size(), np.float64))
         return cls(
             world_to_sample=camera_to_sample @ np.linalg.inv(to_world),
             origin=to_world[:3, 3].copy(),

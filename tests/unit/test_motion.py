@@ -26,16 +26,17 @@ CHECKER = """<bsdf type="diffuse"><texture type="checkerboard" name="reflectance
   <transform name="to_uv"><scale x="{s}" y="{s}"/></transform></texture></bsdf>"""
 
 
-def _write_scene(tmp_path, shapes: str, origin=(0, 0.6, 3.5), target=(0, 0.4, 0), fov=45) -> str:
+def _write_scene(tmp_path, shapes: str, origin=(0, 0.6, 3.5), target=(0, 0.4, 0), fov=45, sensor_extra="",
+                 film_extra="") -> str:
     xml = f"""<scene version="3.0.0">
   <integrator type="path"><integer name="max_depth" value="8"/></integrator>
   <sensor type="perspective">
     <float name="fov" value="{fov}"/>
-    <string name="fov_axis" value="x"/>
+    <string name="fov_axis" value="x"/>{sensor_extra}
     <transform name="to_world">
       <lookat origin="{', '.join(map(str, origin))}" target="{', '.join(map(str, target))}" up="0, 1, 0"/>
     </transform>
-    <film type="hdrfilm"><integer name="width" value="{WIDTH}"/><integer name="height" value="{HEIGHT}"/></film>
+    <film type="hdrfilm"><integer name="width" value="{WIDTH}"/><integer name="height" value="{HEIGHT}"/>{film_extra}</film>
   </sensor>
   <emitter type="constant"><rgb name="radiance" value="1"/></emitter>
   {shapes}
@@ -214,18 +215,28 @@ def _flat(layer) -> np.ndarray:
 # ---------------------------------------------------------------------------- the camera
 
 
-def test_pinhole_camera_projects_hits_back_to_the_sample_that_saw_them(tmp_path):
-    loaded = load_scene(_write_scene(tmp_path, FLOOR + BACK_WALL + _box((0.2, 0.1, 0.3))))
+@pytest.mark.parametrize("sensor_extra, film_extra, size", [
+    ("", "", (WIDTH, HEIGHT)),
+    # a crop window with a principal point offset: the sensor scales the offset, a
+    # fraction of the film, to the crop window's samples
+    ('<float name="principal_point_offset_x" value="0.1"/><float name="principal_point_offset_y" value="-0.05"/>',
+     '<integer name="crop_width" value="24"/><integer name="crop_height" value="18"/>'
+     '<integer name="crop_offset_x" value="12"/><integer name="crop_offset_y" value="9"/>', (24, 18)),
+])
+def test_pinhole_camera_projects_hits_back_to_the_sample_that_saw_them(tmp_path, sensor_extra, film_extra, size):
+    loaded = load_scene(_write_scene(tmp_path, FLOOR + BACK_WALL + _box((0.2, 0.1, 0.3)), sensor_extra=sensor_extra,
+                                     film_extra=film_extra))
     camera = PinholeCamera.from_sensor(loaded.sensor)
     rng = np.random.default_rng(3)
-    xs, ys = rng.uniform(0, WIDTH, 500), rng.uniform(0, HEIGHT, 500)
-    ray, si = _cast(loaded.scene, xs, ys)
+    width, height = size
+    xs, ys = rng.uniform(0, width, 500), rng.uniform(0, height, 500)
+    ray, si = _cast(loaded.scene, xs, ys, width, height)
     projected, in_front = camera.project(si.p)
     hit = si.is_valid().numpy()
     error = np.linalg.norm(camera.to_pixels(projected).numpy().T - np.c_[xs, ys], axis=1)[hit]
     assert hit.mean() > 0.9 and in_front.numpy()[hit].all()
     assert error.max() < 2e-3
-    own = camera.ray(mi.Point2f(xs / WIDTH, ys / HEIGHT))
+    own = camera.ray(mi.Point2f(xs / width, ys / height))
     assert np.abs(own.d.numpy() - ray.d.numpy()).max() < 1e-4
 
 

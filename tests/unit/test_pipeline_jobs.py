@@ -179,3 +179,17 @@ def test_a_scene_of_max_depth_zero_is_refused_unless_the_spec_gives_a_depth(tmp_
         create_job(JobSpec(**TINY), scene, root=tmp_path / "job")
     assert error.value.field == "bundle" and not (tmp_path / "job").exists()
     assert create_job(JobSpec(**TINY, max_depth=2), scene, root=tmp_path / "deep").spec.max_depth == 2
+
+
+def test_an_orthographic_camera_is_refused_for_an_animation_and_taken_for_one_frame(tmp_path):
+    """Motion vectors project through a perspective camera: without one every frame
+    of an animation failed, after the job had been made."""
+    bundle = tmp_path / "ortho"
+    shutil.copytree(DATA, bundle)
+    scene = bundle / "scene.xml"
+    scene.write_text(re.sub(r'<sensor type="perspective"', '<sensor type="orthographic"', scene.read_text()))
+    scene.write_text(re.sub(r'\s*<float name="fov"[^>]*/>', '', scene.read_text()))
+    with pytest.raises(JobError, match="perspective or thinlens sensor.*a job of one frame needs no motion"):
+        create_job(JobSpec(frames="0:2", spp=1, resolution=(8, 8)), scene, root=tmp_path / "animated")
+    assert not (tmp_path / "animated").exists()
+    assert create_job(JobSpec(**TINY), scene, root=tmp_path / "still").spec.frames == "0:1"
