@@ -147,6 +147,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
         f_visibility = mi.Float(0)
         path_length = mi.Float(0)
         primary_albedo = mi.Color3f(0)
+        seen_through = mi.Bool(True)  # every vertex so far a null one (a mask, a thin glass passed straight)
 
         pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
         if dr.hint(self.hide_emitters, mode="scalar"):
@@ -164,7 +165,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
             # -------- 1. Emitter hit: the path reads L in its current state --------
             visible = mi.Bool(active)
             if dr.hint(self.hide_emitters, mode="scalar"):
-                visible &= ~((depth == 0) & ~si.is_valid())  # hidden environment
+                visible &= ~(seen_through & ~si.is_valid())  # hidden environment, through null surfaces too
             ds = mi.DirectionSample3f(scene, si=si, ref=prev_si)
             em_pdf = scene.pdf_emitter_direction(prev_si, ds, ~prev_bsdf_delta)
             mis_bsdf = _mis_weight(prev_bsdf_pdf, em_pdf)
@@ -238,6 +239,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
             prev_si = dr.detach(si, True)
             prev_bsdf_pdf = bsdf_sample.pdf
             prev_bsdf_delta = mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Delta)
+            seen_through &= mi.has_flag(bsdf_sample.sampled_type, mi.BSDFFlags.Null)
             # `path` counts the vertex before its roulette test (prb_basic after it)
             depth[si.is_valid()] += 1
 

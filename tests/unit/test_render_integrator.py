@@ -121,6 +121,27 @@ def test_hidden_emitters_as_in_path():
     assert aovs["emission"].max() == 0.0  # nothing is seen directly
 
 
+@pytest.mark.parametrize("surface", [{"type": "mask", "opacity": 0.0, "bsdf": {"type": "diffuse"}},
+                                     {"type": "thindielectric"}])
+def test_hidden_environment_stays_hidden_through_null_surfaces(surface):
+    """A cut-out leaf or a thin window passed straight through is no scattering: what
+    the camera sees through it is still seen directly, and so hidden, as in `path`."""
+    T = mi.ScalarTransform4f
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 30, "to_world": T().look_at(origin=[0, 0, 3], target=[0, 0, 0],
+                                                                              up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}},
+        "leaf": {"type": "rectangle", "to_world": T().scale(5), "bsdf": surface},
+        "floor": {"type": "rectangle", "to_world": T().translate([0, 0, -1]).scale(0.5), "bsdf": {"type": "diffuse"}},
+        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [1, 1, 1]}}})
+    fsm = mi.load_dict({"type": PLUGIN_NAME, "max_depth": 6, "hide_emitters": True})
+    fsm.configure(RenderPlan.for_scene(scene))
+    path = mi.load_dict({"type": "path", "max_depth": 6, "hide_emitters": True})
+    ours, theirs = render(scene, fsm, 16, seed=1)[..., :3], render(scene, path, 16, seed=1)
+    assert abs(ours.mean() - theirs.mean()) < 0.02 * max(theirs.mean(), 1e-3) + 1e-4
+
+
 def test_components_sum_to_color(case):
     name, scene, fsm, _ = case
     image = render(scene, fsm, 8, seed=3)
