@@ -27,6 +27,16 @@ def fail(message: str) -> "typer.Exit":
     return typer.Exit(2)
 
 
+def output_folder(path: Path, option: str = "--out") -> Path:
+    """`path` made a folder (with its parents), or a clean exit saying why it cannot be."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise fail(f"{option} {path} cannot be a folder: {error.strerror}"
+                   + (" (it is a file)" if path.is_file() else "")) from None
+    return path
+
+
 def validation_message(error: ValidationError) -> str:
     parts = []
     for item in error.errors():

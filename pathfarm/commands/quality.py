@@ -19,11 +19,11 @@ def bench_flow(
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """Time per pair and endpoint error on synthetic pairs with known motion (and a scene's pair)."""
-    from pathfarm.commands.options import fail
+    from pathfarm.commands.options import fail, output_folder
     from services.quality.bench import run_flow_benchmark
 
     try:
-        result = run_flow_benchmark(out, size=size, repeats=repeats, scene=scene, scene_size=(width, height),
+        result = run_flow_benchmark(output_folder(out), size=size, repeats=repeats, scene=scene, scene_size=(width, height),
                                     scene_spp=spp)
     except ValueError as error:
         raise fail(str(error)) from None
@@ -32,8 +32,9 @@ def bench_flow(
 
 
 def bench_filter(
-    width: int = typer.Option(1280, "--width", min=1),
-    height: int = typer.Option(720, "--height", min=1),
+    # 2: the synthetic frames' features have gradients, of two pixels at least
+    width: int = typer.Option(1280, "--width", min=2),
+    height: int = typer.Option(720, "--height", min=2),
     spp: int = typer.Option(16, "--spp", min=1),
     repeats: int = typer.Option(2, "--repeats", min=1, help="warm repeats; the best is reported"),
     scene: str = typer.Option(None, "--scene",
@@ -41,11 +42,11 @@ def bench_filter(
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """Seconds per frame (all default components, 3 frames) against OIDN, with relMSE."""
-    from pathfarm.commands.options import fail
+    from pathfarm.commands.options import fail, output_folder
     from services.quality.bench import run_filter_benchmark
 
     try:
-        result = run_filter_benchmark(out, width=width, height=height, spp=spp, repeats=repeats, rendered_scene=scene)
+        result = run_filter_benchmark(output_folder(out), width=width, height=height, spp=spp, repeats=repeats, rendered_scene=scene)
     except ValueError as error:
         raise fail(str(error)) from None
     typer.echo(result.markdown)
@@ -55,7 +56,7 @@ def bench_filter(
 def bench_tradeoff(
     scene: str = typer.Option("builtin:cornell-glass", "--scene",
                               help="SCENE: builtin:NAME (default: moving glass and metal), an .xml or a .zip"),
-    max_spp: int = typer.Option(256, "--max-spp", min=1, help="spp 1, 2, 4, ... up to this"),
+    max_spp: int = typer.Option(256, "--max-spp", min=2, help="spp 1, 2, 4, ... up to this"),
     reference_factor: int = typer.Option(16, "--reference-factor", min=16, help="reference spp = this x max spp"),
     frames: int = typer.Option(3, "--frames", min=2),
     width: int = typer.Option(320, "--width", min=1),
@@ -65,7 +66,7 @@ def bench_tradeoff(
     """relMSE, temporal error and equal-error spp of the filter, spatial NL-means and OIDN, against time."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from pathfarm.commands.options import fail
+    from pathfarm.commands.options import fail, output_folder
     from services.quality.tradeoff import TradeoffConfig, run_tradeoff, spps_up_to
 
     try:
@@ -73,6 +74,7 @@ def bench_tradeoff(
                                 frames=frames, width=width, height=height)
     except ValueError as error:
         raise fail(str(error)) from None
+    output_folder(out)
     steps = config.reference_passes + len(config.spps) * 2 * frames
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[last]}")) as bar:

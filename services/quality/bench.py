@@ -52,11 +52,19 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
+# The synthetic pairs' endpoint error leaves out this many pixels at each side, where
+# the texture moves in from outside the image and no flow can know it.
+EPE_BORDER = 16
+
+
 def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str | None = None,
                        scene_size: tuple[int, int] = (640, 360), scene_spp: int = 16) -> BenchmarkOutput:
     """The synthetic pairs (known motion: endpoint error); with `scene`, also the flow
     stage on frames 0-1 of that scene rendered at `scene_size`, whose motion nobody
     knows: there each flowed component's warp error says how well it is followed."""
+    if size <= 2 * EPE_BORDER:
+        raise ValueError(f"a synthetic pair of {size}x{size} leaves nothing inside the {EPE_BORDER}-pixel border that "
+                         f"the endpoint error leaves out; use a size of at least {2 * EPE_BORDER + 1}")
     params = FlowParams()
     rng = np.random.default_rng(0)
     cases = {
@@ -69,8 +77,8 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
         timing, result = timed(lambda: flow_between(*frames, params=params), repeats)
         rows.append({"pair": name, "ms_per_pair": 1e3 * timing["best_s"], "median_ms": 1e3 * timing["median_s"],
                      "cpu_ms": 1e3 * timing["cpu_s"],
-                     "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
-                     "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
+                     "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), EPE_BORDER),
+                     "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), EPE_BORDER),
                      "valid_fraction": float(result.forward_valid.mean())})
     # The same first pair with 5% relative noise and its variance, as at moderate spp.
     texture = cases[next(iter(cases))]
@@ -80,8 +88,8 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
     timing, result = timed(lambda: flow_between(*noisy, *variance, params=params), repeats)
     rows.append({"pair": "first pair, 5% noise", "ms_per_pair": 1e3 * timing["best_s"],
                  "median_ms": 1e3 * timing["median_s"], "cpu_ms": 1e3 * timing["cpu_s"],
-                 "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
-                 "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
+                 "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), EPE_BORDER),
+                 "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), EPE_BORDER),
                  "valid_fraction": float(result.forward_valid.mean())})
     # DIS stopping at 1/4 resolution: faster, but blind to small moving objects
     # (FlowParams.dis_finest_scale); measured so the trade is visible.
@@ -91,8 +99,8 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
     timing, result = timed(lambda: flow_between(*frames, params=coarse), repeats)
     rows.append({"pair": "first pair, DIS finest scale 2", "ms_per_pair": 1e3 * timing["best_s"],
                  "median_ms": 1e3 * timing["median_s"], "cpu_ms": 1e3 * timing["cpu_s"],
-                 "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), 16),
-                 "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), 16),
+                 "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), EPE_BORDER),
+                 "epe_bwd_px": endpoint_error(result.backward, texture.backward_motion(), EPE_BORDER),
                  "valid_fraction": float(result.forward_valid.mean())})
     # Where a pair's time goes, each part timed alone on the first pair: the grey
     # conversion, one direction's solve (DIS + refinement; the pair runs the two on

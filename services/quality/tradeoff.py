@@ -57,6 +57,9 @@ class TradeoffConfig:
     def __post_init__(self):
         if not self.spps or min(self.spps) < 1:
             raise ValueError(f"spps must be positive, got {self.spps}")
+        if len(set(self.spps)) < 2:
+            raise ValueError(f"the equal-error spp is read off the noisy input's error at two spp or more, got "
+                             f"{self.spps}: give a max spp of at least 2")
         if self.reference_factor < 16:
             raise ValueError(f"the reference needs at least 16x the largest spp, got {self.reference_factor}x")
         if self.frames < 2:

@@ -8,6 +8,7 @@ from typer.testing import CliRunner
 
 from pathfarm.cli import app
 from services.quality.bench import run_filter_benchmark, run_flow_benchmark
+from services.quality.tables import write_benchmark
 
 
 def test_flow_benchmark_writes_times_and_endpoint_errors(tmp_path):
@@ -56,6 +57,27 @@ def test_bench_commands_are_registered(tmp_path):
     assert (tmp_path / "bench-flow.json").exists() and (tmp_path / "bench-flow.md").exists()
     outcome = runner.invoke(app, ["bench", "tradeoff", "--reference-factor", "4", "--out", str(tmp_path)])
     assert outcome.exit_code != 0
+    # bad options are named, not tracebacks, and write nothing
+    outcome = runner.invoke(app, ["bench", "flow", "--size", "32", "--repeats", "1", "--out", str(tmp_path / "small")])
+    assert outcome.exit_code == 2 and "use a size of at least 33" in outcome.output
+    assert not (tmp_path / "small" / "bench-flow.json").exists()
+    (tmp_path / "a-file").write_text("x")
+    for command in (["flow", "--size", "64", "--repeats", "1"], ["filter", "--width", "8", "--height", "6"],
+                    ["tradeoff", "--max-spp", "2", "--width", "8", "--height", "6"]):
+        outcome = runner.invoke(app, ["bench", *command, "--out", str(tmp_path / "a-file")])
+        assert outcome.exit_code == 2 and "cannot be a folder" in outcome.output, (command, outcome.output)
+    outcome = runner.invoke(app, ["bench", "tradeoff", "--max-spp", "1", "--out", str(tmp_path)])
+    assert outcome.exit_code == 2 and "--max-spp" in outcome.output
+
+
+def test_benchmark_json_holds_no_nan(tmp_path):
+    """An equal-error spp out of reach is null: JSON has no NaN, and strict readers refuse it."""
+    written = write_benchmark(tmp_path, "nan", {"spp": float("nan"), "rows": [{"x": float("inf")}, {"x": 1.5}]},
+                              [{"x": float("nan")}], "t")
+    text = written.json_path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    data = json.loads(text)
+    assert data["spp"] is None and data["rows"] == [{"x": None}, {"x": 1.5}]
 
 
 def test_filter_benchmark_on_a_rendered_scene(tmp_path):

@@ -62,5 +62,7 @@ def test_the_reference_has_two_halves_at_least():
     assert (tiny.reference_spp, tiny.reference_pass_spp, tiny.reference_passes) == (64, 32, 2)
     default = TradeoffConfig()
     assert (default.reference_spp, default.reference_pass_spp, default.reference_passes) == (4096, 256, 16)
-    odd = TradeoffConfig(spps=(1,), reference_factor=17)
-    assert (odd.reference_pass_spp, odd.reference_passes) == (9, 2)
+    odd = TradeoffConfig(spps=(1, 2), reference_factor=17)
+    assert (odd.reference_pass_spp, odd.reference_passes) == (17, 2)
+    with pytest.raises(ValueError, match="at two spp or more"):
+        TradeoffConfig(spps=(1,))
