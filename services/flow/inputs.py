@@ -55,6 +55,9 @@ class RenderFrame:
         missing = [name for name in required if name not in layers]
         if missing:
             raise ValueError(f"{path}: layers {missing} are missing")
+        spp = attributes.get("spp")
+        if spp not in (None, "") and not (str(spp).isdigit() and int(spp) >= 1):
+            raise ValueError(f"{path}: the attribute 'spp' is {spp!r}, not a whole number of samples of 1 or more")
         return cls(path, layers, attributes, components, diffuse)
 
     @property

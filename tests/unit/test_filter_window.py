@@ -4,6 +4,8 @@ centres and as candidates, each neighbour's layers warped by `warp_with_variance
 and packed by `nlmeans.pack_window`: the definition it replaces."""
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -248,3 +250,12 @@ def test_pooled_variance_of_a_scatter_of_samples_is_the_bilateral_written_out():
     variance = (0.3 * value ** 2).astype(np.float32)
     np.testing.assert_allclose(pooled_variance(value, variance), reference_pooled_variance(value, variance),
                                rtol=1e-5, atol=1e-30)
+
+
+@pytest.mark.parametrize("spp", ["0", "-2", "2.5", "x"])
+def test_a_render_whose_spp_is_no_count_of_samples_is_refused_by_name(spp):
+    """Read as 0 the variance of the mean was divided by zero and the frame filtered to black."""
+    layers = {"light": np.ones(SHAPE + (3,), np.float32), "light.var": np.zeros(SHAPE + (3,), np.float32),
+              "color": np.ones(SHAPE + (3,), np.float32)}
+    with pytest.raises(ValueError, match=f"the attribute 'spp' is '{re.escape(spp)}', not a whole number"):
+        RenderFrame.from_layers(layers, {"components": "light", "spp": spp})
