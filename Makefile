@@ -3,7 +3,9 @@
 SHELL := /bin/bash
 VENV  ?= .venv
 PY    := $(VENV)/bin/python
-APT_PACKAGES := libllvm19 libatomic1 redis-server openimageio-tools ffmpeg chromium debootstrap ca-certificates docker-compose
+# python3-venv: Debian's python3 makes no venv without it.
+APT_PACKAGES := libllvm19 libatomic1 redis-server openimageio-tools ffmpeg chromium debootstrap ca-certificates \
+                docker-compose python3-venv
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 
 .PHONY: setup system-packages demo test bench clean
@@ -23,7 +25,7 @@ system-packages:
 	fi
 
 $(STAMP): pyproject.toml
-	test -x $(PY) || python3 -m venv $(VENV)
+	test -x $(VENV)/bin/pip || python3 -m venv --clear $(VENV)  # pip too: a venv made without ensurepip has none
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
 	rm -f $(VENV)/.installed-*
