@@ -3,8 +3,10 @@
 SHELL := /bin/bash
 VENV  ?= .venv
 PY    := $(VENV)/bin/python
-# python3-venv: Debian's python3 makes no venv without it.
-APT_PACKAGES := libllvm19 libatomic1 redis-server openimageio-tools ffmpeg chromium debootstrap ca-certificates \
+# libtbb12: numba's TBB threading layer, which lets the filter run two components'
+# kernels at once (its own workqueue layer aborts on that). python3-venv: Debian's
+# python3 makes no venv without it.
+APT_PACKAGES := libllvm19 libatomic1 libtbb12 redis-server openimageio-tools ffmpeg chromium debootstrap ca-certificates \
                 docker-compose python3-venv
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
 

@@ -10,12 +10,13 @@ FROM ${BASE_IMAGE}
 LABEL pathfarm.image=app
 
 # Dr.Jit aborts inside Debian's LLVM 14/15, so libLLVM 19 (and libatomic) it is;
-# services/mitsuba_env.py points DRJIT_LIBLLVM_PATH at it. redis-server serves the
+# services/mitsuba_env.py points DRJIT_LIBLLVM_PATH at it. libtbb12 is numba's TBB
+# threading layer (the filter runs two components at once). redis-server serves the
 # compose file's redis from this same image, as no other image can be pulled here.
 # Not root: the store and redis' AOF are the only places written; named volumes take
 # their owner from these folders the first time they are mounted.
 RUN missing=""; \
-    for p in libllvm19 libatomic1 redis-server; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done; \
+    for p in libllvm19 libatomic1 libtbb12 redis-server; do dpkg -s "$p" >/dev/null 2>&1 || missing="$missing $p"; done; \
     if [ -n "$missing" ]; then \
       apt-get update \
       && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends $missing \

@@ -5,7 +5,7 @@
 #
 # Two images, each built only when missing:
 #   pathfarm/os:bookworm       Debian bookworm minbase made with debootstrap and
-#                              `docker import`: python3, libllvm19, libatomic1, redis.
+#                              `docker import`: python3, libllvm19, libatomic1, libtbb12, redis.
 #                              Never rebuilt once it exists.
 #   pathfarm/base:deps-HASH    that plus /opt/venv holding the project's dependencies,
 #                              installed with --no-index from a wheelhouse. HASH covers
@@ -18,8 +18,9 @@ cd "$(dirname "$0")/.."
 OS_IMAGE=pathfarm/os:bookworm
 MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
 # What the stages need at run time: Dr.Jit aborts inside LLVM 14/15 and needs
-# libatomic; redis-server serves the compose file's redis from this same image.
-OS_PACKAGES=python3,python3-venv,libatomic1,libllvm19,ca-certificates,redis-server
+# libatomic; libtbb12 is numba's TBB threading layer (the filter runs two components
+# at once); redis-server serves the compose file's redis from this same image.
+OS_PACKAGES=python3,python3-venv,libatomic1,libllvm19,libtbb12,ca-certificates,redis-server
 WHEELHOUSE=deploy/wheelhouse
 HOST_PYTHON=${HOST_PYTHON:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || echo python3 )}
 

@@ -170,8 +170,9 @@ def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_be
 
 # error_model="numpy": Python's error model checks every division for zero, which
 # stops LLVM from vectorising the inner loops (4x slower); here a zero denominator
-# cannot occur (ε > 0, the centre weight is 1).
-@njit(parallel=True, fastmath={"contract"}, cache=True, error_model="numpy")
+# cannot occur (ε > 0, the centre weight is 1). nogil, as every parallel function of
+# the filter's: two components are filtered at once, from two threads (stage.py).
+@njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
 def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, group_start, inv_feature_norm,
                          height, width, pad, r, f, k_c, epsilon, want_variance):
     frames, channels = values.shape[0], values.shape[1]

@@ -104,7 +104,7 @@ class PackedWindow:
     pad: int
 
 
-@njit(parallel=True, fastmath=False, cache=True)
+@njit(parallel=True, nogil=True, fastmath=False, cache=True)
 def pack_into(out, image, pad, summed):
     """out (P, H + 2 pad, W + 2 pad) <- image (H, W, C), channel-planar with the edges
     replicated into the pad; with `summed`, one plane Σ_c max(image_c, 0) (a

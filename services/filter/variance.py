@@ -118,7 +118,7 @@ def _tap_weights(w, index, guide_p, guide_q, penalty_q, spatial_k, table, guide_
         w[x] = spatial_k * table[np.uint32(index[x])]  # unsigned: no check for a negative index
 
 
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, fastmath=False, cache=True, error_model="numpy")
 def _pool_rows(variance, level, guide, penalty, spatial, table, guide_scale, bound, relative_to_brightness):
     """The first separable pass, along the rows, of the variance relative to the
     brightness: r = max(variance, 0) / level² (in float64, where huge variances
@@ -176,7 +176,7 @@ def _pool_rows(variance, level, guide, penalty, spatial, table, guide_scale, bou
     return out, zero_rows
 
 
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, fastmath=False, cache=True, error_model="numpy")
 def _pool_columns(rows, zero_rows, level, guide, spatial, table, guide_scale, relative_to_brightness):
     """The second pass, down the columns of `_pool_rows`' output (C, H, W), weighed
     by the guide alone (no tap is one pixel any more), and scaled back by level²
@@ -211,7 +211,7 @@ def _pool_columns(rows, zero_rows, level, guide, spatial, table, guide_scale, re
     return out
 
 
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, fastmath=False, cache=True, error_model="numpy")
 def _scatter_level(luminance, median, floor, occupied, radius):
     """The brightness of a pixel's surroundings (H, W), which its outlier penalty is
     measured from: its 3x3 median, except where that is below the floor because
@@ -253,7 +253,7 @@ def _scatter_level(luminance, median, floor, occupied, radius):
     return out
 
 
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, fastmath=False, cache=True, error_model="numpy")
 def _luminance(value):
     """The mean of the channels (H, W) of max(value, 0), summed in float64 so that
     huge values do not overflow."""
@@ -268,7 +268,7 @@ def _luminance(value):
     return out
 
 
-@njit(parallel=True, fastmath=False, cache=True, error_model="numpy")
+@njit(parallel=True, nogil=True, fastmath=False, cache=True, error_model="numpy")
 def _firefly_mask(luminance, median, pooled, kappa):
     """luminance − median > κ √(mean_c pooled), (H, W). The mean in float32, its
     channels summed in order and divided by their count: numpy's mean over the last

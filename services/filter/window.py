@@ -99,7 +99,7 @@ def motion_to_neighbour(component: str, centre: RenderFrame, direction: str,
     return from_render or from_flow
 
 
-@njit(parallel=True, fastmath=False, cache=True)
+@njit(parallel=True, nogil=True, fastmath=False, cache=True)
 def _warp_into(values, variances, valid, features, feature_variances, value, variance, feature_stack,
                feature_variance_stack, stack_first, group_start, motion, motion_valid, pad):
     """One frame of a packed window (nlmeans.PackedWindow: values (C, H + 2 pad,
