@@ -377,3 +377,20 @@ def test_a_centre_whose_paths_missed_the_component_takes_its_neighbours_light(tm
     assert filtered["residual"][inner].min() > 6.0
     assert filtered["residual"][holes].mean() > 4.5
     assert np.all(filtered["residual"][(y - 16) ** 2 + (x - 16) ** 2 > 11 ** 2] < 0.5)
+
+
+def test_components_filtered_two_at_a_time_give_the_bytes_filtered_in_turn(tmp_path, monkeypatch):
+    import numba
+
+    from services.filter import stage
+
+    scene = SyntheticScene(40, 56)
+    layout, spec = _job(tmp_path, scene, 3, spp=4)
+    inputs = stage.read_filter_inputs(layout, spec, 1)
+    together, attributes, _ = stage.filter_inputs(inputs, spec)
+    assert numba.threading_layer() in ("tbb", "omp"), "make setup installs libtbb12: components ran in turn"
+    monkeypatch.setattr(stage, "CONCURRENT_COMPONENTS", 1)
+    in_turn, attributes_in_turn, _ = stage.filter_inputs(inputs, spec)
+    assert attributes == attributes_in_turn and list(together) == list(in_turn)
+    for name in together:
+        np.testing.assert_array_equal(together[name], in_turn[name])
