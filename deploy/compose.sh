@@ -12,21 +12,29 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-env_value() { [ -f .env ] && sed -n "s/^$1=//p" .env | tail -n 1; }
+# Without .env this is empty, not a failure (which `set -e` would end the script on, silently).
+env_value() { if [ -f .env ]; then sed -n "s/^$1=//p" .env | tail -n 1; fi; }
+
+# Only what may build the image needs its base: `down -v` or `ps` must not pull or
+# debootstrap one first.
+builds=false
+may_build=false
+for arg in "$@"; do
+  case "$arg" in
+    build|--build) builds=true; may_build=true ;;
+    up|run|create) may_build=true ;;
+  esac
+done
 
 BASE_IMAGE=${BASE_IMAGE:-$(env_value BASE_IMAGE)}
 BASE_IMAGE=${BASE_IMAGE:-python:3.11-slim-bookworm}
-if ! docker image inspect "$BASE_IMAGE" >/dev/null 2>&1 && ! docker pull -q "$BASE_IMAGE" >/dev/null 2>&1; then
+if $may_build && ! docker image inspect "$BASE_IMAGE" >/dev/null 2>&1 && ! docker pull -q "$BASE_IMAGE" >/dev/null 2>&1; then
   echo "compose.sh: $BASE_IMAGE is not here and cannot be pulled; using a local base image" >&2
   BASE_IMAGE=$(deploy/build-base-image.sh | tail -n 1)
 fi
 export BASE_IMAGE
 
 # A build leaves the image it replaced dangling: remove those, of pathfarm's image only.
-builds=false
-for arg in "$@"; do
-  case "$arg" in build|--build) builds=true ;; esac
-done
 prune_superseded() {
   if $builds; then docker image prune -f --filter label=pathfarm.image=app >/dev/null 2>&1 || true; fi
 }
