@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from services.filter.nlmeans import NLMeansParams
-from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
+from services.filter.stage import CONCURRENT_COMPONENTS, filter_frame, filter_inputs, read_filter_inputs
 from services.flow.estimate import FlowParams, consistency_mask, estimate_flow, flow_between, log_grey
 from services.flow.stage import flow_pair
 from services.pipeline.spec import FilterSpec, JobSpec
@@ -270,7 +270,8 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
              f"frame 1 filtered; {os.cpu_count()} cores, load average at start {load}; best of {repeats} warm runs, "
              f"CPU seconds of that run beside it. Flow per pair (all flowed components, with EXR io): {flow_s:.2f} s.\n"
              f"Target: filter compute < {FILTER_TARGET_S:g} s ({'met' if met else 'NOT met'}). Breakdown (s; reading "
-             f"from the files, then the last compute run): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in breakdown.items()) + ".")
+             f"from the files, then the last compute run, whose components are filtered {CONCURRENT_COMPONENTS} at a "
+             f"time, so that their seconds overlap): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in breakdown.items()) + ".")
     result = {"width": width, "height": height, "spp": spp, "components": components, "load_average": load,
               "params": asdict(params), "flow_seconds_per_pair": flow_s, "target_s": FILTER_TARGET_S, "met": met,
               "breakdown": breakdown, "rows": rows}
