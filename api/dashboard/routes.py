@@ -25,6 +25,8 @@ from api.routes.jobs import job_status, links
 from services.pipeline.jobs import Job, find_job, iter_jobs
 from services.pipeline.state import ACTIVE_JOB_STATES, RETRYABLE_JOB_STATES
 from services.scene.builtin import builtin_names
+from workers.celery_app import redis_url
+from workers.ledger import unreachable
 
 PACKAGE = Path(__file__).resolve().parent
 STATIC_TYPES = {"dashboard.css": "text/css; charset=utf-8", "dashboard.js": "text/javascript; charset=utf-8"}
@@ -98,12 +100,22 @@ def _panels(job: Job, status: dict) -> dict:
     }
 
 
+def _redis_down() -> None:
+    """Raise at once where Redis does not answer a ping: the ledger's own client rides
+    out an outage for a minute, and a page, or a fragment polled every 2 s, would hold
+    a thread of the API's pool all that time."""
+    problem = unreachable(redis_url())
+    if problem is not None:
+        raise redis.ConnectionError(problem)
+
+
 @router.get("/", response_class=HTMLResponse)
 def home(request: Request):
     owner = owner_from_request(request)
     if owner is None:
         return _page(request, "signin.html", {})
     try:
+        _redis_down()
         jobs = _owner_jobs(owner)
     except redis.RedisError as error:
         return _problem(request, 503, "The farm is unavailable", f"Its Redis does not answer: {error}", owner)
@@ -138,6 +150,7 @@ def job_page(request: Request, job_id: str):
     if job is None or job.owner != owner:  # another owner's job is no more there than a missing one
         return _problem(request, 404, "No such job", f"You have no job {job_id}.", owner)
     try:
+        _redis_down()
         status = job_status(job).model_dump(mode="json")
     except redis.RedisError as error:
         return _problem(request, 503, "The farm is unavailable", f"Its Redis does not answer: {error}", owner)
@@ -148,6 +161,7 @@ def job_page(request: Request, job_id: str):
 
 @router.get("/dashboard/jobs", response_class=HTMLResponse)
 def jobs_fragment(request: Request, owner: str = Depends(current_owner)):
+    _redis_down()  # the API's 503 (api/app.py); the page keeps the list it has
     return _page(request, "_jobs.html", {"jobs": _owner_jobs(owner)})
 
 
@@ -162,6 +176,7 @@ def workers_fragment(request: Request, owner: str = Depends(current_owner)):
 
 @router.get("/dashboard/jobs/{job_id}/panels", response_class=HTMLResponse)
 def panels_fragment(request: Request, job: Job = Depends(owned_job)):
+    _redis_down()
     return _page(request, "_panels.html", _panels(job, job_status(job).model_dump(mode="json")))
 
 

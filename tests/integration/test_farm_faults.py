@@ -59,13 +59,18 @@ def test_sigkill_a_worker_mid_render_and_the_job_completes_with_each_frame_once(
     _every_output_finite(farm, job_id, range(6))
 
 
-def test_restart_redis_mid_job_and_the_job_completes(farm, api_server):
+def test_restart_redis_mid_job_and_the_job_completes(farm, api_server, tokens):
     job_id = farm.submit(frames="0:6", **SLOW)
     wait_until(lambda: sum(r["state"] == "done" for r in farm.records(job_id).values()) >= 2, 60, interval=0.05,
                what="two stages done")
     farm.redis_server.stop()
     health = httpx.get(f"{api_server.url}/healthz", timeout=10)
     assert health.status_code == 503 and health.json()["redis"].startswith("unreachable")
+    # The dashboard says so at once: the ledger's client would ride out the outage for a minute.
+    started = time.monotonic()
+    page = httpx.get(f"{api_server.url}/jobs/{job_id}", cookies={"pathfarm_token": tokens["alice"]}, timeout=60)
+    assert page.status_code == 503 and "The farm is unavailable" in page.text, page.text
+    assert time.monotonic() - started < 10
     time.sleep(1.0)
     farm.redis_server.start()  # same folder: its AOF brings the ledger and the queues back
     final = farm.wait(job_id, "done", timeout=180)
