@@ -91,7 +91,9 @@ class JobStatus(JobSummary):
     frame_range: tuple[int, int]
     started: float | None
     finished: float | None
-    eta_s: float | None
+    eta_s: float | None = Field(description="seconds until done, estimated from the finished stages' run times")
+    eta_at: float | None = Field(description="when eta_s was estimated (epoch seconds): a status is cached until "
+                                             "the job changes, so count down from then")
     timings: dict[str, StageTiming]
     errors: list[StageError]
     spec: JobSpec

@@ -27,6 +27,31 @@ def stage_view(record: TaskRecord) -> dict:
     }
 
 
+def remaining_seconds(records: Mapping[TaskKey, TaskRecord], now: float) -> float | None:
+    """Seconds until the stages not done yet are, from what the finished ones took: each
+    at the mean of its stage's successful runs (of every stage's, where none of its
+    kind has finished), a running one less the time it has run, and shared between
+    the stages running now (one at least). Only run time counts, so that neither a
+    wait for workers nor the time a job lay failed before a retry inflates it (an ETA
+    of the elapsed time over the stages done read 175 s a moment before the retried
+    job was done); None before any stage has finished."""
+    timings = stage_timings(records)
+    if not timings:
+        return None
+    overall = sum(t["total_s"] for t in timings.values()) / sum(t["count"] for t in timings.values())
+    remaining, running = 0.0, 0
+    for key, record in records.items():
+        if record.state == "done":
+            continue
+        mean = timings[key.stage]["mean_s"] if key.stage in timings else overall
+        if record.state == "running" and record.started is not None:
+            running += 1
+            remaining += max(mean - (now - record.started), 0.0)
+        else:
+            remaining += mean
+    return remaining / max(running, 1)
+
+
 def summarize(job, graph: StageGraph, records: Mapping[TaskKey, TaskRecord], cancelled: bool) -> dict:
     """`job` is a services.pipeline.jobs.Job."""
     records = {key: records.get(key, TaskRecord()) for key in graph.tasks}
@@ -44,8 +69,8 @@ def summarize(job, graph: StageGraph, records: Mapping[TaskKey, TaskRecord], can
     started = [r.started for r in records.values() if r.started is not None]
     finished = [r.finished for r in records.values() if r.finished is not None]
     first = min(started) if started else None
-    elapsed = (time.time() - first) if first is not None and state in ("queued", "running") else None
-    eta = elapsed * (total - done) / done if elapsed is not None and done else None
+    now = time.time()
+    eta = remaining_seconds(records, now) if state in ("queued", "running") else None
     errors = [{"task": str(key), "stage": key.stage, "frame": key.t, "error": record.error, "attempts": record.attempts}
               for key, record in records.items() if record.state == "failed"]
     return {
@@ -64,6 +89,7 @@ def summarize(job, graph: StageGraph, records: Mapping[TaskKey, TaskRecord], can
         "started": first,
         "finished": max(finished) if state == "done" and finished else None,
         "eta_s": eta,
+        "eta_at": now if eta is not None else None,
         "timings": stage_timings(records),
         "errors": errors,
         "spec": job.spec.model_dump(mode="json"),

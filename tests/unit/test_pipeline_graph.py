@@ -112,3 +112,20 @@ def test_job_state_from_task_states():
     for record in records.values():
         record.state = "done"
     assert job_state(graph, records, cancelled=False) == "done"
+
+
+def test_the_eta_counts_run_time_only_not_the_wait_before_a_retry():
+    from services.pipeline.status import remaining_seconds
+
+    now = 10_000.0
+    done = lambda seconds, at: TaskRecord(state="done", started=at, finished=at + seconds, seconds=seconds)
+    records = {TaskKey("render", 0): done(2.0, 100.0), TaskKey("render", 1): done(4.0, 102.0),
+               TaskKey("flow", 0): done(1.0, 110.0),
+               # retried an hour after its failure, running for 1 s now
+               TaskKey("render", 2): TaskRecord(state="running", started=now - 1.0, attempts=2),
+               TaskKey("flow", 1): TaskRecord(state="queued"), TaskKey("filter", 0): TaskRecord()}
+    # render:2 3 s to go (mean 3 less 1), flow:1 1 s, filter:0 the mean of all finished (7 / 3)
+    assert remaining_seconds(records, now) == pytest.approx(3.0 - 1.0 + 1.0 + 7.0 / 3.0)
+    records[TaskKey("flow", 1)] = TaskRecord(state="running", started=now - 5.0)  # over its mean: none left
+    assert remaining_seconds(records, now) == pytest.approx((2.0 + 0.0 + 7.0 / 3.0) / 2)
+    assert remaining_seconds({TaskKey("render", 0): TaskRecord(state="running", started=now)}, now) is None

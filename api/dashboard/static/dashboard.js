@@ -192,6 +192,15 @@
 
     function field(name) { return page.querySelector('[data-field="' + name + '"]'); }
 
+    // The ETA counts down between the events that bring a new one: a stage that runs
+    // long sends none.
+    var etaFrom = Date.now();
+    function showEta() {
+      var eta = status.eta_s;
+      field("eta").textContent = terminal(status.state) || eta === null || eta === undefined ? "—"
+        : duration(Math.max(0, eta - (Date.now() - etaFrom) / 1000));
+    }
+
     function render(s) {
       s.frames.forEach(function (frame) {
         STAGES.forEach(function (stage) {
@@ -209,7 +218,8 @@
       bar.className = "progress-bar state-" + s.state;
       bar.parentElement.setAttribute("aria-valuenow", s.done);
       field("progress").textContent = s.done + " / " + s.total + " stages";
-      field("eta").textContent = terminal(s.state) ? "—" : duration(s.eta_s);
+      etaFrom = Date.now();
+      showEta();
       field("started").innerHTML = timeElement(s.started);
       field("finished").innerHTML = timeElement(s.finished);
       page.querySelector('[data-action="cancel"]').disabled = ACTIVE.indexOf(s.state) < 0;
@@ -328,6 +338,16 @@
 
     render(status);
     follow();
+    setInterval(showEta, 1000);
+    // A failed or cancelled job may be retried from elsewhere (the API, another tab):
+    // look every 10 s, and follow it again once it runs.
+    setInterval(function () {
+      if (source || RETRYABLE.indexOf(status.state) < 0 || document.hidden) return;
+      fetch(status.links.self, { credentials: "same-origin", cache: "no-store" })
+        .then(function (response) { return signedOut(response) || !response.ok ? null : response.json(); })
+        .then(function (next) { if (next && next.state !== status.state) { apply(next); follow(); } })
+        .catch(function () {});
+    }, 10000);
   }
 
   document.addEventListener("DOMContentLoaded", function () {
