@@ -33,6 +33,7 @@ from services.scene.loader import LoadedScene, load_scene
 from services.settings import get_settings
 from services.store.exr import write_exr
 from services.store.layout import JobLayout
+from services.store.png import write_png
 
 mi = mitsuba()
 log = logging.getLogger(__name__)
@@ -240,4 +241,7 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
     }
     path = layout.render(t)
     write_exr(path, layers, attributes)
+    # The noisy preview as soon as the frame is rendered, not only once it is filtered
+    # (the filter writes it again, the same bytes): a job that fails later shows it.
+    write_png(layout.noisy_preview(t), layers["color"])
     return path

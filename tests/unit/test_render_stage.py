@@ -14,6 +14,7 @@ from services.pipeline.jobs import create_job
 from services.pipeline.spec import JobSpec
 from services.render.stage import render_frame, variance_of_mean
 from services.store.exr import read_exr
+from services.store.png import read_png
 
 TINY = (40, 30)
 
@@ -47,6 +48,12 @@ def test_frame_holds_designs_layers(glass_frame):
     assert attributes["spp"] == "8" and attributes["frame"] == "1"
     analysis = json.loads(attributes["analysis"])
     assert set(analysis["reasons"]) == set(components)
+
+
+def test_the_noisy_preview_is_there_once_the_frame_is_rendered(glass_frame):
+    path, layers, _ = glass_frame
+    preview = read_png(path.parent.parent / "preview" / "0001-noisy.png")
+    assert preview.shape == (TINY[1], TINY[0], 3) and preview.max() > 0
 
 
 def test_components_sum_to_color_and_albedo_times_irradiance_is_the_component(glass_frame):
