@@ -6,6 +6,8 @@ retry from the buttons; no other owner's job in sight. Screenshots at 1280x800 a
 400 px wide go to test-artifacts/browser/."""
 from __future__ import annotations
 
+import json
+
 import httpx
 import pytest
 
@@ -174,6 +176,41 @@ def test_cancel_and_retry_buttons(wide_page, dashboard_farm, artifacts):
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
     assert page.locator("[data-field=state]").inner_text() == "done"
     assert page.locator("[data-action=retry]").is_disabled()
+
+
+def test_a_cancelled_jobs_page_follows_a_retry_made_elsewhere(wide_page, dashboard_farm):
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    created = page.request.post("/api/v1/jobs", data={"scene": "builtin:cornell-glass", "frames": "0:2", "spp": 1,
+                                                      "resolution": [16, 12]})
+    job = created.json()
+    assert page.request.post(job["links"]["cancel"]).ok
+    page.goto(f"/jobs/{job['id']}")
+    page.wait_for_selector("[data-field=state]:text('cancelled')")
+    assert page.request.post(job["links"]["retry"]).ok  # through the API, not this page's button
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+    assert page.locator("[data-field=state]").inner_text() == "done"
+
+
+def test_an_animation_file_goes_with_the_new_job(wide_page, dashboard_farm, tmp_path):
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    (tmp_path / "broken.json").write_text("{frames: 2")
+    page.set_input_files("#animation", str(tmp_path / "broken.json"))
+    page.click("#new-job button[type=submit]")
+    assert "The animation file broken.json is not JSON" in page.locator(".form-error").inner_text()
+    animation = {"frames": 2, "tracks": [{"target": "sensor", "keys": [{"frame": 0}, {"frame": 1, "translate": [0.1, 0, 0]}]}]}
+    (tmp_path / "pan.json").write_text(json.dumps(animation))
+    page.set_input_files("#animation", str(tmp_path / "pan.json"))
+    page.select_option("#scene", "builtin:diffuse-box")
+    page.fill("#spp", "1")
+    page.fill("#width", "16")
+    page.fill("#height", "12")
+    page.click("#new-job button[type=submit]")
+    page.wait_for_url("**/jobs/*")
+    status = page.request.get(f"/api/v1/jobs/{page.url.rsplit('/', 1)[1]}").json()
+    assert status["spec"]["animation"]["frames"] == 2 and status["frame_range"] == [0, 2]
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
 
 
 def test_a_failed_frame_shows_its_error_and_log_then_retry_finishes_it(wide_page, dashboard_farm, artifacts):

@@ -117,6 +117,19 @@
       if (frames) spec.frames = frames;
       var width = parseInt(data.get("width"), 10), height = parseInt(data.get("height"), 10);
       if (width || height) spec.resolution = [width, height];
+      var animation = form.querySelector("#animation").files[0];
+      if (!animation) { send(spec); return; }
+      animation.text().then(function (text) {
+        try { spec.animation = JSON.parse(text); } catch (error) {
+          problem.textContent = "The animation file " + animation.name + " is not JSON: " + error.message;
+          problem.hidden = false;
+          return;
+        }
+        send(spec);
+      });
+    });
+
+    function send(spec) {
       var request;
       if (scene.value === "upload") {
         var file = form.querySelector("#bundle").files[0];
@@ -142,7 +155,7 @@
         })
         .catch(function (error) { problem.textContent = "The farm did not answer: " + error; problem.hidden = false; })
         .finally(function () { button.disabled = false; });
-    });
+    }
   }
 
   // One job's page: the status embedded by the server, then every `status` event of the
