@@ -152,6 +152,18 @@ def test_black_and_constant_images_have_zero_flow():
     assert np.all(result.forward == 0) and np.all(result.backward == 0)
 
 
+@pytest.mark.parametrize("firefly", [1e6, 1e14, 1e20])
+def test_one_firefly_does_not_flatten_the_image_into_zero_flow(firefly):
+    """The log's offset follows the frame's level, the brightest 0.1% clipped: from
+    the plain mean, one pixel of 1e14 lifted it over every other and the flow was 0."""
+    texture = MovingTexture(64, 64, shift=(3.2, -1.7), rotation_deg=0.0)
+    frame_0, frame_1 = texture.frame(0).copy(), texture.frame(1)
+    frame_0[5, 5] = firefly
+    result = flow_between(frame_0, frame_1)
+    assert endpoint_error(result.forward, texture.forward_motion(), 8) < 0.15
+    assert result.forward_valid.mean() < 0.95  # the texture entering at the edge has no match
+
+
 def _write_render(layout: JobLayout, scene: SyntheticScene, t: int, spp: int = 4096):
     layers, attributes = scene.noisy(t, spp)
     write_exr(layout.render(t), layers, attributes)
