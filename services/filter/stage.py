@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
+from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,29 +34,39 @@ from services.store.png import write_png
 log = logging.getLogger(__name__)
 
 
-def _sanitized(layers: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
-    """NaN/Inf replaced by 0 in every layer, and how many there were: one bad sample
-    must not spread through the filter's window."""
-    clean, replaced = {}, 0
+# Magnitudes past this are clamped to it, and counted: the kernel's weighted sums add
+# up to (2 · 10 + 1)² candidates in float32, and a block of 3e38 (finite, but near the
+# largest float32) summed to inf, which the file then held as black.
+VALUE_LIMIT = np.float32(1e30)
+
+
+def _sanitized(layers: dict[str, np.ndarray], counts: Counter) -> dict[str, np.ndarray]:
+    """NaN/Inf replaced by 0 in every layer (counted as `nonfinite`) and magnitudes
+    clamped to VALUE_LIMIT (`clamped`): one bad sample must not spread through the
+    filter's window."""
+    clean = {}
     for name, array in layers.items():
-        clean[name], count = sanitize(np.asarray(array, np.float32))
-        replaced += count
-    return clean, replaced
+        array, replaced = sanitize(np.asarray(array, np.float32))
+        counts["nonfinite"] += replaced
+        if array.size and (array.max() > VALUE_LIMIT or array.min() < -VALUE_LIMIT):
+            counts["clamped"] += int(np.count_nonzero(np.abs(array) > VALUE_LIMIT))
+            array = np.clip(array, -VALUE_LIMIT, VALUE_LIMIT)
+        clean[name] = array
+    return clean
 
 
-def _read_render(path: Path) -> tuple[RenderFrame, int]:
+def _read_render(path: Path, counts: Counter) -> RenderFrame:
     if not path.exists():
         raise FileNotFoundError(f"filter input {path} does not exist (its render stage has not run)")
     layers, attributes = read_exr(path)
-    layers, replaced = _sanitized(layers)
-    return RenderFrame.from_layers(layers, attributes, path), replaced
+    return RenderFrame.from_layers(_sanitized(layers, counts), attributes, path)
 
 
-def _read_flow(path: Path) -> tuple[dict[str, np.ndarray], int]:
+def _read_flow(path: Path, counts: Counter) -> dict[str, np.ndarray]:
     if not path.exists():
         raise FileNotFoundError(f"filter input {path} does not exist (its flow stage has not run)")
     layers, _ = read_exr(path)
-    return _sanitized(layers)
+    return _sanitized(layers, counts)
 
 
 def window_frames(spec: JobSpec, t: int) -> list[int]:
@@ -137,6 +148,7 @@ class FilterInputs:
     renders: dict[int, RenderFrame]
     flows: dict[str, dict[str, np.ndarray] | None]  # 'prev': flow(t-1), 'next': flow(t)
     nonfinite: int  # NaN/Inf replaced while reading
+    clamped: int  # magnitudes over VALUE_LIMIT clamped to it
     read_seconds: float
 
 
@@ -144,10 +156,9 @@ def read_filter_inputs(layout: JobLayout, spec: JobSpec, t: int) -> FilterInputs
     if t not in spec.frame_range:
         raise ValueError(f"frame {t} is outside the job's frames {spec.frame_range.start}:{spec.frame_range.stop}")
     started = time.perf_counter()
-    renders, nonfinite = {}, 0
+    renders, counts = {}, Counter()
     for s in window_frames(spec, t):
-        renders[s], replaced = _read_render(layout.render(s))
-        nonfinite += replaced
+        renders[s] = _read_render(layout.render(s), counts)
     centre = renders[t]
     for frame in renders.values():
         if frame.shape != centre.shape or frame.components != centre.components:
@@ -156,9 +167,8 @@ def read_filter_inputs(layout: JobLayout, spec: JobSpec, t: int) -> FilterInputs
     flows: dict[str, dict[str, np.ndarray] | None] = {"prev": None, "next": None}
     for direction, s, flow_t in (("prev", t - 1, t - 1), ("next", t + 1, t)):
         if s in renders:
-            flows[direction], replaced = _read_flow(layout.flow(flow_t))
-            nonfinite += replaced
-    return FilterInputs(t, renders, flows, nonfinite, time.perf_counter() - started)
+            flows[direction] = _read_flow(layout.flow(flow_t), counts)
+    return FilterInputs(t, renders, flows, counts["nonfinite"], counts["clamped"], time.perf_counter() - started)
 
 
 # How many components are filtered at once, where numba's threading layer allows it.
@@ -234,6 +244,7 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
             seconds[c] = component_seconds
         layers["color"] = total.astype(np.float32)
     attributes["filter.nonfinite_inputs"] = str(inputs.nonfinite)
+    attributes["filter.clamped_inputs"] = str(inputs.clamped)
     seconds["filter"] = time.perf_counter() - started
     return layers, attributes, seconds
 

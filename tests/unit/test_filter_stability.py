@@ -280,3 +280,21 @@ def test_tiny_k_c_and_no_variance_keep_the_input():
     frame = WindowFrame(value, np.zeros_like(value), np.ones((9, 9), np.float32), {}, {})
     filtered, _ = joint_nlmeans([frame], 3, 1, 1e-6, 0.6, 0.001, 1e-10)
     np.testing.assert_array_equal(filtered, value)
+
+
+def test_values_near_the_largest_float_are_clamped_and_counted_not_summed_to_inf(tmp_path):
+    """A block of 3e38 is finite, but the kernel's weighted sum of it overflowed to inf,
+    which the file held as black: clamped to 1e30 it stays the brightest thing there."""
+    frames = []
+    for t in range(3):
+        layers, attributes = contract_frame(16, 16, t=t)
+        layers["residual"][4:12, 4:12] = 3e38
+        layers["color"] = np.sum([layers[c] for c in COMPONENTS], axis=0)
+        frames.append((layers, attributes))
+    _, results = run_job(tmp_path, frames, writer=write_raw_exr)
+    assert_sound(results, 16, 16)
+    for layers, attributes in results:
+        block = layers["residual"][5:11, 5:11]
+        assert np.isfinite(block).all() and block.min() > 1e29
+        assert int(attributes["filter.clamped_inputs"]) >= 2 * 64 * 3
+        assert attributes["filter.nonfinite_inputs"] == "0"
