@@ -108,20 +108,20 @@ def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
     """Both frames as float32 grey on a common 0..255 scale of log luminance, and the
     median per-pixel noise of that grey (in grey levels) from the variance layers."""
     lum_t, lum_t1 = luminance(image_t), luminance(image_t1)
+    mean = (float(np.mean(lum_t)) + float(np.mean(lum_t1))) / 2
     step = _sample_step(lum_t.size)
-    sample = np.concatenate([lum_t.ravel()[::step], lum_t1.ravel()[::step]])
-    low, high = _ranked(sample, (0.001, 0.999))
     # The offset keeps log finite at black pixels and stops the noise of near-black
-    # pixels from dominating: 0.1% of the mean is below anything visible. The mean
-    # with the brightest 0.1% clipped: one firefly of 1e14 in a 64x64 frame lifted
-    # the offset above every other pixel, flattened the grey to nothing and gave
-    # zero flow, consistent everywhere. Added in place (the luminance arrays are
-    # ours; float32 stays float32 with a Python float).
-    offset = 1e-3 * float(np.minimum(sample, high).mean(dtype=np.float64)) + 1e-12
+    # pixels from dominating: 0.1% of the mean is below anything visible. At most 0.1%
+    # of the 99.99th percentile: a mean of a few fireflies (one of 1e14 in a 64x64
+    # frame) lifted the offset above every other pixel, flattened the grey and gave
+    # zero flow, consistent everywhere. Added in place (the luminance arrays are ours;
+    # float32 stays float32 with a Python float).
+    sample = np.concatenate([lum_t.ravel()[::step], lum_t1.ravel()[::step]])
+    peak = float(np.partition(sample, int(0.9999 * (sample.size - 1)))[int(0.9999 * (sample.size - 1))])
+    offset = 1e-3 * min(mean, peak) + 1e-12
     lifted_t, lifted_t1 = np.add(lum_t, offset, out=lum_t), np.add(lum_t1, offset, out=lum_t1)
     log_t, log_t1 = np.log(lifted_t), np.log(lifted_t1)
-    # log is increasing: the ranks of the lifted luminance are those of its log
-    lo, hi = math.log(low + offset), math.log(high + offset)
+    lo, hi = _ranked(np.concatenate([log_t.ravel()[::step], log_t1.ravel()[::step]]), (0.001, 0.999))
     if not hi - lo > 1e-6:
         return np.zeros_like(log_t), np.zeros_like(log_t1), 0.0
     scale = 255.0 / (hi - lo)
