@@ -198,7 +198,7 @@ def test_an_animation_file_goes_with_the_new_job(wide_page, dashboard_farm, tmp_
     (tmp_path / "broken.json").write_text("{frames: 2")
     page.set_input_files("#animation", str(tmp_path / "broken.json"))
     page.click("#new-job button[type=submit]")
-    assert "The animation file broken.json is not JSON" in page.locator(".form-error").inner_text()
+    page.wait_for_selector(".form-error:text('The animation file broken.json is not JSON')")  # read asynchronously
     animation = {"frames": 2, "tracks": [{"target": "sensor", "keys": [{"frame": 0}, {"frame": 1, "translate": [0.1, 0, 0]}]}]}
     (tmp_path / "pan.json").write_text(json.dumps(animation))
     page.set_input_files("#animation", str(tmp_path / "pan.json"))
