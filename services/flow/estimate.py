@@ -89,6 +89,10 @@ def luminance(image: np.ndarray) -> np.ndarray:
     return np.maximum(lum, 0.0, out=lum)
 
 
+# Fireflies the log's offset ignores however small the frame (see log_grey).
+OUTLIER_SAMPLES = 16
+
+
 def _sample_step(size: int) -> int:
     """Stride giving ~2^15 evenly spaced pixels of a frame (2^16 for a pair): robust
     statistics from them are as good as from all pixels, at a fraction of the cost."""
@@ -114,10 +118,13 @@ def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
     # pixels from dominating: 0.1% of the mean is below anything visible. At most 0.1%
     # of the 99.99th percentile: a mean of a few fireflies (one of 1e14 in a 64x64
     # frame) lifted the offset above every other pixel, flattened the grey and gave
-    # zero flow, consistent everywhere. Added in place (the luminance arrays are ours;
+    # zero flow, consistent everywhere. The rank also stays OUTLIER_SAMPLES below the
+    # top: in a small frame the 99.99th percentile is the second brightest sample, so
+    # two fireflies (one per frame) still flattened it. Added in place (the luminance arrays are ours;
     # float32 stays float32 with a Python float).
     sample = np.concatenate([lum_t.ravel()[::step], lum_t1.ravel()[::step]])
-    peak = float(np.partition(sample, int(0.9999 * (sample.size - 1)))[int(0.9999 * (sample.size - 1))])
+    rank = max(min(int(0.9999 * (sample.size - 1)), sample.size - 1 - OUTLIER_SAMPLES), 0)
+    peak = float(np.partition(sample, rank)[rank])
     offset = 1e-3 * min(mean, peak) + 1e-12
     lifted_t, lifted_t1 = np.add(lum_t, offset, out=lum_t), np.add(lum_t1, offset, out=lum_t1)
     log_t, log_t1 = np.log(lifted_t), np.log(lifted_t1)

@@ -153,12 +153,17 @@ def test_black_and_constant_images_have_zero_flow():
 
 
 @pytest.mark.parametrize("firefly", [1e6, 1e14, 1e20])
-def test_one_firefly_does_not_flatten_the_image_into_zero_flow(firefly):
-    """The log's offset follows the frame's level, the brightest 0.1% clipped: from
-    the plain mean, one pixel of 1e14 lifted it over every other and the flow was 0."""
-    texture = MovingTexture(64, 64, shift=(3.2, -1.7), rotation_deg=0.0)
-    frame_0, frame_1 = texture.frame(0).copy(), texture.frame(1)
-    frame_0[5, 5] = firefly
+@pytest.mark.parametrize("places", [
+    [(0, 5, 5)], [(0, 5, 5), (1, 40, 20)], [(0, 5, 5), (0, 30, 7), (1, 40, 20)]])
+def test_fireflies_do_not_flatten_the_image_into_zero_flow(firefly, places):
+    """The log's offset follows the frame's level, the brightest samples ignored: from
+    the plain mean, one pixel of 1e14 lifted it over every other and the flow was 0;
+    from the 99.99th percentile of a 64x48 pair, two fireflies still did."""
+    texture = MovingTexture(48, 64, shift=(3.2, -1.7), rotation_deg=0.0)
+    frames = [texture.frame(0).copy(), texture.frame(1).copy()]
+    for t, y, x in places:
+        frames[t][y, x] = firefly
+    frame_0, frame_1 = frames
     result = flow_between(frame_0, frame_1)
     assert endpoint_error(result.forward, texture.forward_motion(), 8) < 0.15
     assert result.forward_valid.mean() < 0.95  # the texture entering at the edge has no match
