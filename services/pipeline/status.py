@@ -31,7 +31,9 @@ def remaining_seconds(records: Mapping[TaskKey, TaskRecord], now: float) -> floa
     """Seconds until the stages not done yet are, from what the finished ones took: each
     at the mean of its stage's successful runs (of every stage's, where none of its
     kind has finished), a running one less the time it has run, and shared between
-    the stages running now (one at least). Only run time counts, so that neither a
+    between as many workers as ever ran this job's stages at once (one at least: the
+    count running now fell at each stage's end and nearly doubled the ETA until the
+    next began). Only run time counts, so that neither a
     wait for workers nor the time a job lay failed before a retry inflates it (an ETA
     of the elapsed time over the stages done read 175 s a moment before the retried
     job was done); None before any stage has finished."""
@@ -39,17 +41,33 @@ def remaining_seconds(records: Mapping[TaskKey, TaskRecord], now: float) -> floa
     if not timings:
         return None
     overall = sum(t["total_s"] for t in timings.values()) / sum(t["count"] for t in timings.values())
-    remaining, running = 0.0, 0
+    remaining = 0.0
     for key, record in records.items():
         if record.state == "done":
             continue
         mean = timings[key.stage]["mean_s"] if key.stage in timings else overall
         if record.state == "running" and record.started is not None:
-            running += 1
             remaining += max(mean - (now - record.started), 0.0)
         else:
             remaining += mean
-    return remaining / max(running, 1)
+    return remaining / max(_most_at_once(records, now), 1)
+
+
+def _most_at_once(records: Mapping[TaskKey, TaskRecord], now: float) -> int:
+    """The most stages whose last runs overlapped in time (a running one up to now)."""
+    events = []
+    for record in records.values():
+        if record.started is None:
+            continue
+        end = record.finished if record.finished is not None else now if record.state == "running" else None
+        if end is not None and end >= record.started:
+            events += [(record.started, 1), (end, -1)]
+    most = running = 0
+    # An end sorts before a start at the same instant: back-to-back runs do not overlap.
+    for _, change in sorted(events):
+        running += change
+        most = max(most, running)
+    return most
 
 
 def summarize(job, graph: StageGraph, records: Mapping[TaskKey, TaskRecord], cancelled: bool) -> dict:

@@ -129,3 +129,19 @@ def test_the_eta_counts_run_time_only_not_the_wait_before_a_retry():
     records[TaskKey("flow", 1)] = TaskRecord(state="running", started=now - 5.0)  # over its mean: none left
     assert remaining_seconds(records, now) == pytest.approx((2.0 + 0.0 + 7.0 / 3.0) / 2)
     assert remaining_seconds({TaskKey("render", 0): TaskRecord(state="running", started=now)}, now) is None
+
+
+def test_the_eta_shares_the_work_between_as_many_workers_as_ran_at_once():
+    """Between one stage's end and the next one's start a single stage runs: dividing
+    by the count running now nearly doubled the ETA at every such moment."""
+    from services.pipeline.status import remaining_seconds
+
+    now = 1_000.0
+    done = lambda at: TaskRecord(state="done", started=at, finished=at + 2.0, seconds=2.0)
+    records = {TaskKey("render", 0): done(100.0), TaskKey("render", 1): done(101.0),  # two workers
+               TaskKey("render", 2): TaskRecord(state="running", started=now - 1.0),
+               TaskKey("render", 3): TaskRecord(state="queued"), TaskKey("render", 4): TaskRecord()}
+    assert remaining_seconds(records, now) == pytest.approx((1.0 + 2.0 + 2.0) / 2)
+    back_to_back = {TaskKey("render", 0): done(100.0), TaskKey("render", 1): done(102.0),
+                    TaskKey("render", 2): TaskRecord()}
+    assert remaining_seconds(back_to_back, now) == pytest.approx(2.0)
