@@ -119,13 +119,21 @@
       if (width || height) spec.resolution = [width, height];
       var animation = form.querySelector("#animation").files[0];
       if (!animation) { send(spec); return; }
+      // Submit stays disabled while the file is read: a second press sent a second job.
+      var button = form.querySelector("button[type=submit]");
+      button.disabled = true;
       animation.text().then(function (text) {
+        button.disabled = false;
         try { spec.animation = JSON.parse(text); } catch (error) {
           problem.textContent = "The animation file " + animation.name + " is not JSON: " + error.message;
           problem.hidden = false;
           return;
         }
         send(spec);
+      }, function (error) {
+        button.disabled = false;
+        problem.textContent = "The animation file " + animation.name + " could not be read: " + error.message;
+        problem.hidden = false;
       });
     });
 
@@ -231,7 +239,9 @@
       bar.className = "progress-bar state-" + s.state;
       bar.parentElement.setAttribute("aria-valuenow", s.done);
       field("progress").textContent = s.done + " / " + s.total + " stages";
-      etaFrom = Date.now();
+      // From when the server computed it (a cached status is older than its arrival),
+      // never from the future of a clock ahead of ours.
+      etaFrom = s.eta_at ? Math.min(s.eta_at * 1000, Date.now()) : Date.now();
       showEta();
       field("started").innerHTML = timeElement(s.started);
       field("finished").innerHTML = timeElement(s.finished);
