@@ -27,7 +27,7 @@ system-packages:
 	fi
 
 $(STAMP): pyproject.toml
-	test -x $(VENV)/bin/pip || python3 -m venv --clear $(VENV)  # pip too: a venv made without ensurepip has none
+	$(PY) -m pip --version >/dev/null 2>&1 || python3 -m venv --clear $(VENV)  # a venv made without ensurepip has no pip
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
 	rm -f $(VENV)/.installed-*
