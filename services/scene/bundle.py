@@ -199,10 +199,16 @@ def find_scene_xml(bundle: Path, label: str | None = None) -> Path:
     if not root_xmls:
         raise SceneError(f"{label} must hold the scene's .xml at its root; found none")
     real_root = Path(os.path.realpath(bundle))
+    roots = [Path(os.path.realpath(real_root / n)) for n in root_xmls]
+    # Only what a root .xml reaches counts: a variant in a subfolder that includes the
+    # scene made the scene itself look like an include. Bounded as loading is.
     included: set[Path] = set()
-    for xml in real_root.rglob("*"):
-        if xml.suffix.lower() != ".xml" or not xml.is_file():
+    to_read, read = list(roots), set()
+    while to_read and len(read) < MAX_INCLUDE_LOADS:
+        xml = to_read.pop()
+        if xml in read:
             continue
+        read.add(xml)
         try:
             tree = _parse_with_lines(xml, xml.name, {})
         except SceneError:
@@ -213,14 +219,18 @@ def find_scene_xml(bundle: Path, label: str | None = None) -> Path:
                 continue
             for candidate in (xml.parent / name, real_root / name):
                 if candidate.is_file():
-                    included.add(Path(os.path.realpath(candidate)))
+                    target = Path(os.path.realpath(candidate))
+                    included.add(target)
+                    to_read.append(target)
                     break
     scenes = [n for n in root_xmls if Path(os.path.realpath(real_root / n)) not in included]
     if len(scenes) != 1:
         which = (f"{', '.join(scenes)} are each included by no other" if scenes
                  else "each is included by another (a cycle)")
         raise SceneError(f"{label} holds {len(root_xmls)} .xml files at its root ({', '.join(root_xmls)}) and "
-                         f"{which}; the scene must be the one .xml at the root that the others do not include")
+                         f"{which}; the scene must be the one .xml at the root that the others do not include "
+                         "(an include named with a $parameter is not followed here: name it plainly, or put "
+                         "the included file in a subfolder)")
     return bundle / scenes[0]
 
 

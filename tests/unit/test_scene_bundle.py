@@ -136,6 +136,11 @@ def test_a_zip_whose_includes_lie_beside_its_scene_takes_the_one_none_includes(t
     archive = make_zip(tmp_path / "nested.zip", nested)  # included from a subfolder, found at the bundle's root
     assert extract_zip(archive, tmp_path / "nested") == tmp_path / "nested" / "scene.xml"
 
+    # A variant in a subfolder that includes the scene does not make the scene an include.
+    variant = dict(entries, **{"variants/closeup.xml": b'<scene><include filename="scene.xml"/></scene>'})
+    archive = make_zip(tmp_path / "variant.zip", variant)
+    assert extract_zip(archive, tmp_path / "variant") == tmp_path / "variant" / "scene.xml"
+
 
 # --- references in the XML -------------------------------------------------------
 
