@@ -17,14 +17,25 @@ env_value() { if [ -f .env ]; then sed -n "s/^$1=//p" .env | tail -n 1; fi; }
 
 # Only what may build the image needs its base: `down -v` or `ps` must not pull or
 # debootstrap one first.
-builds=false
-may_build=false
-for arg in "$@"; do
-  case "$arg" in
-    build|--build) builds=true; may_build=true ;;
-    up|run|create) may_build=true ;;
+# The subcommand is the first word that is neither an option nor an option's value, so
+# that a project or file named "up" or "build" (-p up down) decides nothing.
+args_in=("$@")
+subcommand="" at=0
+while [ $at -lt ${#args_in[@]} ]; do
+  case "${args_in[$at]}" in
+    -f|--file|-p|--project-name|--profile|--env-file|--project-directory|--ansi|--progress|--parallel|-H|--host|--context)
+      at=$((at + 2)) ;;
+    -*) at=$((at + 1)) ;;
+    *) subcommand=${args_in[$at]}; break ;;
   esac
 done
+builds=false
+may_build=false
+case "$subcommand" in
+  build) builds=true; may_build=true ;;
+  up|run|create) may_build=true
+    for arg in "${args_in[@]:$at}"; do [ "$arg" = --build ] && builds=true; done ;;
+esac
 
 BASE_IMAGE=${BASE_IMAGE:-$(env_value BASE_IMAGE)}
 BASE_IMAGE=${BASE_IMAGE:-python:3.11-slim-bookworm}
@@ -49,14 +60,12 @@ fi
 compose=(docker-compose)
 args=()
 wait_healthy=false
-up=false
-for arg in "$@"; do
-  if $up && [ "$arg" = "--wait" ]; then
+for ((i = 0; i < ${#args_in[@]}; i++)); do
+  if [ "$subcommand" = up ] && [ $i -gt $at ] && [ "${args_in[$i]}" = "--wait" ]; then
     wait_healthy=true
     continue
   fi
-  [ "$arg" = "up" ] && up=true
-  args+=("$arg")
+  args+=("${args_in[$i]}")
 done
 status=0
 "${compose[@]}" "${args[@]}" || status=$?
@@ -67,11 +76,7 @@ fi
 
 # The options before `up` (-p NAME, -f FILE, ...) select the project whose containers
 # are waited for.
-project_options=()
-for arg in "${args[@]}"; do
-  [ "$arg" = "up" ] && break
-  project_options+=("$arg")
-done
+project_options=("${args_in[@]:0:$at}")
 deadline=$(( $(date +%s) + ${COMPOSE_WAIT_TIMEOUT:-300} ))
 while :; do
   pending=""
