@@ -4,23 +4,24 @@
 # goes to stderr), so callers can write BASE_IMAGE=$(deploy/build-base-image.sh).
 #
 # Two images, each built only when missing:
-#   pathfarm/os:bookworm       Debian bookworm minbase made with debootstrap and
+#   pathfarm/os:bookworm-HASH  Debian bookworm minbase made with debootstrap and
 #                              `docker import`: python3, libllvm19, libatomic1, libtbb12, redis.
-#                              Never rebuilt once it exists.
+#                              HASH covers OS_PACKAGES: a package added here makes a new
+#                              image, where a fixed tag kept the old one without it.
 #   pathfarm/base:deps-HASH    that plus /opt/venv holding the project's dependencies,
 #                              installed with --no-index from a wheelhouse. HASH covers
-#                              the dependency lists, so a new dependency makes a new
-#                              image and every other edit reuses the old one.
+#                              the dependency lists and the OS image, so a new dependency
+#                              makes a new image and every other edit reuses the old one.
 # Containers built on it never reach a package registry.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-OS_IMAGE=pathfarm/os:bookworm
 MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
 # What the stages need at run time: Dr.Jit aborts inside LLVM 14/15 and needs
 # libatomic; libtbb12 is numba's TBB threading layer (the filter runs two components
 # at once); redis-server serves the compose file's redis from this same image.
 OS_PACKAGES=python3,python3-venv,libatomic1,libllvm19,libtbb12,ca-certificates,redis-server
+OS_IMAGE=pathfarm/os:bookworm-$(echo "$OS_PACKAGES" | sha1sum | cut -c1-8)
 WHEELHOUSE=deploy/wheelhouse
 HOST_PYTHON=${HOST_PYTHON:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || echo python3 )}
 
@@ -38,7 +39,7 @@ print("\n".join(sorted(project["project"]["dependencies"]) + sorted(project["bui
                 + ["wheel"] + image_only))'
 }
 
-deps_hash=$(requirements | sha1sum | cut -c1-12)
+deps_hash=$( (requirements; echo "$OS_IMAGE") | sha1sum | cut -c1-12)
 BASE_IMAGE=pathfarm/base:deps-$deps_hash
 
 if docker image inspect "$BASE_IMAGE" >/dev/null 2>&1; then
