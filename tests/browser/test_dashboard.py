@@ -54,6 +54,18 @@ def sign_in(page, token: str) -> None:
     page.wait_for_selector("[data-owner]")
 
 
+def submit_new_job(page, scene: str, spp: int, size: tuple[int, int], frames: str | None = None) -> None:
+    """Fill the new-job form, submit it, and wait for the job's page."""
+    page.select_option("#scene", scene)
+    if frames is not None:
+        page.fill("#frames", frames)
+    page.fill("#spp", str(spp))
+    page.fill("#width", str(size[0]))
+    page.fill("#height", str(size[1]))
+    page.click("#new-job button[type=submit]")
+    page.wait_for_url("**/jobs/*")
+
+
 @pytest.fixture
 def wide_page(chromium, dashboard_farm):
     context = chromium.new_context(viewport=WIDE, base_url=dashboard_farm.api.url)
@@ -83,13 +95,7 @@ def test_submit_watch_done_live_and_look_at_everything(wide_page, dashboard_farm
     assert "pathfarm_token" not in page.evaluate("document.cookie")  # no script can read it
 
     page.add_init_script(WATCH_GRID)
-    page.select_option("#scene", "builtin:cornell-glass")
-    page.fill("#frames", "0:4")
-    page.fill("#spp", "2")
-    page.fill("#width", "32")
-    page.fill("#height", "24")
-    page.click("#new-job button[type=submit]")
-    page.wait_for_url("**/jobs/*")
+    submit_new_job(page, "builtin:cornell-glass", spp=2, size=(32, 24), frames="0:4")
     job_id = page.url.rsplit("/", 1)[1]
     page.wait_for_selector("#grid")
     cells = page.locator("#grid [data-task]")
@@ -202,12 +208,7 @@ def test_an_animation_file_goes_with_the_new_job(wide_page, dashboard_farm, tmp_
     animation = {"frames": 2, "tracks": [{"target": "sensor", "keys": [{"frame": 0}, {"frame": 1, "translate": [0.1, 0, 0]}]}]}
     (tmp_path / "pan.json").write_text(json.dumps(animation))
     page.set_input_files("#animation", str(tmp_path / "pan.json"))
-    page.select_option("#scene", "builtin:diffuse-box")
-    page.fill("#spp", "1")
-    page.fill("#width", "16")
-    page.fill("#height", "12")
-    page.click("#new-job button[type=submit]")
-    page.wait_for_url("**/jobs/*")
+    submit_new_job(page, "builtin:diffuse-box", spp=1, size=(16, 12))
     status = page.request.get(f"/api/v1/jobs/{page.url.rsplit('/', 1)[1]}").json()
     assert status["spec"]["animation"]["frames"] == 2 and status["frame_range"] == [0, 2]
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
