@@ -120,8 +120,8 @@ def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
     # frame) lifted the offset above every other pixel, flattened the grey and gave
     # zero flow, consistent everywhere. The rank also stays OUTLIER_SAMPLES below the
     # top: in a small frame the 99.99th percentile is the second brightest sample, so
-    # two fireflies (one per frame) still flattened it. Added in place (the luminance arrays are ours;
-    # float32 stays float32 with a Python float).
+    # two fireflies (one per frame) still flattened it. Added in place (the luminance
+    # arrays are ours; float32 stays float32 with a Python float).
     sample = np.concatenate([lum_t.ravel()[::step], lum_t1.ravel()[::step]])
     rank = max(min(int(0.9999 * (sample.size - 1)), sample.size - 1 - OUTLIER_SAMPLES), 0)
     peak = float(np.partition(sample, rank)[rank])

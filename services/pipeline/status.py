@@ -31,7 +31,7 @@ def remaining_seconds(records: Mapping[TaskKey, TaskRecord], now: float) -> floa
     """Seconds until the stages not done yet are, from what the finished ones took: each
     at the mean of its stage's successful runs (of every stage's, where none of its
     kind has finished), a running one less the time it has run, and shared between
-    between as many workers as ever ran this job's stages at once (one at least: the
+    as many workers as ever ran this job's stages at once (one at least: the
     count running now fell at each stage's end and nearly doubled the ETA until the
     next began). Only run time counts, so that neither a
     wait for workers nor the time a job lay failed before a retry inflates it (an ETA

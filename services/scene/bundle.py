@@ -220,10 +220,11 @@ def find_scene_xml(bundle: Path, label: str | None = None) -> Path:
             for candidate in (xml.parent / name, real_root / name):
                 if candidate.is_file():
                     target = Path(os.path.realpath(candidate))
-                    included.add(target)
-                    to_read.append(target)
+                    if target.is_relative_to(real_root):  # check_references names one outside
+                        included.add(target)
+                        to_read.append(target)
                     break
-    scenes = [n for n in root_xmls if Path(os.path.realpath(real_root / n)) not in included]
+    scenes = [n for n, real in zip(root_xmls, roots) if real not in included]
     if len(scenes) != 1:
         which = (f"{', '.join(scenes)} are each included by no other" if scenes
                  else "each is included by another (a cycle)")
