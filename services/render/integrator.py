@@ -24,7 +24,7 @@ import drjit as dr
 import numpy as np
 
 from services.mitsuba_env import mitsuba
-from services.render.lobes import NULL, LobeTable
+from services.render.lobes import NULL, SYMBOL_IDS, LobeTable
 from services.render.lpe import ComponentAutomaton, compile_components
 from services.store.exr import channel_letters
 
@@ -95,6 +95,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
             mi.UInt32(a.emit.astype(np.uint32)),
             mi.UInt32(lobes.symbol),
             mi.UInt32(lobes.has_diffuse),
+            mi.UInt32(lobes.glossy_as_diffuse),
             mi.UInt32(lobes.smooth_symbol),
             mi.UInt32(lobes.by_component),
         )
@@ -121,7 +122,8 @@ class FSMIntegrator(mi.SamplingIntegrator):
     def sample(self, scene, sampler, ray, medium=None, active=True):
         # Plain values only: Dr.Jit would take a dataclass read in the loop for loop state
         start, n_components, n_lobes, split_nee_by_lobe, want_primary_albedo = self._loop_constants(scene)
-        transition, emit, lobe_symbol, lobe_has_diffuse, smooth_symbol, lobe_by_component = self._tables
+        (transition, emit, lobe_symbol, lobe_has_diffuse, glossy_as_diffuse, smooth_symbol,
+         lobe_by_component) = self._tables
         bsdf_ctx = mi.BSDFContext()
 
         # --------------------- Configure loop state ----------------------
@@ -227,8 +229,8 @@ class FSMIntegrator(mi.SamplingIntegrator):
             f_visibility[record_valid] = dr.select(active_em & (dr.max(em_weight) > 0), 1.0, 0.0)
 
             # -------- 4. BSDF sampling: the sampled lobe's symbol moves the state --
-            sampled_sym = dr.gather(mi.UInt32, lobe_symbol, bsdf_rid * n_lobes + bsdf_sample.sampled_component,
-                                    active_next)
+            sampled_sym = _sampled_symbol(bsdf_sample.sampled_type,
+                                          dr.gather(mi.UInt32, glossy_as_diffuse, bsdf_rid, active_next) != 0)
             moved = active_next & (sampled_sym != NULL)
             state[moved] = dr.gather(mi.UInt32, transition, state * 3 + sampled_sym, moved)
 
@@ -261,6 +263,18 @@ class FSMIntegrator(mi.SamplingIntegrator):
         primary = [primary_albedo] if want_primary_albedo else []
         features = [f_albedo, f_normal, f_position, f_depth, f_visibility]
         return _sum(L_c), mi.Bool(True), _aov_channels(L_c, primary, features)
+
+
+def _sampled_symbol(sampled_type, glossy_as_diffuse):
+    """The symbol of a sampled event from its flags, as `lobes.symbol_of_flags` gives a
+    lobe's. Not from `sampled_component`: principled numbers its lobes 0-3 whichever it
+    has, and that index read past the scene's lobe table (a crash, now and then)."""
+    def has(flag):
+        return mi.has_flag(sampled_type, flag)
+
+    specular = dr.select(has(mi.BSDFFlags.Transmission), mi.UInt32(SYMBOL_IDS["T"]), mi.UInt32(SYMBOL_IDS["R"]))
+    diffuse = has(mi.BSDFFlags.Diffuse) | (has(mi.BSDFFlags.Glossy) & glossy_as_diffuse)
+    return dr.select(has(mi.BSDFFlags.Null), NULL, dr.select(diffuse, SYMBOL_IDS["D"], specular))
 
 
 def _nee_component(transition, emit, state, lobe_sym, active):

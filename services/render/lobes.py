@@ -39,28 +39,29 @@ def bsdf_roughness(bsdf) -> float | None:
     return min(alphas) if alphas else None
 
 
+def glossy_is_diffuse(bsdf, threshold: float) -> bool:
+    """Whether the BSDF's glossy lobes are too rough to be R/T (or of unknown roughness)."""
+    alpha = bsdf_roughness(bsdf)
+    return alpha is None or alpha >= threshold
+
+
+def symbol_of_flags(flags: int, glossy_as_diffuse: bool) -> str:
+    """The symbol of a lobe, or of a sampled event, with these BSDFFlags. The
+    integrator's `_sampled_symbol` makes the same choice inside the kernel."""
+    def has(flag) -> bool:
+        return bool(flags & int(flag))
+
+    if has(mi.BSDFFlags.Null):
+        return "N"
+    if has(mi.BSDFFlags.Diffuse) or (has(mi.BSDFFlags.Glossy) and glossy_as_diffuse):
+        return "D"
+    return "T" if has(mi.BSDFFlags.Transmission) else "R"
+
+
 def classify_bsdf(bsdf, threshold: float) -> tuple[str, ...]:
     """The symbol of each lobe (component) of `bsdf`, in component order."""
-    flags = mi.BSDFFlags
-    alpha = bsdf_roughness(bsdf)
-    symbols = []
-    for k in range(bsdf.component_count()):
-        lobe = int(bsdf.flags(k))
-
-        def has(flag):
-            return bool(lobe & int(flag))
-
-        if has(flags.Null):
-            symbols.append("N")
-        elif has(flags.Diffuse):
-            symbols.append("D")
-        elif has(flags.Glossy) and (alpha is None or alpha >= threshold):
-            symbols.append("D")
-        elif has(flags.Transmission):
-            symbols.append("T")
-        else:
-            symbols.append("R")
-    return tuple(symbols)
+    as_diffuse = glossy_is_diffuse(bsdf, threshold)
+    return tuple(symbol_of_flags(int(bsdf.flags(k)), as_diffuse) for k in range(bsdf.component_count()))
 
 
 def scene_bsdfs(scene) -> list:
@@ -131,6 +132,10 @@ class LobeTable:
 
     symbol[rid * lobes + k]  symbol id of lobe k (N beyond a BSDF's last lobe)
     has_diffuse[rid]         1 if the BSDF has a D lobe: a non-specular vertex
+    glossy_as_diffuse[rid]   1 if its glossy lobes count as D: a sampled event's
+                             symbol follows from this and the event's flags, since
+                             a plugin's `sampled_component` need not index its lobes
+                             (principled numbers them 0-3 whichever it has)
     smooth_symbol[rid]       symbol of the BSDF's first non-delta lobe, used for
                              next-event estimation when no BSDF has several, and
                              for a BSDF whose `eval` cannot be split by lobe
@@ -141,6 +146,7 @@ class LobeTable:
     lobes: int
     symbol: np.ndarray
     has_diffuse: np.ndarray
+    glossy_as_diffuse: np.ndarray
     smooth_symbol: np.ndarray
     by_component: np.ndarray
     several_smooth_lobes: bool
@@ -152,6 +158,7 @@ class LobeTable:
         lobes = max((b.component_count() for b in bsdfs), default=1)
         symbol = np.full(size * lobes, NULL, dtype=np.uint32)
         has_diffuse = np.zeros(size, dtype=np.uint32)
+        glossy_as_diffuse = np.zeros(size, dtype=np.uint32)
         smooth_symbol = np.full(size, NULL, dtype=np.uint32)
         by_component = np.ones(size, dtype=np.uint32)
         several = False
@@ -159,6 +166,7 @@ class LobeTable:
             rid, symbols = registry_id(bsdf), classify_bsdf(bsdf, threshold)
             symbol[rid * lobes : rid * lobes + len(symbols)] = [SYMBOL_IDS[s] for s in symbols]
             has_diffuse[rid] = "D" in symbols
+            glossy_as_diffuse[rid] = glossy_is_diffuse(bsdf, threshold)
             smooth = [k for k in range(bsdf.component_count()) if int(bsdf.flags(k)) & int(mi.BSDFFlags.Smooth)]
             several |= len(smooth) > 1
             if smooth:
@@ -166,4 +174,4 @@ class LobeTable:
         if several:
             for bsdf, splits in zip(bsdfs, evaluates_by_component(bsdfs)):
                 by_component[registry_id(bsdf)] = splits
-        return cls(lobes, symbol, has_diffuse, smooth_symbol, by_component, several)
+        return cls(lobes, symbol, has_diffuse, glossy_as_diffuse, smooth_symbol, by_component, several)

@@ -163,6 +163,18 @@ def test_glass_sphere_routes_to_transmission_and_residual():
     assert aovs["reflection"].sum() > 0  # the glass reflects too: ER+D.*L
 
 
+@pytest.mark.parametrize("clearcoat", [0.0, 0.5])
+def test_principled_glass_routes_by_the_sampled_lobes_flags(clearcoat):
+    """principled numbers its sampled lobes 0-3 (diffuse, clearcoat, transmission,
+    reflection) whichever it has: taken as an index of its three lobes, transmission
+    read as reflection, and reflection read past the lobe table."""
+    glass = {"type": "principled", "roughness": 0.1, "spec_trans": 1.0, "clearcoat": clearcoat}
+    aovs = component_images(cornell(glass, {"type": "diffuse"}))
+    assert aovs["transmission"].sum() > 0.5  # the room seen through it: ET+D.*L
+    assert aovs["transmission"].sum() > 2 * aovs["reflection"].sum()
+    assert aovs["reflection"].sum() > 0  # it reflects too
+
+
 def test_diffuse_scene_has_no_specular_energy():
     scene = cornell({"type": "diffuse"}, {"type": "diffuse"})
     aovs = component_images(scene)
