@@ -214,6 +214,25 @@ def test_an_animation_file_goes_with_the_new_job(wide_page, dashboard_farm, tmp_
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
 
 
+def test_a_frames_noisy_preview_shows_once_it_is_rendered(wide_page, dashboard_farm):
+    """The render stage writes the noisy preview; the panels are fetched again when a
+    render finishes, not only when a filter does. Frame 0's flow is blocked, so no
+    filter runs while the job is running and retrying it."""
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    submit_new_job(page, "builtin:cornell-glass", spp=2, size=(24, 18), frames="0:2")
+    layout = JobLayout(dashboard_farm.store / page.url.rsplit("/", 1)[1])
+    layout.flow(0).mkdir(parents=True)  # renaming the flow onto a folder fails
+    page.wait_for_function("() => document.querySelector(\"#previews img[alt$='noisy input']\")"
+                           " && document.querySelector('[data-field=state]').textContent === 'running'",
+                           timeout=120_000)
+    assert page.locator("#previews img[alt$='filtered']").count() == 0
+    page.wait_for_selector("[data-field=state]:text('failed')", timeout=JOB_TIMEOUT_MS)
+    layout.flow(0).rmdir()
+    page.click("[data-action=retry]")
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+
+
 def test_a_failed_frame_shows_its_error_and_log_then_retry_finishes_it(wide_page, dashboard_farm, artifacts):
     page = wide_page
     sign_in(page, TOKENS["alice"])

@@ -185,7 +185,10 @@
 
     function keyOfPanels(s) {
       var parts = [s.state, s.errors.length, s.finalize.state];
-      s.frames.forEach(function (frame) { parts.push(frame.filter.state + (frame.filter.finished || "")); });
+      // a render writes the frame's noisy preview, a filter its filtered one
+      s.frames.forEach(function (frame) {
+        parts.push(frame.render.state + (frame.render.finished || ""), frame.filter.state + (frame.filter.finished || ""));
+      });
       return parts.join("|");
     }
 
