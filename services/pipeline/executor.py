@@ -91,10 +91,10 @@ class _Run:
         try:
             while True:
                 with self.cond:
-                    while not self.ready[name] and not self._finished():
+                    while not self.ready[name] and not self._finished() and self.crash is None:
                         self.cond.wait()
-                    if not self.ready[name]:
-                        return
+                    if not self.ready[name] or self.crash is not None:
+                        return  # done, or another lane crashed: start nothing more
                     key = self.ready[name].popleft()
                     self.running += 1
                     record = self.records[key]
@@ -160,8 +160,10 @@ def run_job(
     with run.cond:
         while not (run._finished() or run.crash):
             run.cond.wait(timeout=0.5)  # wake now and then so Ctrl-C reaches this thread
-    if run.crash is not None:
-        raise run.crash
+    # After a crash the other lane ends its stage and starts no other: no render may
+    # still run in this process (Dr.Jit, the scene) once the caller has the error.
     for thread in threads:
         thread.join()
+    if run.crash is not None:
+        raise run.crash
     return JobResult(job_state(run.graph, run.records, cancelled=False), run.records, time.perf_counter() - started)

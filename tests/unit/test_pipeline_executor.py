@@ -104,3 +104,22 @@ def test_a_transient_failure_recovers_and_rerun_resumes(job, monkeypatch):
     monkeypatch.setattr(executor_module, "execute", third)
     assert run_job(layout, spec).state == "done"
     assert third.calls == {"render:4": 1}
+
+
+def test_a_crash_in_one_lane_stops_the_other_before_the_error_is_raised(job, monkeypatch):
+    """A bug outside a stage (here the progress callback) ends the job; the other lane
+    finishes the stage it is in and starts no other, so nothing runs on afterwards."""
+    layout, spec = job
+    recorder = Recorder(layout)
+    monkeypatch.setattr(executor_module, "execute", recorder)
+
+    def progress(event):
+        if str(event.key) == "flow:0" and event.state == "running":
+            raise KeyError("a broken progress display")
+
+    with pytest.raises(KeyError, match="a broken progress display"):
+        run_job(layout, spec, progress=progress)
+    assert not [t for t in threading.enumerate() if t.name.startswith("pathfarm-")]
+    started = len(recorder.started)
+    time.sleep(0.2)
+    assert len(recorder.started) == started and "render:5" not in recorder.started
