@@ -95,8 +95,20 @@ class SceneDocument:
 # --- zip bundles --------------------------------------------------------------------
 
 
+# What Python's zipfile decompresses; others (Deflate64, which Windows' Explorer writes
+# for large files, PPMd, ...) raise NotImplementedError only once an entry is read.
+_READABLE_COMPRESSION = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflate",
+                         zipfile.ZIP_BZIP2: "bzip2", zipfile.ZIP_LZMA: "lzma"}
+_ENCRYPTED_FLAG = 0x1  # bit 0 of the general-purpose flags (APPNOTE 4.4.4)
+
+
 def _zip_entry_problem(info: zipfile.ZipInfo) -> str | None:
     name = info.filename
+    if info.flag_bits & _ENCRYPTED_FLAG:
+        return "is encrypted: a bundle takes no password, zip it without one"
+    if info.compress_type not in _READABLE_COMPRESSION:
+        return (f"uses compression method {info.compress_type}, which cannot be read here; zip it with one of "
+                f"{', '.join(_READABLE_COMPRESSION.values())}")
     if "\x00" in name:
         return "has a NUL byte in its name"
     normalised = name.replace("\\", "/")

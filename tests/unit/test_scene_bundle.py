@@ -74,6 +74,37 @@ def test_bad_zip_entries_are_rejected_naming_the_entry(tmp_path, entries, symlin
     assert not (tmp_path / "evil").exists() and not (tmp_path.parent / "evil").exists()
 
 
+def _patch_entry_headers(path: Path, name: str, flag_bits: int | None = None, method: int | None = None) -> None:
+    """Rewrite an entry's general-purpose flags or compression method in both its
+    local and its central header, as another zip tool would have written them:
+    Python's zipfile writes neither encrypted nor Deflate64 entries."""
+    data = bytearray(path.read_bytes())
+    encoded = name.encode()
+    for signature, flags_at, method_at, name_at in ((b"PK\x03\x04", 6, 8, 30), (b"PK\x01\x02", 8, 10, 46)):
+        at = data.find(signature)
+        while at >= 0 and data[at + name_at:at + name_at + len(encoded)] != encoded:
+            at = data.find(signature, at + 1)
+        assert at >= 0, f"no {signature!r} header for {name}"
+        if flag_bits is not None:
+            data[at + flags_at:at + flags_at + 2] = flag_bits.to_bytes(2, "little")
+        if method is not None:
+            data[at + method_at:at + method_at + 2] = method.to_bytes(2, "little")
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("headers, expected", [
+    ({"flag_bits": 0x1}, "'mesh.obj' is encrypted: a bundle takes no password"),
+    ({"method": 9}, "'mesh.obj' uses compression method 9, which cannot be read here; zip it with one of stored"),
+])
+def test_entries_that_cannot_be_read_are_rejected_before_unpacking(tmp_path, headers, expected):
+    archive = make_zip(tmp_path / "bundle.zip", {"scene.xml": b"<scene/>", "mesh.obj": b"v 0 0 0"})
+    _patch_entry_headers(archive, "mesh.obj", **headers)
+    with pytest.raises(SceneError) as error:
+        extract_zip(archive, tmp_path / "out")
+    assert expected in str(error.value)
+    assert not (tmp_path / "out").exists()
+
+
 def test_zip_over_the_size_limit_is_rejected_even_when_headers_lie(tmp_path):
     archive = make_zip(tmp_path / "big.zip", {"scene.xml": b"<scene/>", "data.bin": b"\0" * 5000})
     with pytest.raises(SceneError, match="more than the limit of 4096 bytes"):
