@@ -21,7 +21,7 @@ from api.live import LiveStatus
 from api.models import ErrorResponse, JobCreated, JobLinks, JobList, JobStatus, JobSummary
 from api.uploads import SPEC_FIELD_LIMIT, UploadError, read_form
 from services.pipeline.jobs import BUILTIN_PREFIX, Job, JobError, create_job, delete_job, iter_jobs, store_root
-from services.pipeline.spec import JobSpec
+from services.pipeline.spec import JobSpec, loads_user_json
 from services.pipeline.state import ACTIVE_JOB_STATES, RETRYABLE_JOB_STATES, TERMINAL_JOB_STATES
 from services.settings import get_settings
 from workers import scheduler
@@ -105,7 +105,7 @@ async def _json_body(request: Request) -> dict:
         if len(body) > SPEC_FIELD_LIMIT:
             raise UploadError(413, "body", f"a JSON job spec is limited to {SPEC_FIELD_LIMIT} bytes")
     try:
-        return json.loads(body)
+        return loads_user_json(body)
     except (ValueError, UnicodeDecodeError) as error:
         raise JobError("body", f"body is not valid JSON: {error}") from None
 
@@ -131,7 +131,7 @@ async def create(request: Request, owner: str = Depends(current_owner)) -> JobCr
             if form.bundle is None:
                 raise JobError("bundle", "a multipart job needs a file field named bundle (.zip or .xml)")
             try:
-                data = json.loads(form.spec_text) if form.spec_text else {}
+                data = loads_user_json(form.spec_text) if form.spec_text else {}
             except ValueError as error:
                 raise JobError("spec", f"spec is not valid JSON: {error}") from None
             spec = parse_spec(data)

@@ -1,14 +1,13 @@
 """Options shared by `render`, `run` and `submit`: SCENE and what to render of it."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
 import typer
 from pydantic import ValidationError
 
-from services.pipeline.spec import DEFAULT_SPP, JobSpec
+from services.pipeline.spec import DEFAULT_SPP, JobSpec, loads_user_json
 from services.scene.animation import AnimationSpec
 from services.scene.bundle import BUILTIN_PREFIX
 
@@ -49,13 +48,13 @@ def load_animation(path: Optional[Path]) -> Optional[AnimationSpec]:
     if path is None:
         return None
     try:
-        return AnimationSpec.model_validate(json.loads(Path(path).read_text()))
+        return AnimationSpec.model_validate(loads_user_json(Path(path).read_text()))
     except FileNotFoundError:
         raise fail(f"animation file {path} does not exist") from None
-    except json.JSONDecodeError as e:
-        raise fail(f"animation file {path} is not JSON: {e}") from None
-    except ValidationError as e:
+    except ValidationError as e:  # a ValueError too, so before the next
         raise fail(f"animation file {path}: {validation_message(e)}") from None
+    except ValueError as e:
+        raise fail(f"animation file {path} is not JSON: {e}") from None
 
 
 def job_spec_from_options(scene: str, animation: Optional[Path], frames: Optional[str], spp: int,

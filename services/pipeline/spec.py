@@ -1,14 +1,25 @@
 """The job spec (DESIGN.md, "REST API"), shared by the CLI, the API and the workers."""
 from __future__ import annotations
 
+import json
 import re
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from services.scene.animation import AnimationSpec
 
 DEFAULT_SPP = 16
+
+
+def loads_user_json(text: str | bytes) -> Any:
+    """json.loads for what a user sent: JSON nested deeper than the parser recurses
+    (100 KB of '[') is a ValueError like any other malformed JSON, not the
+    RecursionError json.loads raises, which reached the API's caller as a 500."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError("it is nested too deeply to parse") from None
 
 
 class FilterSpec(BaseModel):

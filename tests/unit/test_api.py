@@ -80,6 +80,17 @@ def test_json_job_needs_a_builtin_scene(client):
     assert response.status_code == 422 and response.json()["errors"][0]["field"] == "spec.spp"
 
 
+def test_json_nested_deeper_than_the_parser_goes_is_422_naming_the_field(client):
+    auth = {"Authorization": "Bearer tok-a"}
+    deep = "[" * 100_000
+    response = client.post("/api/v1/jobs", headers={**auth, "content-type": "application/json"}, content=deep)
+    assert response.status_code == 422
+    assert response.json()["errors"][0]["field"] == "body" and "nested too deeply" in response.json()["detail"]
+    response = client.post("/api/v1/jobs", headers=auth, files={"bundle": ("b.zip", _zip_of(16))}, data={"spec": deep})
+    assert response.status_code == 422
+    assert response.json()["errors"][0]["field"] == "spec" and "nested too deeply" in response.json()["detail"]
+
+
 def test_unknown_jobs_are_404_before_anything_else(client):
     auth = {"Authorization": "Bearer tok-a"}
     for path in ("/api/v1/jobs/not-a-job-id", "/api/v1/jobs/0123456789ab", "/api/v1/jobs/abc/frames/zero/render.exr"):
