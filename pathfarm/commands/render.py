@@ -17,6 +17,7 @@ from pathfarm.commands.options import (
     WidthOption,
     fail,
     job_spec_from_options,
+    output_folder,
 )
 
 
@@ -65,7 +66,11 @@ def bench_render(
     """Mitsuba's `path` vs the FSM integrator on the same scene, warm, alternating."""
     from services.render.benchmark import run_render_benchmark
 
-    result = run_render_benchmark(scene, spp=spp, resolution=(width, height), repeats=repeats, out=out)
+    try:
+        result = run_render_benchmark(scene, spp=spp, resolution=(width, height), repeats=repeats,
+                                      out=output_folder(out))
+    except ValueError as error:  # SceneError among them: an unknown or broken scene
+        raise fail(str(error)) from None
     typer.echo(result.markdown)
     typer.echo(f"wrote {result.json_path} and {result.markdown_path}")
 

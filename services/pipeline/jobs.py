@@ -248,6 +248,8 @@ def create_job(
         created_root = True
     except FileExistsError:  # the user's folder, or one another call for it made a moment ago
         created_root = False
+    except OSError as error:  # a parent that is a file, no permission, a read-only disk
+        raise JobError("out", f"cannot make the job's folder {layout.root}: {error.strerror}") from None
     # The bundle is unpacked beside scene/ and renamed into place once the job is
     # sound: a failure then removes only what this call made, never a user's files
     # (the scene itself may live in the folder, or its bundle be that folder's scene/).

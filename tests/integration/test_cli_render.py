@@ -72,6 +72,8 @@ def test_bad_animation_specs_are_named(tmp_path):
         "not-finite": ('{"frames": 4, "tracks": [{"target": "glass_ball", "keys": [{"frame": 0, "translate": [NaN, 0, 0]}]}]}',
                        "finite"),
         "empty-track": ({"frames": 4, "tracks": [{"target": "glass_ball", "keys": []}]}, "keys"),
+        "not-json": ("{frames: 4", "is not JSON"),
+        "nested-too-deeply": ("[" * 100_000, "nested too deeply"),
     }
     for name, (spec, needle) in cases.items():
         path = tmp_path / f"{name}.json"
@@ -86,3 +88,7 @@ def test_unknown_scene_and_options(tmp_path):
     assert_clean_error(pathfarm("render", tmp_path / "nothing.xml", "--out", tmp_path / "b"), "nothing.xml")
     assert_clean_error(pathfarm("render", "builtin:studio", "--width", "32", "--out", tmp_path / "c"), "--height")
     assert_clean_error(pathfarm("render", "builtin:studio", "--frames", "5:2", "--out", tmp_path / "d"), "frames")
+    (tmp_path / "a-file").write_text("")
+    assert_clean_error(pathfarm("render", "builtin:studio", "--out", tmp_path / "a-file" / "job"), "a-file/job")
+    assert_clean_error(pathfarm("bench", "render", "--scene", "builtin:teapot", "--out", tmp_path / "e"),
+                       "unknown built-in scene 'teapot'")
