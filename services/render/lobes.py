@@ -39,7 +39,7 @@ def bsdf_roughness(bsdf) -> float | None:
     return min(alphas) if alphas else None
 
 
-def glossy_is_diffuse(bsdf, threshold: float) -> bool:
+def glossy_counts_as_diffuse(bsdf, threshold: float) -> bool:
     """Whether the BSDF's glossy lobes are too rough to be R/T (or of unknown roughness)."""
     alpha = bsdf_roughness(bsdf)
     return alpha is None or alpha >= threshold
@@ -58,10 +58,14 @@ def symbol_of_flags(flags: int, glossy_as_diffuse: bool) -> str:
     return "T" if has(mi.BSDFFlags.Transmission) else "R"
 
 
-def classify_bsdf(bsdf, threshold: float) -> tuple[str, ...]:
+def lobe_symbols(bsdf, glossy_as_diffuse: bool) -> tuple[str, ...]:
     """The symbol of each lobe (component) of `bsdf`, in component order."""
-    as_diffuse = glossy_is_diffuse(bsdf, threshold)
-    return tuple(symbol_of_flags(int(bsdf.flags(k)), as_diffuse) for k in range(bsdf.component_count()))
+    return tuple(symbol_of_flags(int(bsdf.flags(k)), glossy_as_diffuse) for k in range(bsdf.component_count()))
+
+
+def classify_bsdf(bsdf, threshold: float) -> tuple[str, ...]:
+    """`lobe_symbols` of `bsdf`, its glossy lobes judged by their roughness."""
+    return lobe_symbols(bsdf, glossy_counts_as_diffuse(bsdf, threshold))
 
 
 def scene_bsdfs(scene) -> list:
@@ -163,10 +167,11 @@ class LobeTable:
         by_component = np.ones(size, dtype=np.uint32)
         several = False
         for bsdf in bsdfs:
-            rid, symbols = registry_id(bsdf), classify_bsdf(bsdf, threshold)
+            rid, as_diffuse = registry_id(bsdf), glossy_counts_as_diffuse(bsdf, threshold)
+            symbols = lobe_symbols(bsdf, as_diffuse)
             symbol[rid * lobes : rid * lobes + len(symbols)] = [SYMBOL_IDS[s] for s in symbols]
             has_diffuse[rid] = "D" in symbols
-            glossy_as_diffuse[rid] = glossy_is_diffuse(bsdf, threshold)
+            glossy_as_diffuse[rid] = as_diffuse
             smooth = [k for k in range(bsdf.component_count()) if int(bsdf.flags(k)) & int(mi.BSDFFlags.Smooth)]
             several |= len(smooth) > 1
             if smooth:
