@@ -10,6 +10,7 @@ The report is written last, so its presence means the whole job is done.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import shutil
 import subprocess
@@ -24,6 +25,8 @@ from services.pipeline.state import errors, rebuild_records, stage_timings
 from services.store.atomic import atomic_path, write_bytes_atomic
 from services.store.exr import read_exr
 from services.store.layout import JobLayout
+
+log = logging.getLogger(__name__)
 
 LABEL_HEIGHT = 16
 
@@ -63,21 +66,33 @@ def contact_sheet(previews: list[tuple[int, Path]], out: Path) -> tuple[int, int
     return rows, cols
 
 
-def animation_video(layout: JobLayout, frames: range, fps: float) -> bool:
-    """Encode the filtered previews as H.264; False (and no file) without ffmpeg."""
+NO_FFMPEG = "the worker that finished the job has no ffmpeg"
+
+
+def animation_video(layout: JobLayout, frames: range, fps: float) -> str | None:
+    """Encode the filtered previews as H.264; None once written, else why there is
+    none (no ffmpeg, or what ffmpeg said when it failed). The video is optional
+    (DESIGN.md): a build without libx264 must not fail a job whose frames are done."""
     ffmpeg = shutil.which("ffmpeg")
     if ffmpeg is None:
-        return False
+        return NO_FFMPEG
     pattern = str(layout.preview(frames.start).parent / "%04d.png")
-    with atomic_path(layout.animation_mp4) as tmp:
-        subprocess.run(
-            [ffmpeg, "-loglevel", "error", "-y", "-framerate", f"{fps:g}", "-start_number", str(frames.start),
-             "-i", pattern, "-frames:v", str(len(frames)),
-             # yuv420p (what players expect) needs even sides
-             "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-f", "mp4", str(tmp)],
-            check=True, capture_output=True, timeout=600,
-        )
-    return True
+    command = [ffmpeg, "-loglevel", "error", "-y", "-framerate", f"{fps:g}", "-start_number", str(frames.start),
+               "-i", pattern, "-frames:v", str(len(frames)),
+               # yuv420p (what players expect) needs even sides
+               "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-c:v", "libx264", "-pix_fmt", "yuv420p", "-f", "mp4"]
+    try:
+        with atomic_path(layout.animation_mp4) as tmp:
+            subprocess.run([*command, str(tmp)], check=True, capture_output=True, timeout=600)
+    except subprocess.CalledProcessError as error:
+        layout.animation_mp4.unlink(missing_ok=True)  # an earlier run's, of frames since redone
+        said = (error.stderr or b"").decode(errors="replace").strip().splitlines()
+        log.warning("ffmpeg failed (status %d): %s", error.returncode, "; ".join(said[-3:]))
+        return f"ffmpeg failed (status {error.returncode})" + (f": {said[-1][:200]}" if said else "")
+    except subprocess.TimeoutExpired:
+        layout.animation_mp4.unlink(missing_ok=True)
+        return "ffmpeg took longer than 600 s"
+    return None
 
 
 def modelled_components(layout: JobLayout, frames: range) -> dict:
@@ -103,7 +118,7 @@ def finalize(layout: JobLayout, spec: JobSpec) -> dict:
     previews = [(t, layout.preview(t)) for t in frames]
     rows, cols = contact_sheet(previews, layout.contact_sheet)
     fps = spec.animation.fps if spec.animation else 24.0
-    video = animation_video(layout, frames, fps)
+    no_video = animation_video(layout, frames, fps)
     # The stages this one reports on: a redelivered finalize would otherwise find its
     # own first run's record and write other bytes.
     records = {key: record for key, record in rebuild_records(layout, graph).items() if key.stage != "finalize"}
@@ -129,7 +144,8 @@ def finalize(layout: JobLayout, spec: JobSpec) -> dict:
         "outputs": {
             "contact_sheet": str(layout.contact_sheet.relative_to(layout.root)),
             "contact_grid": [rows, cols],
-            "animation": str(layout.animation_mp4.relative_to(layout.root)) if video else None,
+            "animation": None if no_video else str(layout.animation_mp4.relative_to(layout.root)),
+            "no_animation": no_video,
             "frames": {t: {"render": str(layout.render(t).relative_to(layout.root)),
                            "filtered": str(layout.filtered(t).relative_to(layout.root)),
                            "preview": str(layout.preview(t).relative_to(layout.root))} for t in frames},

@@ -86,3 +86,29 @@ def test_video_has_every_frame(finished_stages):
     stream = json.loads(probe.stdout)["streams"][0]
     assert int(stream["nb_read_frames"]) == 5
     assert (stream["width"], stream["height"]) == (10, 12)
+
+
+def test_a_failing_ffmpeg_leaves_the_job_done_and_says_why(finished_stages, tmp_path, monkeypatch):
+    """The video is optional: an ffmpeg without libx264 (or any that fails) must not
+    fail a job whose frames are filtered; the report says what ffmpeg said."""
+    layout, spec = finished_stages
+    layout.animation_mp4.parent.mkdir(parents=True, exist_ok=True)
+    layout.animation_mp4.write_bytes(b"an earlier run's video")
+    tools = tmp_path / "tools"
+    tools.mkdir()
+    (tools / "ffmpeg").write_text("#!/bin/sh\necho 'Unknown encoder libx264' >&2\nexit 1\n")
+    (tools / "ffmpeg").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tools}:/usr/bin:/bin")
+    report = finalize(layout, spec)
+    assert report["outputs"]["animation"] is None
+    assert report["outputs"]["no_animation"] == "ffmpeg failed (status 1): Unknown encoder libx264"
+    assert not layout.animation_mp4.exists(), "a video of frames since redone is not left beside the report"
+    assert layout.report.exists() and layout.contact_sheet.exists()
+
+
+def test_without_ffmpeg_the_report_says_so(finished_stages, monkeypatch, tmp_path):
+    layout, spec = finished_stages
+    monkeypatch.setenv("PATH", str(tmp_path / "nothing"))
+    report = finalize(layout, spec)
+    assert report["outputs"]["animation"] is None
+    assert report["outputs"]["no_animation"] == "the worker that finished the job has no ffmpeg"
