@@ -29,9 +29,20 @@ class FilterSpec(BaseModel):
 
 
 class ComponentSpec(BaseModel):
+    """One of a user's components: {"name": ..., "expression": ...}, or the pair
+    [name, expression] that DESIGN.md's "(name, expression)" reads as."""
     model_config = ConfigDict(extra="forbid")
     name: str = Field(pattern=r"^[a-z][a-z0-9_]*$")
     expression: str = Field(min_length=2)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_pair(cls, data):
+        if isinstance(data, (list, tuple)):
+            if len(data) != 2:
+                raise ValueError(f"a component is [name, expression] or {{name, expression}}; got {len(data)} items")
+            return {"name": data[0], "expression": data[1]}
+        return data
 
 
 class JobSpec(BaseModel):

@@ -71,6 +71,15 @@ def test_spec_errors_name_the_field():
     assert not fields["spec.frames"].startswith("Value error")
 
 
+def test_components_are_pairs_or_objects():
+    pairs = parse_spec({"components": [["glass", "ET+D.*L"], {"name": "rest", "expression": "E.*L"}]})
+    assert [(c.name, c.expression) for c in pairs.components] == [("glass", "ET+D.*L"), ("rest", "E.*L")]
+    with pytest.raises(SpecInvalid) as caught:
+        parse_spec({"components": [["glass", "ET+D.*L", "extra"]]})
+    field, message = caught.value.errors[0]
+    assert field == "spec.components.0" and "[name, expression]" in message and "3 items" in message
+
+
 def test_json_job_needs_a_builtin_scene(client):
     auth = {"Authorization": "Bearer tok-a"}
     response = client.post("/api/v1/jobs", headers=auth, json={"frames": "0:2"})
