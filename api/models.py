@@ -34,7 +34,9 @@ class JobLinks(BaseModel):
 
 class JobCreated(BaseModel):
     id: str
-    status: JobState
+    status: JobState = Field(description="the job's state (DESIGN.md's name for it here)")
+    state: JobState = Field(description="the same, under the name GET /jobs/{id} gives it, so a client that "
+                                        "creates and then polls reads one field")
     links: JobLinks
 
 

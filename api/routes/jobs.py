@@ -148,7 +148,7 @@ async def create(request: Request, owner: str = Depends(current_owner)) -> JobCr
     except BaseException:
         await run_in_threadpool(delete_job, job)  # a job nobody will run must not linger
         raise
-    return JobCreated(id=job.id, status="queued", links=links(job.id))
+    return JobCreated(id=job.id, status="queued", state="queued", links=links(job.id))
 
 
 def job_status(job: Job) -> JobStatus:

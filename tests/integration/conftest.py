@@ -266,7 +266,9 @@ class Farm:
     def submit(self, **overrides) -> str:
         response = self.client.post("/jobs", json={**TINY_JOB, **overrides})
         assert response.status_code == 201, response.text
-        return response.json()["id"]
+        created = response.json()
+        assert created["status"] == created["state"] == "queued", created
+        return created["id"]
 
     def status(self, job_id: str) -> dict:
         response = self.client.get(f"/jobs/{job_id}")
