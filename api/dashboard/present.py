@@ -12,9 +12,11 @@ CELL_GLYPHS = {"pending": "·", "queued": "○", "running": "◐", "done": "✓"
 
 
 def duration(seconds: float | None) -> str:
-    """12.3 s, 4 min 05 s, 2 h 07 min; an em dash for unknown."""
+    """12.3 s, 4 min 05 s, 2 h 07 min; an em dash for unknown. A negative span reads
+    0.0 s: it is two hosts' clocks apart (a worker's start against the API's now)."""
     if seconds is None or not math.isfinite(seconds):
         return "—"
+    seconds = max(seconds, 0.0)
     if seconds < 10:
         return f"{seconds:.1f} s"
     if seconds < 60:

@@ -10,7 +10,7 @@ from api.dashboard.workers import SEEN_WINDOW_S, merge, tasks_from_reply
 
 @pytest.mark.parametrize("seconds, text", [
     (None, "—"), (float("nan"), "—"), (0.04, "0.0 s"), (3.25, "3.2 s"), (42.4, "42 s"),
-    (245, "4 min 05 s"), (7620, "2 h 07 min"),
+    (245, "4 min 05 s"), (7620, "2 h 07 min"), (-2.4, "0.0 s"),
 ])
 def test_duration_reads_like_a_person_says_it(seconds, text):
     assert present.duration(seconds) == text
