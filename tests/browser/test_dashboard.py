@@ -178,10 +178,15 @@ def test_cancel_and_retry_buttons(wide_page, dashboard_farm, artifacts):
     page.wait_for_selector("[data-field=state]:text('cancelled')")
     assert page.locator("[data-action=cancel]").is_disabled()
     assert page.locator("[data-action=retry]").is_enabled()
-    page.click("[data-action=retry]")
+    # a double click sends one POST: a second one's 409 would show as an error
+    retries = []
+    page.on("request", lambda request: retries.append(request.url) if request.url.endswith("/retry") else None)
+    page.dblclick("[data-action=retry]")
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
     assert page.locator("[data-field=state]").inner_text() == "done"
     assert page.locator("[data-action=retry]").is_disabled()
+    assert len(retries) == 1, retries
+    assert page.locator(".action-error").is_hidden(), page.locator(".action-error").inner_text()
 
 
 def test_a_cancelled_jobs_page_follows_a_retry_made_elsewhere(wide_page, dashboard_farm):
@@ -231,6 +236,51 @@ def test_a_frames_noisy_preview_shows_once_it_is_rendered(wide_page, dashboard_f
     layout.flow(0).rmdir()
     page.click("[data-action=retry]")
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+
+
+def test_the_panels_come_though_fetching_them_failed_until_the_job_was_done(wide_page, dashboard_farm):
+    """A panels fragment answered with a 503 (Redis away a moment) is fetched again: at
+    the job's last change no later event would bring another key."""
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    refusing, refused = [True], []
+
+    def unavailable_while_refusing(route):
+        if refusing[0]:
+            refused.append(route.request.url)
+            route.fulfill(status=503, body="the farm's Redis does not answer")
+        else:
+            route.continue_()
+
+    page.route("**/dashboard/jobs/*/panels", unavailable_while_refusing)
+    submit_new_job(page, "builtin:diffuse-box", spp=1, size=(16, 12), frames="0:2")
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+    assert refused, "the job's changes asked for its panels"
+    assert page.locator("img.contact").count() == 0
+    refusing[0] = False
+    page.wait_for_selector("img.contact", timeout=15_000)
+    page.unroute("**/dashboard/jobs/*/panels")
+
+
+def test_a_job_page_whose_event_stream_was_refused_follows_the_job_again(wide_page, dashboard_farm):
+    """An answer other than 200 closes an EventSource for good (a reconnect refused
+    while the API restarts): the page asks the job itself and opens the stream anew."""
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    refused = []
+
+    def refuse_the_first(route):
+        if not refused:
+            refused.append(route.request.url)
+            route.fulfill(status=503, body="the farm's Redis does not answer")
+        else:
+            route.continue_()
+
+    page.route("**/api/v1/jobs/*/events", refuse_the_first)
+    submit_new_job(page, "builtin:diffuse-box", spp=1, size=(16, 12), frames="0:2")
+    page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
+    assert refused and page.locator("[data-field=state]").inner_text() == "done"
+    page.unroute("**/api/v1/jobs/*/events")
 
 
 def test_a_failed_frame_shows_its_error_and_log_then_retry_finishes_it(wide_page, dashboard_farm, artifacts):

@@ -217,8 +217,11 @@
     function field(name) { return page.querySelector('[data-field="' + name + '"]'); }
 
     // The ETA counts down between the events that bring a new one: a stage that runs
-    // long sends none.
+    // long sends none. eta_at is the server's clock; this is how far ours is ahead of
+    // it (the page's own render time, so the network's delay is in it too).
     var etaFrom = Date.now();
+    var clockAhead = Date.now() - parseFloat(page.dataset.serverNow) * 1000;
+    if (!isFinite(clockAhead)) clockAhead = 0;
     function showEta() {
       var eta = status.eta_s;
       field("eta").textContent = terminal(status.state) || eta === null || eta === undefined ? "—"
@@ -243,28 +246,36 @@
       bar.parentElement.setAttribute("aria-valuenow", s.done);
       field("progress").textContent = s.done + " / " + s.total + " stages";
       // From when the server computed it (a cached status is older than its arrival),
-      // never from the future of a clock ahead of ours.
-      etaFrom = s.eta_at ? Math.min(s.eta_at * 1000, Date.now()) : Date.now();
+      // on our clock, and never from the future.
+      etaFrom = s.eta_at ? Math.min(s.eta_at * 1000 + clockAhead, Date.now()) : Date.now();
       showEta();
       field("started").innerHTML = timeElement(s.started);
       field("finished").innerHTML = timeElement(s.finished);
-      page.querySelector('[data-action="cancel"]').disabled = ACTIVE.indexOf(s.state) < 0;
-      page.querySelector('[data-action="retry"]').disabled = RETRYABLE.indexOf(s.state) < 0;
+      page.querySelector('[data-action="cancel"]').disabled = acting || ACTIVE.indexOf(s.state) < 0;
+      page.querySelector('[data-action="retry"]').disabled = acting || RETRYABLE.indexOf(s.state) < 0;
       if (selected) showDetail(selected, false);
     }
 
     function refreshPanels() {
       if (panelsBusy) { panelsStale = true; return; }
       panelsBusy = true;
+      var failed = false;
       fetch(page.dataset.panels, { credentials: "same-origin", cache: "no-store" })
-        .then(function (response) { return signedOut(response) || !response.ok ? null : response.text(); })
+        .then(function (response) {
+          if (signedOut(response)) return null;
+          // a 503 while Redis is away: this change's panels would otherwise never come,
+          // since the next event may bring the same key
+          if (!response.ok) { failed = true; return null; }
+          return response.text();
+        })
         .then(function (html) {
           if (html !== null) { panels.innerHTML = html; localizeTimes(panels); scaleCrisp(panels); }
         })
-        .catch(function () { panelsStale = true; })
+        .catch(function () { failed = true; })
         .finally(function () {
           panelsBusy = false;
           if (panelsStale) { panelsStale = false; setTimeout(refreshPanels, 500); }
+          else if (failed) setTimeout(refreshPanels, 3000);
         });
     }
 
@@ -290,7 +301,24 @@
         // the server reuses the workers' answers for 2 s: ask once more after that
         if (workers) setTimeout(function () { refreshFragment(workers); }, 2500);
       });
-      // On a dropped connection EventSource reconnects by itself.
+      // On a dropped connection EventSource reconnects by itself; an answer other than
+      // 200 to a reconnect (401 once signed out, 404 once deleted, 503) closes it for
+      // good, and the page would sit on its last state. Ask the job itself then (which
+      // signs a signed-out page out), and follow it again a little later.
+      var stream = source;
+      stream.addEventListener("error", function () {
+        if (stream.readyState !== EventSource.CLOSED || source !== stream) return;
+        source = null;
+        fetch(status.links.self, { credentials: "same-origin", cache: "no-store" })
+          .then(function (response) {
+            if (signedOut(response)) return null;
+            if (response.status === 404) { window.location.href = "/"; return null; }
+            return response.ok ? response.json() : null;
+          })
+          .then(function (next) { if (next) apply(next); })
+          .catch(function () {})
+          .finally(function () { setTimeout(follow, 5000); });
+      });
     }
 
     function showDetail(task, scroll) {
@@ -335,7 +363,14 @@
         .catch(function (error) { out.textContent = "Could not fetch the log: " + error; });
     }
 
+    // Cancel and retry are disabled while one is in flight: a double click sent a
+    // second POST, whose 409 ("cannot retry a queued job") showed as an error although
+    // the first had worked.
+    var acting = false;
     function act(name) {
+      if (acting) return;
+      acting = true;
+      render(status);
       actionError.hidden = true;
       fetch(page.dataset[name], { method: "POST", credentials: "same-origin" })
         .then(function (response) {
@@ -345,7 +380,8 @@
           }
           return response.json().then(function (next) { apply(next); follow(); });
         })
-        .catch(function (error) { actionError.textContent = "The farm did not answer: " + error; actionError.hidden = false; });
+        .catch(function (error) { actionError.textContent = "The farm did not answer: " + error; actionError.hidden = false; })
+        .finally(function () { acting = false; render(status); });
     }
 
     page.addEventListener("click", function (event) {
