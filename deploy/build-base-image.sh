@@ -49,6 +49,7 @@ fi
 
 if ! docker image inspect "$OS_IMAGE" >/dev/null 2>&1; then
   command -v debootstrap >/dev/null || { log "debootstrap is missing (make setup installs it)"; exit 1; }
+  [ "$(id -u)" = 0 ] || { log "debootstrap makes a root file system and needs root: run this (or compose.sh) as root or with sudo"; exit 1; }
   root=$(mktemp -d /var/tmp/pathfarm-rootfs.XXXXXX)
   trap 'rm -rf "$root"' EXIT
   log "debootstrap bookworm into $root"
