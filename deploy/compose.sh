@@ -50,14 +50,31 @@ prune_superseded() {
   if $builds; then docker image prune -f --filter label=pathfarm.image=app >/dev/null 2>&1 || true; fi
 }
 
-if docker compose version >/dev/null 2>&1; then
+if docker compose version >/dev/null 2>&1; then compose=(docker compose); else compose=(docker-compose); fi
+
+# `down` takes the profiles' services (flower) with the rest: without their profile
+# compose leaves them running, and with them the network and the store volume, so
+# `down -v` failed. Not where the user chose profiles (--profile, COMPOSE_PROFILES).
+if [ "$subcommand" = down ] && [ -z "${COMPOSE_PROFILES:-}" ]; then
+  chosen=false
+  for arg in "${args_in[@]:0:$at}"; do [ "$arg" = --profile ] && chosen=true; done
+  if ! $chosen; then
+    every_profile=()
+    for profile in $("${compose[@]}" "${args_in[@]:0:$at}" config --profiles 2>/dev/null); do
+      every_profile+=(--profile "$profile")
+    done
+    args_in=("${args_in[@]:0:$at}" "${every_profile[@]}" "${args_in[@]:$at}")
+    at=$((at + ${#every_profile[@]}))
+  fi
+fi
+
+if [ "${compose[0]}" = docker ]; then
   status=0
-  docker compose "$@" || status=$?
+  docker compose "${args_in[@]}" || status=$?
   prune_superseded
   exit $status
 fi
 
-compose=(docker-compose)
 args=()
 wait_healthy=false
 for ((i = 0; i < ${#args_in[@]}; i++)); do

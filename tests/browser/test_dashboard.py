@@ -238,26 +238,35 @@ def test_a_frames_noisy_preview_shows_once_it_is_rendered(wide_page, dashboard_f
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
 
 
-def test_the_panels_come_though_fetching_them_failed_until_the_job_was_done(wide_page, dashboard_farm):
-    """A panels fragment answered with a 503 (Redis away a moment) is fetched again: at
-    the job's last change no later event would bring another key."""
-    page = wide_page
-    sign_in(page, TOKENS["alice"])
-    refusing, refused = [True], []
+def refuse_with_503(page, pattern: str, refusing) -> list[str]:
+    """Answer the page's requests to `pattern` with a 503 (the farm's Redis away a
+    moment) while `refusing(refused so far)` holds, and let them through after;
+    returns the URLs refused."""
+    refused: list[str] = []
 
-    def unavailable_while_refusing(route):
-        if refusing[0]:
+    def answer(route):
+        if refusing(refused):
             refused.append(route.request.url)
             route.fulfill(status=503, body="the farm's Redis does not answer")
         else:
             route.continue_()
 
-    page.route("**/dashboard/jobs/*/panels", unavailable_while_refusing)
+    page.route(pattern, answer)
+    return refused
+
+
+def test_the_panels_come_though_fetching_them_failed_until_the_job_was_done(wide_page, dashboard_farm):
+    """A panels fragment answered with a 503 is fetched again: at the job's last change
+    no later event would bring another key."""
+    page = wide_page
+    sign_in(page, TOKENS["alice"])
+    done = [False]
+    refused = refuse_with_503(page, "**/dashboard/jobs/*/panels", lambda _: not done[0])
     submit_new_job(page, "builtin:diffuse-box", spp=1, size=(16, 12), frames="0:2")
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
     assert refused, "the job's changes asked for its panels"
     assert page.locator("img.contact").count() == 0
-    refusing[0] = False
+    done[0] = True
     page.wait_for_selector("img.contact", timeout=15_000)
     page.unroute("**/dashboard/jobs/*/panels")
 
@@ -267,16 +276,7 @@ def test_a_job_page_whose_event_stream_was_refused_follows_the_job_again(wide_pa
     while the API restarts): the page asks the job itself and opens the stream anew."""
     page = wide_page
     sign_in(page, TOKENS["alice"])
-    refused = []
-
-    def refuse_the_first(route):
-        if not refused:
-            refused.append(route.request.url)
-            route.fulfill(status=503, body="the farm's Redis does not answer")
-        else:
-            route.continue_()
-
-    page.route("**/api/v1/jobs/*/events", refuse_the_first)
+    refused = refuse_with_503(page, "**/api/v1/jobs/*/events", lambda so_far: not so_far)
     submit_new_job(page, "builtin:diffuse-box", spp=1, size=(16, 12), frames="0:2")
     page.wait_for_function(ALL_CELLS_DONE, timeout=JOB_TIMEOUT_MS)
     assert refused and page.locator("[data-field=state]").inner_text() == "done"

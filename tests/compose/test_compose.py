@@ -189,8 +189,7 @@ def test_flower_comes_up_behind_its_profile(farm):
             return False
 
     wait_until(flower_answers, 90, interval=0.5, what="flower's web UI")
-    farm.compose("--profile", "flower", "rm", "-s", "-f", "flower", timeout=120)
-    assert farm.containers("flower") == []
+    # Left running: a plain `down` takes it too (test_down_removes_containers_volumes_and_network).
 
 
 def test_job_completes_when_a_worker_is_killed_mid_job(farm):
@@ -240,6 +239,7 @@ def test_job_completes_when_redis_restarts_mid_job(farm):
 
 def test_down_removes_containers_volumes_and_network(farm):
     assert farm.containers(all_states=True)
+    assert farm.containers("flower"), "flower, started behind its profile, is still up"
     farm.save_logs()
     farm.compose("down", "-v", "--remove-orphans", timeout=300)
     assert farm.containers(all_states=True) == []
