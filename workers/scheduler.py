@@ -16,6 +16,7 @@ from services.pipeline.jobs import Job, clear_cancelled, iter_jobs, mark_cancell
 from services.pipeline.state import (TERMINAL_JOB_STATES, TaskRecord, job_state, load_record, now, rebuild_records,
                                      remaining_inputs)
 from services.pipeline.status import summarize
+from services.store.atomic import remove_leftover_temporaries
 from workers.broker import message_id, messages_present
 from workers.celery_app import TASK_NAMES, app, broker_priority, queue_for, redis_url
 from workers.ledger import Ledger, connect
@@ -81,6 +82,9 @@ def retry(job: Job) -> None:
         record = load_record(job.layout, key)
         if record is not None and record.state == "failed":
             job.layout.task_record(key.filename).unlink(missing_ok=True)
+    # Nothing of a failed or cancelled job runs (a cancel SIGKILLs its stages, which
+    # leaves their temporaries behind).
+    remove_leftover_temporaries(job.layout.written_folders)
     clear_cancelled(job)
     submit(job, keep_failures=False)
 

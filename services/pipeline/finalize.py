@@ -22,7 +22,7 @@ import numpy as np
 from services.pipeline.graph import StageGraph
 from services.pipeline.spec import JobSpec
 from services.pipeline.state import errors, rebuild_records, stage_timings
-from services.store.atomic import atomic_path, write_bytes_atomic
+from services.store.atomic import atomic_path, remove_leftover_temporaries, write_bytes_atomic
 from services.store.exr import read_exr
 from services.store.layout import JobLayout
 
@@ -113,6 +113,11 @@ def modelled_components(layout: JobLayout, frames: range) -> dict:
 
 
 def finalize(layout: JobLayout, spec: JobSpec) -> dict:
+    # Every stage is done: a temporary still there is a killed attempt's (a lost
+    # worker, a cancel before a retry), which nothing else would ever remove.
+    removed = remove_leftover_temporaries(layout.written_folders)
+    if removed:
+        log.info("removed %d temporaries of stages killed mid-write", removed)
     graph = StageGraph.for_spec(spec)
     frames = spec.frame_range
     previews = [(t, layout.preview(t)) for t in frames]

@@ -2,10 +2,16 @@
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
+
+
+# What atomic_path names its temporaries: "." + the final name + "." + mkstemp's eight
+# random characters + the final suffix (".0003.exr.k2v9_x1a.exr").
+_TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}(\.[^.]+)?$")
 
 
 @contextmanager
@@ -27,3 +33,17 @@ def atomic_path(final: Path) -> Iterator[Path]:
 def write_bytes_atomic(final: Path, data: bytes) -> None:
     with atomic_path(final) as tmp:
         tmp.write_bytes(data)
+
+
+def remove_leftover_temporaries(folders: Iterable[Path]) -> int:
+    """Remove the temporaries that writers killed mid-write left in `folders` (a
+    SIGKILL, which is how a stage is cancelled, runs no cleanup: a 720p render's is
+    143 MB); returns how many. Only where no writer of theirs can still be running:
+    before a job is retried or finalized."""
+    removed = 0
+    for folder in folders:
+        for path in Path(folder).glob(".*"):
+            if _TEMPORARY.match(path.name) and path.is_file():
+                path.unlink(missing_ok=True)
+                removed += 1
+    return removed

@@ -75,6 +75,12 @@ class JobLayout:
         return [self.spec, self.state_dir, self.scene_dir, self.report, self.logs_dir, self.render(0).parent,
                 self.flow(0).parent, self.filtered(0).parent, self.preview(0).parent]
 
+    @property
+    def written_folders(self) -> list[Path]:
+        """Every folder whose files the stages write (atomically, `store/atomic.py`)."""
+        return [self.root, self.state_dir, self.render(0).parent, self.flow(0).parent, self.filtered(0).parent,
+                self.preview(0).parent]
+
     def log(self, stage: str, t: int | None = None) -> Path:
         name = stage if t is None else f"{stage}-{t:04d}"
         return self.logs_dir / f"{name}.log"

@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import os
 import signal
+import tempfile
 import time
 from collections import Counter
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -128,9 +130,14 @@ def test_cancel_mid_job_stops_queued_and_running_work(farm, alice):
     assert farm.status(job_id)["state"] == "cancelled"
     assert alice.post(f"/jobs/{job_id}/cancel").status_code == 409
     assert len(farm.workers.alive()) == 2, "killing a running stage must not take its worker down"
-    # retry resumes a cancelled job with what it already has
+    # retry resumes a cancelled job with what it already has, less what the killed
+    # stages left half-written (planted here too: whether the kill caught one mid-write
+    # is chance)
+    planted = Path(tempfile.mkstemp(prefix=".0007.exr.", suffix=".exr", dir=layout.render(0).parent)[1])
     assert alice.post(f"/jobs/{job_id}/retry").status_code == 202
+    assert not planted.exists()
     farm.wait(job_id, "done", timeout=180)
+    assert not [p.name for folder in layout.written_folders for p in folder.glob(".*")], "temporaries left"
     after = farm.records(job_id)
     assert finished_before and all(after[n]["finished"] == finished for n, finished in finished_before.items())
     _every_output_finite(farm, job_id, range(8))

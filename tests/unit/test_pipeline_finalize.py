@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
+import tempfile
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -112,3 +114,17 @@ def test_without_ffmpeg_the_report_says_so(finished_stages, monkeypatch, tmp_pat
     report = finalize(layout, spec)
     assert report["outputs"]["animation"] is None
     assert report["outputs"]["no_animation"] == "the worker that finished the job has no ffmpeg"
+
+
+def test_finalize_removes_what_killed_writers_left(finished_stages):
+    """A stage SIGKILLed mid-write (a cancel, a lost worker) leaves atomic_path's
+    temporary, the size of the output; once every stage is done none is anyone's."""
+    layout, spec = finished_stages
+    left = [Path(tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)[1])
+            for path in (layout.render(3), layout.filtered(4), layout.task_record("flow-0002"))]
+    users = [layout.render(0).parent / ".keep", layout.preview(0).parent / "notes.0003.exr"]
+    for path in users:
+        path.write_text("the user's")
+    finalize(layout, spec)
+    assert [p for p in left if p.exists()] == []
+    assert all(p.exists() for p in users)
