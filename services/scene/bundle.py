@@ -78,7 +78,9 @@ class SceneSource:
 @dataclass
 class SceneDocument:
     """The flattened, checked scene: `root` is a `<scene>` element safe to hand to
-    Mitsuba; `files` are the bundle files it references (resolved, inside the bundle)."""
+    Mitsuba; `files` are the bundle files it references, each once, by the name the
+    scene uses (inside the bundle; a link there is its name, not its target's, so
+    that a copy made from `files` resolves as the original did)."""
 
     root: ET.Element
     xml_path: Path
@@ -297,7 +299,7 @@ class _Checker:
     def __init__(self, bundle_root: Path):
         self.bundle_root = Path(os.path.realpath(bundle_root))
         self.origins: dict[int, str] = {}
-        self.files: list[Path] = []
+        self.files: dict[Path, None] = {}  # an ordered set: a texture used twice is one file
         self._plugin_manager = None
         self.loads = 0
         self.elements = 0
@@ -312,7 +314,8 @@ class _Checker:
         return self.origins.get(id(element), "scene")
 
     def resolve(self, value: str, base_dir: Path, element: ET.Element, attribute: str) -> Path:
-        """The checked real path a reference names, or a SceneError saying why not."""
+        """The checked real path a reference names (recorded in `files` by its name in
+        the bundle), or a SceneError saying why not."""
         where = f"{self.where(element)}, <{element.tag}> {attribute}={value!r}"
         if not value or "\x00" in value:
             raise SceneError(f"{where}: empty or invalid file name")
@@ -332,6 +335,7 @@ class _Checker:
                 raise SceneError(f"{where}: a symbolic link leads outside the bundle")
             if not real.is_file():
                 raise SceneError(f"{where}: not a regular file")
+            self.files[Path(os.path.normpath(candidate))] = None
             return real
         raise SceneError(f"{where}: file not found in the bundle")
 
@@ -406,11 +410,9 @@ class _Checker:
             if "filename" in element.attrib:
                 real = self.resolve(element.attrib["filename"], base_dir, element, "filename")
                 element.set("filename", str(real))
-                self.files.append(real)
             if element.tag == "string" and self._names_file(element):
                 real = self.resolve(element.get("value", ""), base_dir, element, f"{element.get('name')!r} value")
                 element.set("value", str(real))
-                self.files.append(real)
 
     @staticmethod
     def _names_file(element: ET.Element) -> bool:
@@ -423,7 +425,6 @@ class _Checker:
                 if child.tag != "include":
                     continue
                 path = self.resolve(child.get("filename", ""), base_dir, child, "filename")
-                self.files.append(path)
                 included = self.load(path, depth + 1, defaults)
                 other = included.get("version")
                 if version and other and other.split(".")[0] != version.split(".")[0]:
@@ -453,7 +454,7 @@ def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDo
         raise SceneError(f"scene file {xml_path} does not exist")
     root = checker.load(real_xml, depth=0, defaults={})
     return SceneDocument(root=root, xml_path=real_xml, bundle_root=checker.bundle_root,
-                         files=checker.files, _origins=checker.origins)
+                         files=list(checker.files), _origins=checker.origins)
 
 
 def resolve_scene(scene: str | os.PathLike, *, unpack_dir: Path | None = None) -> SceneSource:

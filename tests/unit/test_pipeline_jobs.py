@@ -193,3 +193,25 @@ def test_an_orthographic_camera_is_refused_for_an_animation_and_taken_for_one_fr
         create_job(JobSpec(frames="0:2", spp=1, resolution=(8, 8)), scene, root=tmp_path / "animated")
     assert not (tmp_path / "animated").exists()
     assert create_job(JobSpec(**TINY), scene, root=tmp_path / "still").spec.frames == "0:1"
+
+
+def test_a_file_used_twice_and_one_used_through_a_link_go_with_the_job_by_their_names(tmp_path):
+    """A mesh used by two shapes is one file of the bundle (`pathfarm submit` zipped it
+    twice, and the zip was refused: 'appears twice'), and a link inside the bundle
+    goes by its own name (the copy held its target's, so the copy's scene named a file
+    it did not have)."""
+    scene = tmp_path / "scene"
+    shutil.copytree(DATA, scene)
+    (scene / "meshes" / "current.obj").symlink_to("block.obj")
+    text = (scene / "scene.xml").read_text()
+    again = ('<shape type="obj" id="block_again"><string name="filename" value="meshes/block.obj"/></shape>'
+             '<shape type="obj" id="block_linked"><string name="filename" value="meshes/current.obj"/></shape>')
+    (scene / "scene.xml").write_text(text.replace("</scene>", again + "</scene>"))
+    from services.scene.bundle import check_references
+
+    names = [p.relative_to(scene.resolve()).as_posix() for p in check_references(scene / "scene.xml").files]
+    assert sorted(names) == ["meshes/block.obj", "meshes/current.obj", "parts/materials.xml"]
+    job = create_job(JobSpec(**TINY), scene / "scene.xml", root=tmp_path / "job")
+    copied = job.layout.scene_dir / "meshes" / "current.obj"
+    assert copied.is_file() and not copied.is_symlink()
+    assert copied.read_bytes() == (DATA / "meshes" / "block.obj").read_bytes()

@@ -222,7 +222,7 @@ def test_symlink_leaving_the_bundle_is_rejected_but_one_inside_is_fine(tmp_path)
     with pytest.raises(SceneError, match="symbolic link leads outside the bundle"):
         check_references(write_scene(bundle, obj_shape("linked_dir/outside.obj")))
     document = check_references(write_scene(bundle, obj_shape("alias.obj")))
-    assert document.files == [(bundle / "inside.obj").resolve()]
+    assert document.files == [bundle.resolve() / "alias.obj"]  # by the name the scene uses
 
 
 def test_every_kind_of_file_reference_is_checked(tmp_path):
