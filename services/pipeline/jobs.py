@@ -142,11 +142,20 @@ def _complete_spec(spec: JobSpec, source, scene_label: str | None) -> JobSpec:
     """Load the scene once to check what only Mitsuba can tell: that it loads, that
     the animation's targets exist and can move, and the film and depth it would
     render with against the limits. Returns the spec the job runs with."""
+    from services.scene.bundle import SceneError
     from services.scene.loader import load_scene
 
     limits = get_settings().limits
     with _scene_check_lock:
-        loaded = load_scene(source)
+        try:
+            # at the size it will render: a crop window may not fit a smaller film
+            loaded = load_scene(source, resolution=spec.resolution)
+        except SceneError as error:
+            if spec.resolution is None:
+                raise
+            load_scene(source)  # a scene that does not load at all says so as itself
+            width, height = spec.resolution
+            raise JobError("spec.resolution", f"the scene does not load at {width}x{height}: {error}") from None
     data = spec.model_dump()
     data["scene"] = scene_label
     animation = spec.animation or loaded.default_animation

@@ -215,3 +215,19 @@ def test_a_file_used_twice_and_one_used_through_a_link_go_with_the_job_by_their_
     copied = job.layout.scene_dir / "meshes" / "current.obj"
     assert copied.is_file() and not copied.is_symlink()
     assert copied.read_bytes() == (DATA / "meshes" / "block.obj").read_bytes()
+
+
+def test_a_resolution_the_scenes_crop_window_does_not_fit_is_refused_naming_it(tmp_path):
+    """Checked at the size it renders at: the job was made, and then every render failed."""
+    scene = tmp_path / "scene"
+    shutil.copytree(DATA, scene)
+    text = (scene / "scene.xml").read_text().replace(
+        '<rfilter type="gaussian"/>', '<integer name="crop_offset_x" value="32"/><integer name="crop_width" value="32"/>'
+                                      '<rfilter type="gaussian"/>')
+    (scene / "scene.xml").write_text(text)
+    create_job(JobSpec(frames="0:1", spp=1), scene / "scene.xml", root=tmp_path / "at-its-own-size")
+    with pytest.raises(JobError) as error:
+        create_job(JobSpec(frames="0:1", spp=1, resolution=(32, 24)), scene / "scene.xml", root=tmp_path / "smaller")
+    assert error.value.field == "spec.resolution" and "does not load at 32x24" in str(error.value)
+    assert "crop" in str(error.value)
+    assert not (tmp_path / "smaller").exists()
