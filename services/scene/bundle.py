@@ -32,6 +32,14 @@ MAX_INCLUDE_DEPTH = 16
 # work, not only the nesting, or 17 files of a few bytes take hours to flatten.
 MAX_INCLUDE_LOADS = 256
 MAX_SCENE_ELEMENTS = 1_000_000
+# Elements within elements, includes inlined: Mitsuba's scenes nest a dozen deep at
+# most, and the loader copies and indents the tree recursively (1200 nested twosided
+# BSDFs raised RecursionError, a 500).
+MAX_ELEMENT_DEPTH = 64
+# The XML parsed in all, an include counted each time it is included: a 1 MB file
+# included 255 times held 255 MB of text in the API's memory, and a 200 MB one that
+# compresses to kilobytes would have held 51 GB, inside the upload limit.
+MAX_SCENE_XML_BYTES = 64 * 1024 * 1024
 
 # Tags of Mitsuba 3's scene format; a plugin tag's `type` must name a plugin of that kind.
 PLUGIN_TAGS = {
@@ -262,6 +270,9 @@ def _parse_with_lines(path: Path, label: str, origins: dict[int, str]) -> ET.Ele
     roots: list[ET.Element] = []
 
     def start(tag, attributes):
+        if len(stack) >= MAX_ELEMENT_DEPTH:
+            raise SceneError(f"{label} line {parser.CurrentLineNumber}: elements nest deeper than "
+                             f"{MAX_ELEMENT_DEPTH}")
         element = ET.Element(tag, attributes)
         origins[id(element)] = f"{label} line {parser.CurrentLineNumber}"
         (stack[-1].append(element) if stack else roots.append(element))
@@ -303,6 +314,7 @@ class _Checker:
         self._plugin_manager = None
         self.loads = 0
         self.elements = 0
+        self.xml_bytes = 0
 
     def label(self, path: Path) -> str:
         try:
@@ -386,6 +398,10 @@ class _Checker:
         self.loads += 1
         if self.loads > MAX_INCLUDE_LOADS:
             raise SceneError(f"{self.label(path)}: the scene includes files more than {MAX_INCLUDE_LOADS} times in all")
+        self.xml_bytes += path.stat().st_size
+        if self.xml_bytes > MAX_SCENE_XML_BYTES:
+            raise SceneError(f"{self.label(path)}: the scene's XML with its includes (each time it is included) is "
+                             f"more than {MAX_SCENE_XML_BYTES:,} bytes")
         root = _parse_with_lines(path, self.label(path), self.origins)
         self.elements += sum(1 for _ in root.iter())
         if self.elements > MAX_SCENE_ELEMENTS:
@@ -435,6 +451,17 @@ class _Checker:
                     parent.insert(index + offset, grandchild)
 
 
+def _depth(root: ET.Element) -> int:
+    """How deep elements nest below and including `root` (iteratively: the tree may be
+    deeper than Python's recursion allows)."""
+    deepest, pending = 0, [(root, 1)]
+    while pending:
+        element, depth = pending.pop()
+        deepest = max(deepest, depth)
+        pending.extend((child, depth + 1) for child in element)
+    return deepest
+
+
 def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDocument:
     """Parse the scene at `xml_path`, follow its includes, and check that every file it
     names is a regular file inside `bundle_root` (default: the XML's folder).
@@ -453,6 +480,9 @@ def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDo
     if not real_xml.is_file():
         raise SceneError(f"scene file {xml_path} does not exist")
     root = checker.load(real_xml, depth=0, defaults={})
+    if _depth(root) > MAX_ELEMENT_DEPTH:
+        raise SceneError(f"{checker.label(real_xml)}: with its includes inlined, elements nest deeper than "
+                         f"{MAX_ELEMENT_DEPTH}")
     return SceneDocument(root=root, xml_path=real_xml, bundle_root=checker.bundle_root,
                          files=list(checker.files), _origins=checker.origins)
 

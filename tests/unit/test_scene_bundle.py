@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import services.scene.bundle as bundle_module
 from services.scene.bundle import SceneError, check_references, extract_zip, resolve_scene
 from services.scene.loader import load_scene
 
@@ -270,6 +271,30 @@ def test_includes_that_fan_out_are_bounded(tmp_path):
     (bundle / "parts" / "level9.xml").write_text('<scene version="3.0.0"/>')
     with pytest.raises(SceneError, match="includes files more than 256 times"):
         check_references(write_scene(bundle, '<include filename="parts/level0.xml"/>'))
+
+
+def _nested_twosided(levels: int, inner: str = "") -> str:
+    return '<bsdf type="twosided">' * levels + inner + "</bsdf>" * levels
+
+
+def test_elements_nested_past_the_limit_are_refused_not_a_recursion_error(tmp_path):
+    with pytest.raises(SceneError, match="scene.xml line 6: elements nest deeper than 64"):
+        check_references(write_scene(tmp_path / "one", _nested_twosided(1200)))
+    # the limit holds with the includes inlined, each file under it
+    bundle = tmp_path / "two"
+    write_scene(bundle, _nested_twosided(40), name="inner.xml")
+    with pytest.raises(SceneError, match="with its includes inlined, elements nest deeper than 64"):
+        check_references(write_scene(bundle, _nested_twosided(40, '<include filename="inner.xml"/>')))
+
+
+def test_the_xml_parsed_in_all_is_bounded_counting_each_inclusion(tmp_path, monkeypatch):
+    monkeypatch.setattr(bundle_module, "MAX_SCENE_XML_BYTES", 20_000)
+    bundle = tmp_path / "bundle"
+    big = write_scene(bundle, f'<string name="note" value="{"a" * 4000}"/>', name="big.xml")
+    assert 4000 < big.stat().st_size < 5000
+    check_references(write_scene(bundle, '<include filename="big.xml"/>' * 3))
+    with pytest.raises(SceneError, match="big.xml: the scene's XML with its includes .* is more than"):
+        check_references(write_scene(bundle, '<include filename="big.xml"/>' * 5))
 
 
 def test_malformed_xml_names_line_and_column(tmp_path):
