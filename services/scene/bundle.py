@@ -357,6 +357,10 @@ class _Checker:
                              f"files are found relative to the scene file and its bundle")
         if element.tag not in KNOWN_TAGS:
             raise SceneError(f"{self.where(element)}: unknown element <{element.tag}>")
+        if element.tag == "medium":
+            raise SceneError(f"{self.where(element)}: <medium> (a participating medium) is not supported: pathfarm's "
+                             f"path tracer follows light between surfaces only and would render the scene without "
+                             f"it; remove the medium (and the shapes' interior/exterior references to it)")
         kind = PLUGIN_TAGS.get(element.tag)
         if kind is None or "type" not in element.attrib:
             return

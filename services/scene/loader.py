@@ -29,6 +29,11 @@ from services.scene.bundle import PLUGIN_TAGS, SceneDocument, SceneError, SceneS
 
 # Mitsuba's `path` integrator defaults, which a scene without these settings gets.
 PATH_DEFAULTS = {"max_depth": -1, "rr_depth": 5, "hide_emitters": False}
+# The names scenes of Mitsuba 0.6's format give them (Mitsuba upgrades them on load).
+OLD_NAMES = {"max_depth": "maxDepth", "rr_depth": "rrDepth", "hide_emitters": "hideEmitters"}
+# Integrators whose image is the path tracer's, which pathfarm's replaces: the same
+# light transport (media aside, which the bundle check refuses).
+PATH_TRACERS = {"path", "volpath", "volpathmis", "prb", "prb_basic", "prbvolpath", "ptracer"}
 SENSOR_TARGET = "sensor"
 # Every scene renders with the independent sampler: the variance of a pixel's mean is
 # its samples' variance over their count only for independent samples, and Mitsuba
@@ -233,8 +238,9 @@ def _plugin_element(description: dict, name: str | None = None) -> ET.Element:
 
 
 def _parameter(element: ET.Element, name: str):
+    names = (name, OLD_NAMES.get(name))
     for child in element:
-        if child.get("name") == name and child.tag in ("integer", "boolean", "float"):
+        if child.get("name") in names and child.tag in ("integer", "boolean", "float"):
             return child
     return None
 
@@ -266,6 +272,21 @@ def _read_integrator_settings_xml(document: SceneDocument) -> dict:
     return settings
 
 
+def _check_replaceable(document: SceneDocument) -> None:
+    """The scene's integrator (the innermost of wrappers like aov) renders what the
+    path tracer that replaces it does; SceneError otherwise: `direct` rendered full
+    global illumination at depth 64."""
+    innermost = document.root.find("integrator")
+    while innermost is not None and innermost.find("integrator") is not None:
+        innermost = innermost.find("integrator")
+    kind = innermost.get("type") if innermost is not None else None
+    if kind is not None and kind not in PATH_TRACERS:
+        hint = " (for direct light alone: path with max_depth 2)" if kind == "direct" else ""
+        raise SceneError(f"{document.origin(innermost)}: <integrator type={kind!r}> is not what pathfarm renders: "
+                         f"it renders with its own path tracer, which reads the scene's max_depth, rr_depth and "
+                         f"hide_emitters; use one of {', '.join(sorted(PATH_TRACERS))}{hint}")
+
+
 def _set_int(element: ET.Element, name: str, value: int) -> None:
     for child in list(element):
         if child.get("name") == name:
@@ -292,6 +313,7 @@ def _rewrite_document(document: SceneDocument, resolution, integrator) -> tuple[
         _set_int(film, "width", resolution[0])
         _set_int(film, "height", resolution[1])
     settings = _read_integrator_settings_xml(document)
+    _check_replaceable(document)  # every render uses pathfarm's path tracer instead
     if integrator is not None:
         for old in root.findall("integrator"):
             root.remove(old)

@@ -81,6 +81,31 @@ def test_integrator_settings_defaults_and_wrappers(tmp_path):
         load_scene(write_scene(tmp_path / "bad", bad))
 
 
+def test_integrators_other_than_path_tracers_are_refused_and_old_names_read(tmp_path):
+    """pathfarm renders every scene with its own path tracer: a scene's `direct` is no
+    setting of it (it rendered full global illumination at depth 64)."""
+    with pytest.raises(SceneError, match=r"scene.xml line 2: <integrator type='direct'> is not what pathfarm renders"
+                                         r".*max_depth 2"):
+        load_scene(write_scene(tmp_path / "direct", '<integrator type="direct"/>'))
+    wrapped = '<integrator type="aov"><string name="aovs" value="dd.y:depth"/><integrator type="depth"/></integrator>'
+    with pytest.raises(SceneError, match="'depth'"):
+        load_scene(write_scene(tmp_path / "depth", wrapped))
+    volpath = '<integrator type="volpath"><integer name="max_depth" value="3"/></integrator>'
+    assert load_scene(write_scene(tmp_path / "volpath", volpath)).integrator_settings["max_depth"] == 3
+    # Mitsuba 0.6's names, which Mitsuba itself upgrades on load
+    old = '<integrator type="path"><integer name="maxDepth" value="2"/><boolean name="hideEmitters" value="true"/></integrator>'
+    path = write_scene(tmp_path / "old", old)
+    path.write_text(path.read_text().replace('version="3.0.0"', 'version="0.6.0"'))
+    settings = load_scene(path).integrator_settings
+    assert settings["max_depth"] == 2 and settings["hide_emitters"] is True
+
+
+def test_a_participating_medium_is_refused_by_name(tmp_path):
+    medium = '<medium type="homogeneous" id="smoke"><rgb name="albedo" value="0.8"/></medium>'
+    with pytest.raises(SceneError, match=r"scene.xml line \d+: <medium> \(a participating medium\) is not supported"):
+        load_scene(write_scene(tmp_path / "smoke", medium))
+
+
 def test_bad_resolution_is_refused():
     with pytest.raises(SceneError, match="resolution must be two positive integers"):
         load_scene("builtin:diffuse-box", resolution=(0, 10))
