@@ -223,6 +223,10 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, w: float) -> np.ndarray:
 
 
 def _interpolate_rotation(r0: Rotate | None, r1: Rotate | None, w: float) -> np.ndarray:
+    # Zero degrees about any axis is no rotation: such a key is one without (its axis
+    # made the spin to the next key go the long way, -45° where +135° was meant).
+    r0 = None if r0 is not None and r0.angle == 0 else r0
+    r1 = None if r1 is not None and r1.angle == 0 else r1
     if r0 is None and r1 is None:
         return np.eye(3)
     # A key without a rotation is zero degrees about its neighbour's axis.

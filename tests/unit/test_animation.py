@@ -129,6 +129,14 @@ def test_rotation_about_one_axis_interpolates_the_angle_beyond_180():
     np.testing.assert_allclose(track_pose(track, 1).rotation @ [1, 0, 0], [0, 0, -1], atol=1e-12)  # right-handed
 
 
+def test_a_zero_degree_key_about_another_axis_is_no_rotation():
+    """0° about x then 270° about y turns as 0° about y would: +135° at the middle, not
+    the slerp's short way round (−45°)."""
+    for first in ({"frame": 0}, {"frame": 0, "rotate": {"axis": [1, 0, 0], "angle": 0}}):
+        track = spec({"target": "ball", "keys": [first, {"frame": 10, "rotate": {"axis": [0, 1, 0], "angle": 270}}]}).tracks[0]
+        np.testing.assert_allclose(track_pose(track, 5).rotation, axis_angle_matrix([0, 1, 0], 135), atol=1e-12)
+
+
 def test_rotation_between_different_axes_is_slerped():
     track = spec({"target": "ball", "keys": [
         {"frame": 0, "rotate": {"axis": [1, 0, 0], "angle": 90}},
