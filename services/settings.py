@@ -21,6 +21,9 @@ class Limits(BaseSettings):
     spp: int = Field(65536, gt=0)
     frames: int = Field(10000, gt=0)
     max_depth: int = Field(64, gt=0)
+    image_pixels: int = Field(
+        16384 * 8192, gt=0, description="largest image a scene may reference (texture, environment map), in "
+        "pixels: Mitsuba decodes each in full, into floats, in the process that checks the job (the API's)")
 
 
 class Settings(BaseSettings):

@@ -41,6 +41,44 @@ MAX_ELEMENT_DEPTH = 64
 # compresses to kilobytes would have held 51 GB, inside the upload limit.
 MAX_SCENE_XML_BYTES = 64 * 1024 * 1024
 
+# Images a scene may reference, whose size is read from their headers before Mitsuba
+# decodes them (a 40000x40000 PNG of zeros is 1.6 MB, and 25 GB once Mitsuba has it in floats).
+_PILLOW_IMAGES = {".png", ".jpg", ".jpeg", ".bmp", ".tga", ".ppm", ".pgm", ".pbm"}
+_RGBE_IMAGES = {".hdr", ".rgbe"}
+
+
+def image_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) of an image file from its header alone; None where the suffix
+    is no image format read here. Raises ValueError or OSError for a broken header."""
+    suffix = path.suffix.lower()
+    if suffix in _PILLOW_IMAGES:
+        from PIL import Image
+
+        try:
+            with Image.open(path) as image:  # lazy: the header only
+                return image.size
+        except Image.DecompressionBombError as error:  # Pillow's own bound, at twice its warning
+            raise ValueError(str(error)) from None
+    if suffix == ".exr":
+        import OpenEXR
+
+        with OpenEXR.File(str(path), header_only=True) as exr:
+            low, high = exr.header()["dataWindow"]
+        return int(high[0] - low[0] + 1), int(high[1] - low[1] + 1)
+    if suffix in _RGBE_IMAGES or suffix == ".pfm":
+        with open(path, "rb") as handle:
+            head = handle.read(4096).split(b"\n")
+        if suffix == ".pfm":  # "PF" or "Pf", then "width height"
+            width, height = head[1].split()[:2]
+            return int(width), int(height)
+        for line in head[1:]:  # Radiance: header lines, a blank one, then "-Y height +X width"
+            fields = line.split()
+            if len(fields) == 4 and fields[0] in (b"-Y", b"+Y") and fields[2] in (b"+X", b"-X"):
+                return int(fields[3]), int(fields[1])
+        raise ValueError("no resolution line in its header")
+    return None
+
+
 # Tags of Mitsuba 3's scene format; a plugin tag's `type` must name a plugin of that kind.
 PLUGIN_TAGS = {
     "shape": "Shape", "bsdf": "BSDF", "emitter": "Emitter", "sensor": "Sensor",
@@ -347,9 +385,21 @@ class _Checker:
                 raise SceneError(f"{where}: a symbolic link leads outside the bundle")
             if not real.is_file():
                 raise SceneError(f"{where}: not a regular file")
+            self._check_image(real, where)
             self.files[Path(os.path.normpath(candidate))] = None
             return real
         raise SceneError(f"{where}: file not found in the bundle")
+
+    @staticmethod
+    def _check_image(path: Path, where: str) -> None:
+        try:
+            size = image_size(path)
+        except (ValueError, OSError, IndexError, KeyError) as error:
+            raise SceneError(f"{where}: not a readable {path.suffix} image: {error}") from None
+        limit = get_settings().limits.image_pixels
+        if size is not None and size[0] * size[1] > limit:
+            raise SceneError(f"{where}: the image is {size[0]}x{size[1]}, {size[0] * size[1]:,} pixels, over the limit "
+                             f"of {limit:,} (PATHFARM_LIMIT_IMAGE_PIXELS): Mitsuba decodes every image in full")
 
     def check_plugin(self, element: ET.Element) -> None:
         if element.tag == "path":

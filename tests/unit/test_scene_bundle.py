@@ -297,6 +297,48 @@ def test_the_xml_parsed_in_all_is_bounded_counting_each_inclusion(tmp_path, monk
         check_references(write_scene(bundle, '<include filename="big.xml"/>' * 5))
 
 
+@pytest.mark.parametrize("suffix", [".png", ".jpg", ".exr", ".hdr", ".pfm"])
+def test_image_sizes_are_read_from_their_headers(tmp_path, suffix):
+    import cv2
+
+    path = tmp_path / f"image{suffix}"
+    pixels = np.zeros((7, 13, 3), np.float32 if suffix in (".exr", ".hdr", ".pfm") else np.uint8)
+    if suffix == ".exr":
+        from services.store.exr import write_exr
+
+        write_exr(path, {"color": pixels})
+    else:
+        assert cv2.imwrite(str(path), pixels)
+    assert bundle_module.image_size(path) == (13, 7)
+    assert bundle_module.image_size(tmp_path / "mesh.obj") is None
+
+
+def test_an_image_over_the_pixel_limit_is_refused_before_mitsuba_decodes_it(tmp_path, monkeypatch):
+    """A PNG of zeros compresses a thousandfold: a 40000x40000 one is 1.6 MB to upload
+    and 25 GB once Mitsuba holds it in floats."""
+    import cv2
+
+    from services.settings import get_settings
+
+    monkeypatch.setenv("PATHFARM_LIMIT_IMAGE_PIXELS", str(100 * 100))
+    get_settings.cache_clear()
+    try:
+        bundle = tmp_path / "bundle"
+        (bundle / "textures").mkdir(parents=True)
+        cv2.imwrite(str(bundle / "textures" / "small.png"), np.zeros((100, 100, 3), np.uint8))
+        cv2.imwrite(str(bundle / "textures" / "big.png"), np.zeros((100, 101, 3), np.uint8))
+        (bundle / "textures" / "broken.png").write_bytes(b"\x89PNG not really")
+        texture = ('<bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
+                   '<string name="filename" value="textures/{}"/></texture></bsdf>')
+        check_references(write_scene(bundle, texture.format("small.png")))
+        with pytest.raises(SceneError, match=r"'textures/big.png'.*101x100, 10,100 pixels, over the limit of 10,000"):
+            check_references(write_scene(bundle, texture.format("big.png")))
+        with pytest.raises(SceneError, match=r"'textures/broken.png'.*not a readable .png image"):
+            check_references(write_scene(bundle, texture.format("broken.png")))
+    finally:
+        get_settings.cache_clear()
+
+
 def test_malformed_xml_names_line_and_column(tmp_path):
     path = tmp_path / "scene.xml"
     path.write_text('<scene version="3.0.0">\n  <shape type="sphere">\n    <float name="radius" value="1">\n  </shape>\n</scene>\n')
