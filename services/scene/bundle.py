@@ -144,7 +144,7 @@ class SceneDocument:
 
 
 # What Python's zipfile decompresses; others (Deflate64, which Windows' Explorer writes
-# for large files, PPMd, ...) raise NotImplementedError only once an entry is read.
+# for large files, PPMd, ...) fail only once an entry is read.
 _READABLE_COMPRESSION = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflate",
                          zipfile.ZIP_BZIP2: "bzip2", zipfile.ZIP_LZMA: "lzma"}
 _ENCRYPTED_FLAG = 0x1  # bit 0 of the general-purpose flags (APPNOTE 4.4.4)
