@@ -430,20 +430,19 @@ class _Checker:
         if found != kind:
             raise SceneError(f"{self.where(element)}: {plugin!r} is a {found} plugin, not a {element.tag}")
 
-    def substitute(self, root: ET.Element, defaults: dict[str, str]) -> None:
-        for element in root.iter():
-            for attribute, value in element.attrib.items():
-                if "$" not in value:
-                    continue
+    def substitute(self, element: ET.Element, defaults: dict[str, str]) -> None:
+        for attribute, value in element.attrib.items():
+            if "$" not in value:
+                continue
 
-                def replace(match, element=element, attribute=attribute):
-                    name = match.group(1)
-                    if name not in defaults:
-                        raise SceneError(f"{self.where(element)}: {attribute}={element.attrib[attribute]!r} uses ${name}, "
-                                         f"which no <default name={name!r}> defines")
-                    return defaults[name]
+            def replace(match, attribute=attribute):
+                name = match.group(1)
+                if name not in defaults:
+                    raise SceneError(f"{self.where(element)}: {attribute}={element.attrib[attribute]!r} uses ${name}, "
+                                     f"which no <default name={name!r}> defines")
+                return defaults[name]
 
-                element.set(attribute, SUBSTITUTION.sub(replace, value))
+            element.set(attribute, SUBSTITUTION.sub(replace, value))
 
     def load(self, path: Path, depth: int, defaults: dict[str, str]) -> ET.Element:
         """Parse `path`, inline its includes and check every reference, recursively."""
@@ -466,43 +465,45 @@ class _Checker:
                 raise SceneError(f"{self.where(element)}: <default> needs name and value")
             defaults.setdefault(name, value)
             root.remove(element)
-        self.substitute(root, defaults)
         base_dir = Path(os.path.realpath(path)).parent
-        self._check_tree(root, base_dir)
-        self._inline_includes(root, base_dir, depth, defaults, version=root.get("version"))
-        return root
-
-    def _check_tree(self, root: ET.Element, base_dir: Path) -> None:
-        for element in root.iter():
+        parents = {child: parent for parent in root.iter() for child in parent}
+        # This file's own elements in document order, as Mitsuba reads them: a
+        # <default> that an include defines serves what comes after the include. The
+        # elements an include brings are its own load's, substituted and checked there.
+        for element in list(root.iter()):
+            self.substitute(element, defaults)
             self.check_plugin(element)
             if element.tag == "include":
-                continue  # resolved when it is inlined
-            if "filename" in element.attrib:
-                real = self.resolve(element.attrib["filename"], base_dir, element, "filename")
-                element.set("filename", str(real))
-            if element.tag == "string" and self._names_file(element):
-                real = self.resolve(element.get("value", ""), base_dir, element, f"{element.get('name')!r} value")
-                element.set("value", str(real))
+                self._inline(element, parents[element], base_dir, depth, defaults, root.get("version"))
+            else:
+                self._check_references(element, base_dir)
+        return root
+
+    def _check_references(self, element: ET.Element, base_dir: Path) -> None:
+        if "filename" in element.attrib:
+            real = self.resolve(element.attrib["filename"], base_dir, element, "filename")
+            element.set("filename", str(real))
+        if element.tag == "string" and self._names_file(element):
+            real = self.resolve(element.get("value", ""), base_dir, element, f"{element.get('name')!r} value")
+            element.set("value", str(real))
 
     @staticmethod
     def _names_file(element: ET.Element) -> bool:
         name, value = element.get("name", ""), element.get("value", "")
         return "filename" in name or "/" in value or "\\" in value or bool(FILE_SUFFIX.search(value))
 
-    def _inline_includes(self, root: ET.Element, base_dir: Path, depth: int, defaults: dict[str, str], version) -> None:
-        for parent in list(root.iter()):
-            for index, child in reversed(list(enumerate(parent))):
-                if child.tag != "include":
-                    continue
-                path = self.resolve(child.get("filename", ""), base_dir, child, "filename")
-                included = self.load(path, depth + 1, defaults)
-                other = included.get("version")
-                if version and other and other.split(".")[0] != version.split(".")[0]:
-                    raise SceneError(f"{self.where(child)}: included {self.label(path)} has scene version {other}, "
-                                     f"the including file {version}; convert it to the same version")
-                parent.remove(child)
-                for offset, grandchild in enumerate(list(included)):
-                    parent.insert(index + offset, grandchild)
+    def _inline(self, include: ET.Element, parent: ET.Element, base_dir: Path, depth: int, defaults: dict[str, str],
+                version: str | None) -> None:
+        path = self.resolve(include.get("filename", ""), base_dir, include, "filename")
+        included = self.load(path, depth + 1, defaults)
+        other = included.get("version")
+        if version and other and other.split(".")[0] != version.split(".")[0]:
+            raise SceneError(f"{self.where(include)}: included {self.label(path)} has scene version {other}, "
+                             f"the including file {version}; convert it to the same version")
+        index = list(parent).index(include)
+        parent.remove(include)
+        for offset, child in enumerate(list(included)):
+            parent.insert(index + offset, child)
 
 
 def _depth(root: ET.Element) -> int:

@@ -260,6 +260,19 @@ def test_includes_are_followed_and_checked(tmp_path):
         check_references(write_scene(bundle, '<include filename="loop.xml"/>'))
 
 
+def test_a_default_an_include_defines_serves_what_follows_the_include(tmp_path):
+    """As Mitsuba reads it, in document order: settings.xml's $res sizes the film of the
+    file that includes it; before the include it is not defined yet."""
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    (bundle / "settings.xml").write_text('<scene version="3.0.0"><default name="res" value="64"/></scene>')
+    film = '<film type="hdrfilm"><integer name="width" value="$res"/></film>'
+    document = check_references(write_scene(bundle, f'<include filename="settings.xml"/>{film}'))
+    assert document.root.find("film/integer").get("value") == "64"
+    with pytest.raises(SceneError, match=r"value='\$res' uses \$res, which no <default name='res'> defines"):
+        check_references(write_scene(bundle, f'{film}<include filename="settings.xml"/>'))
+
+
 def test_includes_that_fan_out_are_bounded(tmp_path):
     """Each level including the next three times: 3^9 loads from ten tiny files,
     refused at the 257th load instead of flattened."""
