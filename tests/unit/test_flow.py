@@ -2,8 +2,10 @@
 HDR handling, tiny images, and the flow/TTTT.exr layout."""
 from __future__ import annotations
 
-import multiprocessing
+import subprocess
+import sys
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,25 +117,45 @@ def test_pairs_flowed_from_two_threads_match_pairs_flowed_one_by_one():
             np.testing.assert_array_equal(getattr(first, field), getattr(second, field))
 
 
+# A parent that has flowed a pair forks a child that flows it again: as a prefork worker's
+# children are forked from a process that imported pathfarm. In an interpreter of its
+# own: forked from the suite's process, which holds the thread pools of every library
+# the suite ran before (Dr.Jit's, OIDN's, numba's), the child once hung for 60 s in a
+# full CI run, whatever pool's lock the fork had copied mid-step; 100 forks from a fresh
+# interpreter after a flow and a parallel numba kernel never did.
+_FORK_AFTER_A_PAIR = """
+import multiprocessing, sys
+import numpy as np
+from services.filter.variance import pooled_variance
+from services.flow import flow_between
+from services.quality.synthetic import MovingTexture
+
+texture = MovingTexture(48, 64)
+pair = (texture.frame(0), texture.frame(1))
+pooled_variance(pair[0], pair[0] * 0.01)  # numba's thread pool running too
+parent = flow_between(*pair)
+
+def child():
+    again = flow_between(*pair)
+    raise SystemExit(0 if np.array_equal(again.backward, parent.backward) else 3)
+
+process = multiprocessing.get_context("fork").Process(target=child)
+process.start()
+process.join(60)
+if process.is_alive():
+    process.kill()
+    process.join()
+    sys.exit("the forked child hung")
+sys.exit(process.exitcode)
+"""
+
+
 def test_a_process_forked_after_a_pair_can_still_flow_pairs():
     # The backward flow runs on a helper thread, which a forked child (a prefork
     # worker) does not inherit.
-    texture = MovingTexture(48, 64)
-    pair = (texture.frame(0), texture.frame(1))
-    parent = flow_between(*pair)
-
-    def child():
-        again = flow_between(*pair)
-        raise SystemExit(0 if np.array_equal(again.backward, parent.backward) else 3)
-
-    process = multiprocessing.get_context("fork").Process(target=child)
-    process.start()
-    process.join(60)
-    hung = process.is_alive()
-    if hung:
-        process.kill()
-        process.join()
-    assert not hung and process.exitcode == 0
+    result = subprocess.run([sys.executable, "-c", _FORK_AFTER_A_PAIR], cwd=Path(__file__).resolve().parents[2],
+                            capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr[-2000:]
 
 
 @pytest.mark.parametrize("height,width", [(1, 1), (2, 3), (3, 2), (9, 40)])
