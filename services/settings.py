@@ -22,8 +22,8 @@ class Limits(BaseSettings):
     frames: int = Field(10000, gt=0)
     max_depth: int = Field(64, gt=0)
     image_pixels: int = Field(
-        16384 * 8192, gt=0, description="largest image a scene may reference (texture, environment map), in "
-        "pixels: Mitsuba decodes each in full, into floats, in the process that checks the job (the API's)")
+        16384 * 8192, gt=0, description="pixels of all the images a scene references (textures, environment "
+        "maps) together: Mitsuba decodes each in full, into floats, in the process that checks the job (the API's)")
 
 
 class Settings(BaseSettings):

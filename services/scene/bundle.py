@@ -353,6 +353,7 @@ class _Checker:
         self.loads = 0
         self.elements = 0
         self.xml_bytes = 0
+        self.image_pixels = 0
 
     def label(self, path: Path) -> str:
         try:
@@ -385,21 +386,29 @@ class _Checker:
                 raise SceneError(f"{where}: a symbolic link leads outside the bundle")
             if not real.is_file():
                 raise SceneError(f"{where}: not a regular file")
-            self._check_image(real, where)
-            self.files[Path(os.path.normpath(candidate))] = None
+            named = Path(os.path.normpath(candidate))
+            if named not in self.files:  # a texture used twice is decoded once
+                self._count_image(real, where)
+            self.files[named] = None
             return real
         raise SceneError(f"{where}: file not found in the bundle")
 
-    @staticmethod
-    def _check_image(path: Path, where: str) -> None:
+    def _count_image(self, path: Path, where: str) -> None:
+        """Add an image's pixels (from its header) to the scene's, which must stay
+        within PATHFARM_LIMIT_IMAGE_PIXELS: all of them, since Mitsuba decodes each in
+        full and ten thousand small PNGs of zeros are as large as one huge one."""
         try:
             size = image_size(path)
         except (ValueError, OSError, IndexError, KeyError) as error:
             raise SceneError(f"{where}: not a readable {path.suffix} image: {error}") from None
+        if size is None:
+            return
+        self.image_pixels += size[0] * size[1]
         limit = get_settings().limits.image_pixels
-        if size is not None and size[0] * size[1] > limit:
-            raise SceneError(f"{where}: the image is {size[0]}x{size[1]}, {size[0] * size[1]:,} pixels, over the limit "
-                             f"of {limit:,} (PATHFARM_LIMIT_IMAGE_PIXELS): Mitsuba decodes every image in full")
+        if self.image_pixels > limit:
+            raise SceneError(f"{where}: the image is {size[0]}x{size[1]}, {size[0] * size[1]:,} pixels, which makes the "
+                             f"scene's images {self.image_pixels:,} pixels in all, over the limit of {limit:,} "
+                             f"(PATHFARM_LIMIT_IMAGE_PIXELS): Mitsuba decodes every image in full")
 
     def check_plugin(self, element: ET.Element) -> None:
         if element.tag == "path":

@@ -326,7 +326,7 @@ def test_image_sizes_are_read_from_their_headers(tmp_path, suffix):
     assert bundle_module.image_size(tmp_path / "mesh.obj") is None
 
 
-def test_an_image_over_the_pixel_limit_is_refused_before_mitsuba_decodes_it(tmp_path, monkeypatch):
+def test_images_over_the_pixel_limit_are_refused_before_mitsuba_decodes_them(tmp_path, monkeypatch):
     """A PNG of zeros compresses a thousandfold: a 40000x40000 one is 1.6 MB to upload
     and 25 GB once Mitsuba holds it in floats."""
     import cv2
@@ -344,8 +344,16 @@ def test_an_image_over_the_pixel_limit_is_refused_before_mitsuba_decodes_it(tmp_
         texture = ('<bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
                    '<string name="filename" value="textures/{}"/></texture></bsdf>')
         check_references(write_scene(bundle, texture.format("small.png")))
-        with pytest.raises(SceneError, match=r"'textures/big.png'.*101x100, 10,100 pixels, over the limit of 10,000"):
+        with pytest.raises(SceneError, match=r"'textures/big.png'.*101x100, 10,100 pixels, which makes the scene's "
+                                             r"images 10,100 pixels in all, over the limit of 10,000"):
             check_references(write_scene(bundle, texture.format("big.png")))
+        # all of them together, a file used twice once
+        cv2.imwrite(str(bundle / "textures" / "half.png"), np.zeros((50, 100, 3), np.uint8))
+        check_references(write_scene(bundle, texture.format("half.png") * 3))
+        (bundle / "textures" / "other.png").write_bytes((bundle / "textures" / "half.png").read_bytes())
+        with pytest.raises(SceneError, match=r"'textures/small.png'.*20,000 pixels in all"):
+            check_references(write_scene(bundle, texture.format("half.png") + texture.format("other.png")
+                                         + texture.format("small.png")))
         with pytest.raises(SceneError, match=r"'textures/broken.png'.*not a readable .png image"):
             check_references(write_scene(bundle, texture.format("broken.png")))
     finally:
