@@ -27,7 +27,7 @@ from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, filter
 from services.filter.variance import CENTRE_FIREFLY_SIGMAS, brightness_of, pooled_variance, without_fireflies
 from services.filter.window import Neighbour, PreparedFrame, WindowPacker, motion_to_neighbour
 from services.pipeline.spec import JobSpec
-from services.store.exr import read_exr, sanitize, write_exr
+from services.store.exr import is_variance_layer, read_exr, sanitize, write_exr
 from services.store.layout import JobLayout
 from services.store.png import write_png
 
@@ -38,19 +38,26 @@ log = logging.getLogger(__name__)
 # up to (2 · 10 + 1)² candidates in float32, and a block of 3e38 (finite, but near the
 # largest float32) summed to inf, which the file then held as black.
 VALUE_LIMIT = np.float32(1e30)
+# A variance is a square: a firefly of 1e16 at 4 spp has one of 2.5e31, which clamped
+# at VALUE_LIMIT made it look exact enough to keep (it came out 3.5e15, and one of 1e18
+# as it was). This still keeps the weighted sums of (2 · 10 + 1)² variances finite.
+VARIANCE_LIMIT = np.float32(1e35)
 
 
 def _sanitized(layers: dict[str, np.ndarray], counts: Counter) -> dict[str, np.ndarray]:
-    """NaN/Inf replaced by 0 in every layer (counted as `nonfinite`) and magnitudes
-    clamped to VALUE_LIMIT (`clamped`): one bad sample must not spread through the
-    filter's window."""
+    """NaN/Inf replaced in every layer (counted as `nonfinite`; `exr.sanitize`: a
+    value's ±Inf and a variance's NaN/Inf become the limit) and magnitudes clamped to
+    VALUE_LIMIT, variances to VARIANCE_LIMIT (`clamped`): one bad sample must not
+    spread through the filter's window, nor stay as it is for want of a variance."""
     clean = {}
     for name, array in layers.items():
-        array, replaced = sanitize(np.asarray(array, np.float32))
+        variance = is_variance_layer(name)
+        limit = VARIANCE_LIMIT if variance else VALUE_LIMIT
+        array, replaced = sanitize(np.asarray(array, np.float32), variance=variance, largest=float(limit))
         counts["nonfinite"] += replaced
-        if array.size and (array.max() > VALUE_LIMIT or array.min() < -VALUE_LIMIT):
-            counts["clamped"] += int(np.count_nonzero(np.abs(array) > VALUE_LIMIT))
-            array = np.clip(array, -VALUE_LIMIT, VALUE_LIMIT)
+        if array.size and (array.max() > limit or array.min() < -limit):
+            counts["clamped"] += int(np.count_nonzero(np.abs(array) > limit))
+            array = np.clip(array, -limit, limit)
         clean[name] = array
     return clean
 

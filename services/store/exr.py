@@ -52,12 +52,26 @@ def channel_letters(layer: str, channels: int) -> str:
     return letters
 
 
-def sanitize(array: np.ndarray) -> tuple[np.ndarray, int]:
-    """Replace NaN/Inf by 0 and say how many there were; an EXR never holds them."""
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def is_variance_layer(name: str) -> bool:
+    return name.endswith(".var")
+
+
+def sanitize(array: np.ndarray, variance: bool = False, largest: float = FLOAT32_MAX) -> tuple[np.ndarray, int]:
+    """NaN/Inf replaced, and how many there were; an EXR never holds them. In a value,
+    NaN is 0 and ±Inf ±`largest`: an overflowed sample is the brightest thing there,
+    clamped (DESIGN.md), where 0 would hide it as black. In a variance (`variance`),
+    NaN and ±Inf are `largest`: nothing is known of that pixel, where 0 would say it
+    is exact, and the filter would keep a firefly as it is."""
     bad = ~np.isfinite(array)
     count = int(bad.sum())
     if count:
-        array = np.where(bad, 0.0, array).astype(np.float32)
+        if variance:
+            array = np.where(bad, np.float32(largest), array).astype(np.float32)
+        else:
+            array = np.nan_to_num(array, nan=0.0, posinf=largest, neginf=-largest).astype(np.float32)
     return array, count
 
 
@@ -81,7 +95,7 @@ def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, s
         array = np.asarray(array, dtype=np.float32)
         if array.ndim == 2:
             array = array[:, :, None]
-        array, bad = sanitize(array)
+        array, bad = sanitize(array, variance=is_variance_layer(name))
         nonfinite += bad
         for i, letter in enumerate(channel_letters(name, array.shape[2])):
             channels[f"{name}.{letter}"] = np.ascontiguousarray(array[:, :, i])

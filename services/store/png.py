@@ -11,8 +11,9 @@ from services.store.atomic import atomic_path
 
 def to_srgb8(linear_rgb: np.ndarray, exposure: float = 1.0) -> np.ndarray:
     """Linear RGB -> 8-bit sRGB, clipped at 1 like Mitsuba's own PNG output, so a
-    preview matches what users see from the renderer; NaN/Inf become black."""
-    x = np.nan_to_num(np.asarray(linear_rgb, dtype=np.float32) * exposure, nan=0.0, posinf=0.0, neginf=0.0)
+    preview matches what users see from the renderer; +Inf is white (an overflowed
+    sample, the brightest thing there), NaN and -Inf black."""
+    x = np.nan_to_num(np.asarray(linear_rgb, dtype=np.float32) * exposure, nan=0.0, posinf=1.0, neginf=0.0)
     x = np.clip(x, 0.0, 1.0)
     srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
     return np.round(srgb * 255.0).astype(np.uint8)

@@ -157,6 +157,27 @@ def test_fireflies_stay_finite_and_are_not_spread(tmp_path):
         assert np.isfinite(layers["color"]).all()
 
 
+@pytest.mark.parametrize("value, variance", [(100.0, np.inf), (1e16, 2.5e31)])
+def test_a_firefly_whose_variance_overflowed_is_still_replaced(tmp_path, value, variance):
+    """A variance of inf (a second moment that overflowed float32, or a HALF file's) says
+    nothing is known of the pixel, not that it is exact (it was made 0, and the firefly
+    kept as it was); and a variance is a square, clamped far above the values' limit (at
+    1e30, a 1e16 firefly at 4 spp, variance 2.5e31, came out as 3.5e15; now 5.9e13)."""
+    frames = []
+    for t in range(3):
+        layers, attributes = contract_frame(11, 11, t=t)
+        attributes["spp"] = "4"
+        if t == 1:
+            layers["reflection"][5, 5] = value
+            layers["reflection.var"][5, 5] = variance
+            layers["color"] = np.sum([layers[c] for c in COMPONENTS], axis=0)
+        frames.append((layers, attributes))
+    _, results = run_job(tmp_path, frames, writer=write_raw_exr)
+    assert_sound(results, 11, 11)
+    # as a centre it keeps only its own weight of 1 among its accepting candidates'
+    assert np.all(results[1][0]["reflection"][5, 5] < 0.02 * value), results[1][0]["reflection"][5, 5]
+
+
 @pytest.mark.parametrize("features_mark_the_hits", [False, True])
 def test_a_scatter_of_samples_among_zeros_is_filtered_to_its_level(tmp_path, features_mark_the_hits):
     """The residual of a lamp seen through glass at 2 spp: each sample is 14.7 with

@@ -40,7 +40,19 @@ def test_non_finite_values_are_replaced_and_counted(tmp_path):
     assert write_exr(path, {"color": color}) == 2
     back, attributes = read_exr(path)
     assert np.isfinite(back["color"]).all() and back["color"][0, 0, 0] == 0
+    # an overflowed sample stays the brightest thing there, clamped, not black
+    assert back["color"][1, 1, 2] == np.finfo(np.float32).max
     assert attributes["nonfinite"] == "2"
+    # a variance that is not known is the largest, not 0 (which says "exact")
+    variance = np.zeros((2, 2, 3), np.float32)
+    variance[0, 1, 1], variance[1, 0, 0] = np.nan, np.inf
+    write_exr(path, {"color": np.ones((2, 2, 3), np.float32), "color.var": variance})
+    back, _ = read_exr(path)
+    assert back["color.var"][0, 1, 1] == back["color.var"][1, 0, 0] == np.finfo(np.float32).max
+    assert back["color.var"][0, 0, 0] == 0
+    from services.store.png import to_srgb8
+
+    assert to_srgb8(np.float32([[[np.inf, np.nan, -np.inf]]])).tolist() == [[[255, 0, 0]]]
 
 
 def test_channel_letters_follow_the_layer_name():
