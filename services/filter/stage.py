@@ -101,9 +101,14 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         if s not in frames:
             continue
         motion = motion_to_neighbour(component, centre.render, direction, flows[direction])
-        described.append(f"{s}:no motion" if motion is None else f"{s}:{motion.source}")
-        if motion is not None:
-            motions.append((frames[s], motion))
+        if motion is not None and not np.any(motion.valid > 0):
+            # no pixel of it may contribute: the frame is no neighbour, and the window
+            # widens as for a frame alone (r = 10, not 5 over frame t only)
+            described.append(f"{s}:no valid motion")
+        else:
+            described.append(f"{s}:no motion" if motion is None else f"{s}:{motion.source}")
+            if motion is not None:
+                motions.append((frames[s], motion))
     radius = params.radius_for(1 + len(motions))
     signals = [frame.render.filtered_signal(component) for frame, _ in motions]
     # Checked before any of the window is made: the warp of zeros is zero, and so is

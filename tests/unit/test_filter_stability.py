@@ -111,6 +111,25 @@ def test_single_frame_job_is_spatial_with_the_wide_window(tmp_path):
     assert not layout.flow(0).exists()
 
 
+def test_a_neighbour_whose_motion_is_invalid_everywhere_is_no_neighbour(tmp_path):
+    """The radius counts the frames that can contribute: with the render's motion of a
+    component known but valid nowhere (its path-space walk failed everywhere), the
+    component is filtered as a frame alone, at r = 10, not at r = 5 over frame t."""
+    frames = []
+    for t in range(3):
+        layers, attributes = contract_frame(12, 12, t=t)
+        for key in ("reflection.motion", "reflection.motion_prev"):
+            layers[key] = np.zeros((12, 12, 2), np.float32)
+            layers[f"{key}_valid"] = np.zeros((12, 12, 1), np.float32)
+        frames.append((layers, attributes))
+    _, results = run_job(tmp_path, frames)
+    assert_sound(results, 12, 12)
+    attributes = results[1][1]
+    assert attributes["filter.reflection.window"] == "1,0:no valid motion,2:no valid motion"
+    assert attributes["filter.reflection.radius"] == "10"
+    assert attributes["filter.residual.radius"] == "5"  # flowed, valid: a window of three frames
+
+
 def test_black_stays_exactly_black(tmp_path):
     frames = []
     for t in range(3):
