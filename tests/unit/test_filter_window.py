@@ -5,17 +5,23 @@ and packed by `nlmeans.pack_window`: the definition it replaces."""
 from __future__ import annotations
 
 import re
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from services.filter import NLMeansParams
 from services.filter.nlmeans import WindowFrame, feature_gradient_norm, joint_nlmeans, pack_window
-from services.filter.stage import filter_component
+from services.filter.stage import filter_component, filter_inputs, read_filter_inputs
 from services.filter.variance import centre_variance, pooled_variance, without_fireflies
 from services.filter.window import Motion, Neighbour, PreparedFrame, WindowPacker
 from services.flow.inputs import RenderFrame
+from services.flow.stage import flow_frames, flow_pair
 from services.flow.warp import warp_with_variance
+from services.pipeline.spec import JobSpec
+from services.quality.synthetic import SyntheticScene
+from services.store.exr import write_exr
+from services.store.layout import JobLayout
 
 SHAPE = (37, 45)
 NAMES = ["albedo", "normal", "depth", "visibility"]
@@ -259,3 +265,23 @@ def test_a_render_whose_spp_is_no_count_of_samples_is_refused_by_name(spp):
               "color": np.ones(SHAPE + (3,), np.float32)}
     with pytest.raises(ValueError, match=f"the attribute 'spp' is '{re.escape(spp)}', not a whole number"):
         RenderFrame.from_layers(layers, {"components": "light", "spp": spp})
+
+
+def test_flows_made_in_memory_filter_as_those_read_from_their_files(tmp_path):
+    """`flow_frames` returns the valid masks as (H, W); flow/TTTT.exr holds them as
+    (H, W, 1). The filter takes either (the in-memory ones raised a TypingError)."""
+    layout, scene = JobLayout(tmp_path), SyntheticScene(12, 10)
+    for t in range(3):
+        write_exr(layout.render(t), *scene.noisy(t, 4))
+    for t in range(2):
+        flow_pair(layout, t)
+    spec = JobSpec(frames="0:3", spp=4)
+    from_files = read_filter_inputs(layout, spec, 1)
+    renders = from_files.renders
+    in_memory = replace(from_files, flows={"prev": flow_frames(renders[0], renders[1])[0],
+                                           "next": flow_frames(renders[1], renders[2])[0]})
+    assert in_memory.flows["next"]["diffuse_direct.flow_fwd_valid"].ndim == 2
+    expected, _, _ = filter_inputs(from_files, spec)
+    got, _, _ = filter_inputs(in_memory, spec)
+    for name, layer in expected.items():
+        np.testing.assert_array_equal(got[name], layer, err_msg=name)
