@@ -79,9 +79,7 @@ class Neighbour:
 def _flow_motion(flow_layers: dict[str, np.ndarray] | None, component: str, key: str) -> Motion | None:
     if flow_layers is None or f"{component}.{key}" not in flow_layers:
         return None
-    valid = flow_layers[f"{component}.{key}_valid"]
-    # (H, W, 1) as read from flow/TTTT.exr, (H, W) as `flow_frames` returns it
-    return Motion(flow_layers[f"{component}.{key}"], valid[..., 0] if valid.ndim == 3 else valid, "flow")
+    return Motion(flow_layers[f"{component}.{key}"], flow_layers[f"{component}.{key}_valid"][..., 0], "flow")
 
 
 def _render_motion(centre: RenderFrame, component: str, direction: str) -> Motion | None:

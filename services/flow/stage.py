@@ -60,7 +60,8 @@ def render_start(component: str, frame_t: RenderFrame, frame_t1: RenderFrame
 
 def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams = FlowParams()
                 ) -> tuple[dict, dict[str, str], float]:
-    """The flow layers and attributes between two render frames, and the seconds it took."""
+    """The flow layers and attributes between two render frames, as flow/TTTT.exr holds
+    them, and the seconds it took."""
     if frame_t.shape != frame_t1.shape:
         raise ValueError(f"frames {frame_t.path} and {frame_t1.path} differ in size: {frame_t.shape} vs {frame_t1.shape}")
     if frame_t.components != frame_t1.components:
@@ -84,8 +85,10 @@ def flow_frames(frame_t: RenderFrame, frame_t1: RenderFrame, params: FlowParams 
         result = flow_between(image_t, image_t1, var_t, var_t1, component_params, initial)
         layers[f"{c}.flow_fwd"] = result.forward
         layers[f"{c}.flow_bwd"] = result.backward
-        layers[f"{c}.flow_fwd_valid"] = result.forward_valid
-        layers[f"{c}.flow_bwd_valid"] = result.backward_valid
+        # (H, W, 1), as flow/TTTT.exr holds a one-channel layer: the layers in memory
+        # and read from the file are the same arrays
+        layers[f"{c}.flow_fwd_valid"] = result.forward_valid[..., None]
+        layers[f"{c}.flow_bwd_valid"] = result.backward_valid[..., None]
         attributes[f"flow.{c}.source"] = "irradiance" if frame_t.is_diffuse(c) else "color"
         attributes[f"flow.{c}.start"] = "render motion" if initial is not None else "DIS"
         attributes[f"flow.{c}.smoothness"] = f"{component_params.smoothness:g}"

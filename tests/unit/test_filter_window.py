@@ -268,8 +268,8 @@ def test_a_render_whose_spp_is_no_count_of_samples_is_refused_by_name(spp):
 
 
 def test_flows_made_in_memory_filter_as_those_read_from_their_files(tmp_path):
-    """`flow_frames` returns the valid masks as (H, W); flow/TTTT.exr holds them as
-    (H, W, 1). The filter takes either (the in-memory ones raised a TypingError)."""
+    """`flow_frames` returns the layers flow/TTTT.exr holds, valid masks (H, W, 1)
+    included (in-memory (H, W) masks raised a TypingError in the filter)."""
     layout, scene = JobLayout(tmp_path), SyntheticScene(12, 10)
     for t in range(3):
         write_exr(layout.render(t), *scene.noisy(t, 4))
@@ -280,7 +280,7 @@ def test_flows_made_in_memory_filter_as_those_read_from_their_files(tmp_path):
     renders = from_files.renders
     in_memory = replace(from_files, flows={"prev": flow_frames(renders[0], renders[1])[0],
                                            "next": flow_frames(renders[1], renders[2])[0]})
-    assert in_memory.flows["next"]["diffuse_direct.flow_fwd_valid"].ndim == 2
+    assert in_memory.flows["next"]["diffuse_direct.flow_fwd_valid"].shape == (12, 10, 1)
     expected, _, _ = filter_inputs(from_files, spec)
     got, _, _ = filter_inputs(in_memory, spec)
     for name, layer in expected.items():
