@@ -55,6 +55,8 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
+from services.store.exr import FLOAT32_MAX
+
 POOL_SIGMA = 5.0  # px; 2.5 to 7 measured within 5% of each other at 16 spp
 POOL_RADIUS = 10  # 2σ
 # Weight exp(−(Δ log L)² / (2 h²)): h = 1 pools pixels within a factor ~e of each
@@ -87,7 +89,6 @@ GUIDE_FLOOR = 1e-3
 SCATTER_RADIUS = 3
 _TABLE_SIZE = 1024
 _TABLE_END = 16.0  # exp(−16) ≈ 1e-7: beyond that a tap weighs nothing
-_FLOAT32_MAX = np.float32(np.finfo(np.float32).max)
 
 
 def _range_table() -> np.ndarray:
@@ -207,7 +208,7 @@ def _pool_columns(rows, zero_rows, level, guide, spatial, table, guide_scale, re
             scale = np.float64(level[y, x]) ** 2 if relative_to_brightness else 1.0
             for c in range(channels):
                 pooled = numerator[c, x] / denominator[x] if denominator[x] > 0 else rows[c, y, x]
-                out[y, x, c] = min(np.float64(pooled) * scale, _FLOAT32_MAX)
+                out[y, x, c] = min(np.float64(pooled) * scale, FLOAT32_MAX)
     return out
 
 
@@ -249,7 +250,7 @@ def _scatter_level(luminance, median, floor, occupied, radius):
                         elif sample > second:
                             second = sample
             if count > 2:
-                out[y, x] = min(max((total - largest - second) / (count - 2), np.float64(median[y, x])), _FLOAT32_MAX)
+                out[y, x] = min(max((total - largest - second) / (count - 2), np.float64(median[y, x])), FLOAT32_MAX)
     return out
 
 
@@ -264,7 +265,7 @@ def _luminance(value):
             total = 0.0
             for c in range(channels):
                 total += max(np.float64(value[y, x, c]), 0.0)
-            out[y, x] = min(total / channels, _FLOAT32_MAX)
+            out[y, x] = min(total / channels, FLOAT32_MAX)
     return out
 
 
@@ -364,7 +365,7 @@ def pooled_variance(value: np.ndarray, variance: np.ndarray, sigma: float = POOL
     # by the guide alone. level² rather than exp(2 g), the same to 2e-6: a scalar exp
     # per pixel and pass took the pooling of five 1280x720 components from 0.20 to 0.24 s.
     rows, zero_rows = _pool_rows(variance, level, guide, penalty, spatial, _RANGE_TABLE, guide_scale,
-                                 _FLOAT32_MAX / np.float32(2 * radius + 2), not from_spread)
+                                 FLOAT32_MAX / np.float32(2 * radius + 2), not from_spread)
     return _pool_columns(rows, zero_rows, level, guide, spatial, _RANGE_TABLE, guide_scale, not from_spread)
 
 

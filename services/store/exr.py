@@ -52,7 +52,7 @@ def channel_letters(layer: str, channels: int) -> str:
     return letters
 
 
-FLOAT32_MAX = float(np.finfo(np.float32).max)
+FLOAT32_MAX = np.float32(np.finfo(np.float32).max)  # a float32, so numba kernels take it as one
 
 
 def is_variance_layer(name: str) -> bool:
