@@ -24,6 +24,12 @@ class Limits(BaseSettings):
     image_pixels: int = Field(
         16384 * 8192, gt=0, description="pixels of all the images a scene references (textures, environment "
         "maps) together: Mitsuba decodes each in full, into floats, in the process that checks the job (the API's)")
+    mesh_bytes: int = Field(
+        2 * 1024 ** 3, gt=0, description="bytes that the .serialized meshes a scene loads declare they decode to, "
+        "all together: their zlib streams let a few-KB file declare gigabytes, which Mitsuba allocates in the process "
+        "that checks the job (the API's) and in every worker. 2 GiB is some 75 million triangles with normals and uvs "
+        "(28 bytes each in single precision), the order of image_pixels' 1.6 GB of floats; PLY, OBJ and STL are "
+        "uncompressed, so upload_bytes bounds them")
 
 
 class Settings(BaseSettings):

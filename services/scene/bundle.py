@@ -16,12 +16,15 @@ import os
 import re
 import shutil
 import stat
+import struct
 import tempfile
 import xml.etree.ElementTree as ET
 import xml.parsers.expat
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
+from typing import BinaryIO
 
 from services.settings import get_settings
 
@@ -77,6 +80,102 @@ def image_size(path: Path) -> tuple[int, int] | None:
                 return int(fields[3]), int(fields[1])
         raise ValueError("no resolution line in its header")
     return None
+
+
+# Mitsuba's .serialized meshes (the `serialized` shape plugin's format, versions 3 and 4,
+# the ones Mitsuba 3 reads): a u16 format id and a u16 version before each mesh, then the
+# mesh as a zlib stream that opens with u32 flags, (version 4) a NUL-terminated name and
+# u64 vertex and triangle counts; at the end of the file a table of the meshes' offsets
+# (u64, version 3: u32) and a u32 mesh count. The stream compresses a thousandfold and
+# Mitsuba allocates for the counts before it reads any data, so a few-KB file can declare
+# gigabytes: the counts are read from the first bytes of the stream alone.
+_SERIALIZED_FORMAT_ID = 0x041C
+_SERIALIZED_VERSIONS = (3, 4)
+_MESH_HAS_NORMALS, _MESH_HAS_UVS, _MESH_HAS_COLOURS, _MESH_DOUBLE_PRECISION = 0x0001, 0x0002, 0x0008, 0x2000
+# Mitsuba takes a name of any length; one longer than this is no exporter's.
+_MAX_MESH_NAME_BYTES = 4096
+
+
+@dataclass(frozen=True)
+class SerializedMeshHeader:
+    """The counts and flags one mesh of a .serialized file declares."""
+
+    vertices: int
+    triangles: int
+    flags: int
+
+    @property
+    def decoded_bytes(self) -> int:
+        """What the mesh's stream inflates to by its header: per vertex a position and,
+        as the flags say, a normal, a uv and a colour (which Mitsuba inflates and drops),
+        in the file's precision, single unless it says double (Mitsuba converts to
+        single once read); three u32 indices per triangle."""
+        floats_per_vertex = (3 + 3 * bool(self.flags & _MESH_HAS_NORMALS) + 2 * bool(self.flags & _MESH_HAS_UVS)
+                             + 3 * bool(self.flags & _MESH_HAS_COLOURS))
+        float_bytes = 8 if self.flags & _MESH_DOUBLE_PRECISION else 4
+        return self.vertices * floats_per_vertex * float_bytes + self.triangles * 3 * 4
+
+
+def _inflate_head(handle: BinaryIO, size: int) -> bytes:
+    """At most `size` bytes of the zlib stream that starts at the handle's position,
+    inflating no more than that (fewer where the stream or the file ends first)."""
+    inflater = zlib.decompressobj()
+    head = b""
+    while len(head) < size and not inflater.eof:
+        compressed = inflater.unconsumed_tail or handle.read(1 << 16)
+        if not compressed:
+            break
+        head += inflater.decompress(compressed, size - len(head))
+    return head
+
+
+def serialized_mesh_header(path: Path, shape_index: int = 0) -> SerializedMeshHeader:
+    """The header of mesh `shape_index` of a .serialized file, found as Mitsuba finds it
+    (mesh 0 right after the file's header, any other through the table at the end).
+    Raises ValueError or OSError for a file Mitsuba could not read the mesh from."""
+    with open(path, "rb") as handle:
+        header = handle.read(4)
+        if len(header) < 4:
+            raise ValueError("the file ends inside its 4-byte header")
+        format_id, version = struct.unpack("<HH", header)
+        if format_id != _SERIALIZED_FORMAT_ID:
+            raise ValueError(f"it starts with {format_id:#06x}, not the format id {_SERIALIZED_FORMAT_ID:#06x}")
+        if version not in _SERIALIZED_VERSIONS:
+            raise ValueError(f"it is format version {version}; Mitsuba reads versions 3 and 4")
+        if shape_index:
+            file_size = handle.seek(0, os.SEEK_END)
+            offset_bytes = 8 if version == 4 else 4
+            if file_size < 4 + 4:
+                raise ValueError("the file ends before its mesh count")
+            handle.seek(file_size - 4)
+            (mesh_count,) = struct.unpack("<I", handle.read(4))
+            if shape_index >= mesh_count:
+                raise ValueError(f"shape_index {shape_index} is out of range: the file holds {mesh_count} meshes")
+            entry_at = file_size - 4 - offset_bytes * (mesh_count - shape_index)
+            if entry_at < 4:
+                raise ValueError(f"its table of {mesh_count} mesh offsets is longer than the file")
+            handle.seek(entry_at)
+            (mesh_at,) = struct.unpack("<Q" if version == 4 else "<I", handle.read(offset_bytes))
+            if mesh_at + 4 >= file_size:
+                raise ValueError(f"the mesh's offset {mesh_at} is past the end of the file")
+            handle.seek(mesh_at + 4)  # past the mesh's own format id and version, which Mitsuba skips unread
+        name_bytes = _MAX_MESH_NAME_BYTES + 1 if version == 4 else 0
+        try:
+            head = _inflate_head(handle, 4 + name_bytes + 16)
+        except zlib.error as error:
+            raise ValueError(f"the mesh's zlib stream is corrupt: {error}") from None
+    counts_at = 4
+    if version == 4:
+        name_end = head.find(b"\0", 4, 4 + name_bytes)
+        if name_end < 0:
+            raise ValueError(f"the mesh's name is longer than {_MAX_MESH_NAME_BYTES} bytes"
+                             if len(head) >= 4 + name_bytes else "the mesh's stream ends inside its name")
+        counts_at = name_end + 1
+    if len(head) < counts_at + 16:
+        raise ValueError("the mesh's stream ends before its vertex and triangle counts")
+    (flags,) = struct.unpack_from("<I", head)
+    vertices, triangles = struct.unpack_from("<QQ", head, counts_at)
+    return SerializedMeshHeader(vertices=vertices, triangles=triangles, flags=flags)
 
 
 # Tags of Mitsuba 3's scene format; a plugin tag's `type` must name a plugin of that kind.
@@ -354,6 +453,8 @@ class _Checker:
         self.elements = 0
         self.xml_bytes = 0
         self.image_pixels = 0
+        self.mesh_bytes = 0
+        self.meshes: set[tuple[Path, int]] = set()  # (file, shape_index) of the meshes counted
 
     def label(self, path: Path) -> str:
         try:
@@ -409,6 +510,46 @@ class _Checker:
             raise SceneError(f"{where}: the image is {size[0]}x{size[1]}, {size[0] * size[1]:,} pixels, which makes the "
                              f"scene's images {self.image_pixels:,} pixels in all, over the limit of {limit:,} "
                              f"(PATHFARM_LIMIT_IMAGE_PIXELS): Mitsuba decodes every image in full")
+
+    def count_serialized_meshes(self, root: ET.Element) -> None:
+        """Add the size each <shape type="serialized"> of the flattened scene declares for
+        its mesh to the scene's, which must stay within PATHFARM_LIMIT_MESH_BYTES.
+
+        Counted once the scene is flattened, its $parameters substituted and its files
+        checked, since a shape's shape_index may follow its filename. Only the mesh the
+        shape names is counted, which is the one Mitsuba reads (it refuses a shape_index
+        given twice or as other than an <integer>), whatever the file's suffix; each
+        (file, mesh) once, as an image used twice is."""
+        limit = get_settings().limits.mesh_bytes
+        for shape in root.iter("shape"):
+            if shape.get("type") != "serialized":
+                continue
+            index_element = shape.find("integer[@name='shape_index']")
+            shape_index = 0
+            if index_element is not None:
+                value = index_element.get("value", "")
+                # as Mitsuba parses an integer (blanks, a minus, digits); past 18 digits it is out of its range anyway
+                shape_index = int(value) if re.fullmatch(r"\s*-?[0-9]{1,18}\s*", value) else -1
+                if shape_index < 0:
+                    raise SceneError(f"{self.where(index_element)}: shape_index={value!r} is not a mesh index "
+                                     f"(an integer from 0)")
+            for filename in shape.findall("string[@name='filename']"):
+                path = Path(filename.get("value"))  # the checked real path
+                if (path, shape_index) in self.meshes:
+                    continue
+                self.meshes.add((path, shape_index))
+                where = f"{self.where(filename)}, {self.label(path)!r} mesh {shape_index}"
+                try:
+                    mesh = serialized_mesh_header(path, shape_index)
+                except (ValueError, OSError) as error:
+                    raise SceneError(f"{where}: not a readable .serialized mesh: {error}") from None
+                self.mesh_bytes += mesh.decoded_bytes
+                if self.mesh_bytes > limit:
+                    raise SceneError(f"{where}: the mesh declares {mesh.vertices:,} vertices and {mesh.triangles:,} "
+                                     f"triangles, {mesh.decoded_bytes:,} bytes decoded, which makes the scene's "
+                                     f".serialized meshes {self.mesh_bytes:,} bytes in all, over the limit of "
+                                     f"{limit:,} (PATHFARM_LIMIT_MESH_BYTES): Mitsuba allocates each mesh for its "
+                                     f"counts before it reads the data")
 
     def check_plugin(self, element: ET.Element) -> None:
         if element.tag == "path":
@@ -532,7 +673,8 @@ def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDo
 
     Raises SceneError naming the file, line and attribute of the first problem:
     malformed XML, an unknown element or plugin type, an absolute path, `..`, a link
-    leaving the bundle, a missing file, an undefined `$parameter`."""
+    leaving the bundle, a missing file, an undefined `$parameter`, images or .serialized
+    meshes whose headers declare more than their limit."""
     xml_path = Path(xml_path)
     bundle_root = Path(bundle_root) if bundle_root is not None else xml_path.parent
     if not bundle_root.is_dir():
@@ -547,6 +689,7 @@ def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDo
     if _depth(root) > MAX_ELEMENT_DEPTH:
         raise SceneError(f"{checker.label(real_xml)}: with its includes inlined, elements nest deeper than "
                          f"{MAX_ELEMENT_DEPTH}")
+    checker.count_serialized_meshes(root)
     return SceneDocument(root=root, xml_path=real_xml, bundle_root=checker.bundle_root,
                          files=list(checker.files), _origins=checker.origins)
 

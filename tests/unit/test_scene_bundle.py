@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import shutil
 import stat
+import struct
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -358,6 +360,162 @@ def test_images_over_the_pixel_limit_are_refused_before_mitsuba_decodes_them(tmp
             check_references(write_scene(bundle, texture.format("broken.png")))
     finally:
         get_settings.cache_clear()
+
+
+# --- .serialized meshes ---------------------------------------------------------------
+
+TRIANGLE = {"positions": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "faces": [[0, 1, 2]]}
+QUAD = {"positions": [[0, 0, 0], [2, 0, 0], [2, 2, 0], [0, 2, 0]], "faces": [[0, 1, 2], [0, 2, 3]],
+        "normals": [[0, 0, 1]] * 4, "uvs": [[0, 0], [1, 0], [1, 1], [0, 1]]}
+
+
+def serialized_mesh(positions, faces, normals=None, uvs=None, *, version=4, double=False, name="mesh",
+                    declare=None) -> bytes:
+    """One mesh of a .serialized file as Mitsuba's `serialized` plugin documents it: the
+    format id and version, then a zlib stream of the flags, (version 4) the name, the
+    vertex and triangle counts (`declare` writes others) and the data."""
+    flags = (0x2000 if double else 0x1000) | (0x0001 if normals else 0) | (0x0002 if uvs else 0)
+    vertices, triangles = declare or (len(positions), len(faces))
+    stream = struct.pack("<I", flags) + (name.encode() + b"\0" if version == 4 else b"")
+    stream += struct.pack("<QQ", vertices, triangles)
+    for values in (positions, normals, uvs):
+        if values:
+            stream += np.asarray(values, "<f8" if double else "<f4").tobytes()
+    stream += np.asarray(faces, "<u4").tobytes()
+    return struct.pack("<HH", 0x041C, version) + zlib.compress(stream)
+
+
+def write_serialized(path: Path, meshes: list[bytes], version: int = 4) -> Path:
+    """The meshes one after another, then the table of their offsets and their count."""
+    offsets = np.cumsum([0] + [len(mesh) for mesh in meshes[:-1]])
+    table = np.asarray(offsets, "<u8" if version == 4 else "<u4").tobytes() + struct.pack("<I", len(meshes))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"".join(meshes) + table)
+    return path
+
+
+def serialized_shape(filename: str, shape_index: int | str | None = None) -> str:
+    index = "" if shape_index is None else f'<integer name="shape_index" value="{shape_index}"/>'
+    return f'<shape type="serialized"><string name="filename" value="{filename}"/>{index}</shape>'
+
+
+@pytest.mark.parametrize("version", [3, 4])
+@pytest.mark.parametrize("double", [False, True])
+def test_a_serialized_file_written_to_the_format_loads_in_mitsuba_and_its_headers_are_read(tmp_path, version, double):
+    """The writer the tests below use is Mitsuba's format: Mitsuba reads back every mesh of
+    the file, and intake reads the counts Mitsuba does."""
+    from services.mitsuba_env import mitsuba
+
+    meshes = [serialized_mesh(**mesh, version=version, double=double) for mesh in (TRIANGLE, QUAD)]
+    path = write_serialized(tmp_path / "meshes.serialized", meshes, version)
+    mi = mitsuba()
+    for shape_index, mesh in enumerate((TRIANGLE, QUAD)):
+        shape = mi.load_dict({"type": "serialized", "filename": str(path), "shape_index": shape_index})
+        assert np.array(shape.vertex_positions_buffer()).tolist() == np.ravel(mesh["positions"]).tolist()
+        assert np.array(shape.faces_buffer()).tolist() == np.ravel(mesh["faces"]).tolist()
+        if "uvs" in mesh:
+            assert np.array(shape.vertex_texcoords_buffer()).tolist() == np.ravel(mesh["uvs"]).tolist()
+        header = bundle_module.serialized_mesh_header(path, shape_index)
+        assert (header.vertices, header.triangles) == (len(mesh["positions"]), len(mesh["faces"]))
+    float_bytes = 8 if double else 4
+    assert bundle_module.serialized_mesh_header(path, 1).decoded_bytes == 4 * (3 + 3 + 2) * float_bytes + 2 * 3 * 4
+    loaded = load_scene(write_scene(tmp_path, serialized_shape("meshes.serialized")
+                                    + serialized_shape("meshes.serialized", 1)))
+    assert sorted(shape.face_count() for shape in loaded.scene.shapes()) == [1, 2]
+
+
+def test_a_serialized_mesh_that_declares_gigabytes_is_refused_before_mitsuba_allocates_it(tmp_path):
+    """A few bytes of zlib stream declaring a billion vertices and two billion triangles:
+    36 GB that Mitsuba would allocate in the API process that checks the scene."""
+    bomb = write_serialized(tmp_path / "bundle" / "meshes" / "bomb.serialized",
+                            [serialized_mesh(**TRIANGLE, declare=(10 ** 9, 2 * 10 ** 9))])
+    assert bomb.stat().st_size < 100
+    with pytest.raises(SceneError, match=r"scene.xml line 6, 'meshes/bomb.serialized' mesh 0: the mesh declares "
+                                         r"1,000,000,000 vertices and 2,000,000,000 triangles, 36,000,000,000 bytes "
+                                         r"decoded, which makes the scene's .serialized meshes 36,000,000,000 bytes "
+                                         r"in all, over the limit of 2,147,483,648 \(PATHFARM_LIMIT_MESH_BYTES\)"):
+        check_references(write_scene(tmp_path / "bundle", serialized_shape("meshes/bomb.serialized")))
+    # Mitsuba reads the file by its content, not its suffix
+    bomb.rename(bomb.with_suffix(".bin"))
+    with pytest.raises(SceneError, match=r"'meshes/bomb.bin' mesh 0: the mesh declares 1,000,000,000 vertices"):
+        check_references(write_scene(tmp_path / "bundle", serialized_shape("meshes/bomb.bin")))
+
+
+def test_the_meshes_a_scene_loads_are_bounded_together_each_once(tmp_path, monkeypatch):
+    from services.settings import get_settings
+
+    quad_bytes = 4 * 8 * 4 + 2 * 3 * 4  # 152
+    monkeypatch.setenv("PATHFARM_LIMIT_MESH_BYTES", str(2 * quad_bytes))
+    get_settings.cache_clear()
+    try:
+        bundle = tmp_path / "bundle"
+        # mesh 0 is a bomb the scene never loads: only the mesh a shape names counts
+        write_serialized(bundle / "mixed.serialized", [serialized_mesh(**QUAD, declare=(10 ** 9, 10 ** 9)),
+                                                       serialized_mesh(**QUAD)])
+        write_serialized(bundle / "quad.serialized", [serialized_mesh(**QUAD)])
+        write_serialized(bundle / "other.serialized", [serialized_mesh(**QUAD)])
+        check_references(write_scene(bundle, serialized_shape("mixed.serialized", 1) * 3
+                                     + serialized_shape("quad.serialized")))
+        with pytest.raises(SceneError, match=r"'other.serialized' mesh 0: the mesh declares 4 vertices and 2 "
+                                             r"triangles, 152 bytes decoded, which makes the scene's .serialized "
+                                             r"meshes 456 bytes in all, over the limit of 304"):
+            check_references(write_scene(bundle, serialized_shape("mixed.serialized", 1)
+                                         + serialized_shape("quad.serialized") + serialized_shape("other.serialized")))
+        with pytest.raises(SceneError, match=r"'mixed.serialized' mesh 0: the mesh declares 1,000,000,000 vertices"):
+            check_references(write_scene(bundle, serialized_shape("mixed.serialized")))
+    finally:
+        get_settings.cache_clear()
+
+
+MESH_V4 = serialized_mesh(**QUAD, name="quad")
+
+
+@pytest.mark.parametrize("data, shape_index, expected", [
+    (MESH_V4[:3], 0, "the file ends inside its 4-byte header"),
+    (b"PK\x03\x04" + MESH_V4[4:], 0, "it starts with 0x4b50, not the format id 0x041c"),
+    (struct.pack("<HH", 0x041C, 5) + MESH_V4[4:], 0, "it is format version 5; Mitsuba reads versions 3 and 4"),
+    (MESH_V4[:4], 0, "the mesh's stream ends inside its name"),
+    (MESH_V4[:4] + zlib.compress(b"\0\0\0\0quad\0" + b"\0" * 10), 0,
+     "the mesh's stream ends before its vertex and triangle counts"),
+    (MESH_V4[:4] + zlib.compress(b"\0\0\0\0" + b"n" * 5000), 0, "the mesh's name is longer than 4096 bytes"),
+    (MESH_V4[:4] + b"\x78\x9c" + b"\xff" * 40, 0, "the mesh's zlib stream is corrupt"),
+    (MESH_V4 + struct.pack("<QI", 0, 1), 1, "shape_index 1 is out of range: the file holds 1 meshes"),
+    (MESH_V4 + struct.pack("<QI", 0, 10 ** 6), 1, "its table of 1000000 mesh offsets is longer than the file"),
+    (MESH_V4 + struct.pack("<QQI", 0, 2 ** 63, 2), 1, "the mesh's offset 9223372036854775808 is past the end"),
+    # mesh 1 cut short, the table right after its first bytes
+    (MESH_V4 + MESH_V4[:6] + struct.pack("<QQI", 0, len(MESH_V4), 2), 1, "the mesh's zlib stream is corrupt"),
+], ids=["short-header", "other-format", "version-5", "no-stream", "no-counts", "long-name", "corrupt-stream",
+        "index-out-of-range", "table-past-start", "offset-past-end", "mesh-cut-short"])
+def test_a_broken_serialized_file_is_refused_naming_it(tmp_path, data, shape_index, expected):
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    (bundle / "broken.serialized").write_bytes(data)
+    with pytest.raises(SceneError) as error:
+        check_references(write_scene(bundle, serialized_shape("broken.serialized", shape_index)))
+    assert f"'broken.serialized' mesh {shape_index}: not a readable .serialized mesh: {expected}" in str(error.value)
+
+
+def test_a_serialized_file_cut_anywhere_is_a_scene_error(tmp_path):
+    """Whatever byte an upload stops at, intake answers with a SceneError (a 4xx), never
+    another exception (a 500)."""
+    whole = write_serialized(tmp_path / "whole.serialized", [serialized_mesh(**TRIANGLE), serialized_mesh(**QUAD)])
+    data = whole.read_bytes()
+    bundle = tmp_path / "bundle"
+    scene = write_scene(bundle, serialized_shape("cut.serialized") + serialized_shape("cut.serialized", 1))
+    for length in range(len(data)):
+        (bundle / "cut.serialized").write_bytes(data[:length])
+        with pytest.raises(SceneError, match="'cut.serialized' mesh [01]: not a readable .serialized mesh: "):
+            check_references(scene)
+    (bundle / "cut.serialized").write_bytes(data)
+    check_references(scene)
+
+
+@pytest.mark.parametrize("value", ["-1", "1.0", "+1", "x", "1" * 40])
+def test_a_shape_index_that_is_no_mesh_index_is_refused(tmp_path, value):
+    write_serialized(tmp_path / "quad.serialized", [serialized_mesh(**QUAD)])
+    with pytest.raises(SceneError) as error:
+        check_references(write_scene(tmp_path, serialized_shape("quad.serialized", value)))
+    assert f"scene.xml line 6: shape_index='{value}' is not a mesh index" in str(error.value)
 
 
 def test_malformed_xml_names_line_and_column(tmp_path):
