@@ -44,42 +44,142 @@ MAX_ELEMENT_DEPTH = 64
 # compresses to kilobytes would have held 51 GB, inside the upload limit.
 MAX_SCENE_XML_BYTES = 64 * 1024 * 1024
 
-# Images a scene may reference, whose size is read from their headers before Mitsuba
-# decodes them (a 40000x40000 PNG of zeros is 1.6 MB, and 25 GB once Mitsuba has it in floats).
-_PILLOW_IMAGES = {".png", ".jpg", ".jpeg", ".bmp", ".tga", ".ppm", ".pgm", ".pbm"}
-_RGBE_IMAGES = {".hdr", ".rgbe"}
+# The images a scene loads, whose sizes are read from their headers before Mitsuba decodes
+# them (a 40000x40000 PNG of zeros is 1.6 MB, and 25 GB once Mitsuba has it in floats). They
+# are read as Mitsuba 3.9's Bitmap reads them, since any difference is a way past the bound:
+# the format from the content alone, whatever the file's name (Bitmap::detect_file_format:
+# the first 8 bytes, else a TGA 2.0 footer), and each size field as that format's reader
+# parses it (Pillow reads a TGA's width as unsigned, Mitsuba as signed and then as uint32:
+# -2 is 4294967294 pixels to Mitsuba and 65534 to Pillow).
+# The plugins of Mitsuba 3.9 that load a Bitmap, from their <string name="filename">; the
+# others that show an image (spot, projector, ...) take it as a nested bitmap texture.
+BITMAP_PLUGINS = {("texture", "bitmap"), ("emitter", "envmap")}
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+_TGA_FOOTER = b"TRUEVISION-XFILE.\0"  # the last 18 bytes of a TGA 2.0 file; Mitsuba reads no other TGA
+# The bytes of a text header (RGBE, PFM, PPM) read: Mitsuba reads on until the size, but a
+# longer header is no writer's.
+_TEXT_HEADER_BYTES = 4096
+_C_WHITESPACE = b" \t\n\v\f\r"  # std::isspace in the C locale
+# How std::stoul/stoull/strtoull read a count: blanks, a sign, then digits up to the first
+# other character. A minus wraps around to a count near 2**64.
+_C_UNSIGNED = re.compile(rb"[ \t\n\v\f\r]*([+-]?)([0-9]+)")
+
+
+def _bitmap_format(head: bytes, footer: bytes) -> str | None:
+    """The format Mitsuba's Bitmap reads a file as, from its first bytes and its last 18,
+    tested in Mitsuba's order; None where Mitsuba refuses the file as of no format it knows
+    (it needs 8 bytes to tell)."""
+    if len(head) < 8:
+        return None
+    if head.startswith(b"BM"):
+        return "BMP"
+    if head.startswith(b"#?"):
+        return "RGBE"
+    if head.startswith((b"PF", b"Pf")):
+        return "PFM"
+    if head.startswith(b"P6"):
+        return "PPM"
+    if head.startswith(b"\xff\xd8"):
+        return "JPEG"
+    if head.startswith(_PNG_SIGNATURE):
+        return "PNG"
+    if head.startswith(_EXR_MAGIC):
+        return "OpenEXR"
+    if footer == _TGA_FOOTER:
+        return "TGA"
+    return None
+
+
+def _text_fields(text: bytes, whole: bool, separators: bytes, count: int) -> list[bytes]:
+    """The first `count` fields of a text header, split at runs of `separators` as Mitsuba
+    splits it; where `text` is not the whole file, a field it ends in may be cut short and
+    is not one."""
+    fields = re.split(b"[" + re.escape(separators) + b"]+", text.lstrip(separators))
+    if not whole:
+        fields = fields[:-1]
+    if len(fields) < count:
+        raise ValueError(f"its header does not hold {count} fields in its first {_TEXT_HEADER_BYTES} bytes")
+    return fields[:count]
+
+
+def _declared_count(field: bytes) -> int:
+    match = _C_UNSIGNED.match(field)
+    if match is None:
+        raise ValueError(f"{field[:20]!r} is not a count")
+    if match.group(1) == b"-":
+        raise ValueError(f"{field[:20]!r} is negative, which Mitsuba takes for a count near 2**64")
+    return int(match.group(2))
 
 
 def image_size(path: Path) -> tuple[int, int] | None:
-    """(width, height) of an image file from its header alone; None where the suffix
-    is no image format read here. Raises ValueError or OSError for a broken header."""
-    suffix = path.suffix.lower()
-    if suffix in _PILLOW_IMAGES:
-        from PIL import Image
+    """(width, height) of an image file as Mitsuba's Bitmap reads it, from its header
+    alone, in the format its content says whatever its name; None where the content is no
+    format Mitsuba reads (PNG, JPEG, OpenEXR, RGBE, PFM, binary PPM, BMP, TGA 2.0), which
+    Mitsuba refuses to load. Raises ValueError naming the format for a header that declares
+    no size, OSError where the file cannot be read."""
+    with open(path, "rb") as handle:
+        head = handle.read(_TEXT_HEADER_BYTES)
+        whole = not handle.read(1)  # `head` is the whole file
+        file_size = handle.seek(0, os.SEEK_END)
+        handle.seek(max(file_size - len(_TGA_FOOTER), 0))
+        footer = handle.read()
+    image_format = _bitmap_format(head, footer)
+    if image_format is None:
+        return None
+    try:
+        if image_format == "BMP":  # int32 width and height at 18; Mitsuba takes the height's magnitude
+            width, height = struct.unpack_from("<ii", head, 18)
+            height = abs(height)
+        elif image_format == "TGA":  # int16 width and height at 12, which Mitsuba casts to uint32
+            width, height = (value & 0xFFFFFFFF for value in struct.unpack_from("<hh", head, 12))
+        elif image_format == "PNG":  # libpng reads only a file whose first chunk is IHDR
+            if head[12:16] != b"IHDR":
+                raise ValueError("its first chunk is not IHDR")
+            width, height = struct.unpack_from(">II", head, 16)
+        elif image_format == "PPM":  # "P6", width, height, maxval, split at blanks and line ends only
+            magic, width_field, height_field = _text_fields(head, whole, b" \t\n\r", 3)
+            if magic != b"P6":
+                raise ValueError(f"its first field is {magic[:20]!r}, not P6")
+            width, height = _declared_count(width_field), _declared_count(height_field)
+        elif image_format == "PFM":  # "PF" or "Pf" and any third byte, then width and height
+            width_field, height_field = _text_fields(head[3:], whole, _C_WHITESPACE, 2)
+            width, height = _declared_count(width_field), _declared_count(height_field)
+        elif image_format == "RGBE":
+            # After the "#?" line, the first line that splits at spaces and commas into
+            # "-Y height +X width", wherever it stands (Mitsuba 3.9 keeps a line's '\r').
+            lines = head.split(b"\n")[1:] if whole else head.split(b"\n")[1:-1]
+            for line in lines:
+                fields = [field for field in re.split(b"[ ,]", line) if field]
+                if len(fields) == 4 and fields[0] == b"-Y" and fields[2] == b"+X":
+                    width, height = _declared_count(fields[3]), _declared_count(fields[1])
+                    break
+            else:
+                raise ValueError(f"no line '-Y height +X width' in its first {_TEXT_HEADER_BYTES} bytes")
+        elif image_format == "OpenEXR":
+            import OpenEXR
 
-        try:
-            with Image.open(path) as image:  # lazy: the header only
-                return image.size
-        except Image.DecompressionBombError as error:  # Pillow's own bound, at twice its warning
-            raise ValueError(str(error)) from None
-    if suffix == ".exr":
-        import OpenEXR
+            try:
+                with OpenEXR.File(str(path), header_only=True) as exr:
+                    low, high = exr.header()["dataWindow"]
+            except RuntimeError as error:  # how OpenEXR reports a broken file
+                raise ValueError(str(error)) from None
+            width, height = int(high[0] - low[0] + 1), int(high[1] - low[1] + 1)
+        else:  # JPEG
+            # The frame header's size, found by Pillow's walk through the markers, which is
+            # libjpeg's (Pillow wants FF D8 FF where libjpeg takes FF D8: it refuses the rest).
+            from PIL import Image
 
-        with OpenEXR.File(str(path), header_only=True) as exr:
-            low, high = exr.header()["dataWindow"]
-        return int(high[0] - low[0] + 1), int(high[1] - low[1] + 1)
-    if suffix in _RGBE_IMAGES or suffix == ".pfm":
-        with open(path, "rb") as handle:
-            head = handle.read(4096).split(b"\n")
-        if suffix == ".pfm":  # "PF" or "Pf", then "width height"
-            width, height = head[1].split()[:2]
-            return int(width), int(height)
-        for line in head[1:]:  # Radiance: header lines, a blank one, then "-Y height +X width"
-            fields = line.split()
-            if len(fields) == 4 and fields[0] in (b"-Y", b"+Y") and fields[2] in (b"+X", b"-X"):
-                return int(fields[3]), int(fields[1])
-        raise ValueError("no resolution line in its header")
-    return None
+            try:
+                with Image.open(path, formats=["JPEG"]) as image:  # lazy: the header only
+                    width, height = image.size
+            except Image.DecompressionBombError as error:  # Pillow's own bound, at twice its warning
+                raise ValueError(str(error)) from None
+    except (ValueError, OSError, IndexError, KeyError, struct.error) as error:
+        raise ValueError(f"not a readable {image_format} image: {error}") from None
+    if width < 0 or height < 0:
+        raise ValueError(f"not a readable {image_format} image: it declares a size of {width}x{height}")
+    return width, height
 
 
 # Mitsuba's .serialized meshes (the `serialized` shape plugin's format, versions 3 and 4,
@@ -487,29 +587,48 @@ class _Checker:
                 raise SceneError(f"{where}: a symbolic link leads outside the bundle")
             if not real.is_file():
                 raise SceneError(f"{where}: not a regular file")
-            named = Path(os.path.normpath(candidate))
-            if named not in self.files:  # a texture used twice is decoded once
-                self._count_image(real, where)
-            self.files[named] = None
+            self.files[Path(os.path.normpath(candidate))] = None
             return real
         raise SceneError(f"{where}: file not found in the bundle")
 
-    def _count_image(self, path: Path, where: str) -> None:
-        """Add an image's pixels (from its header) to the scene's, which must stay
-        within PATHFARM_LIMIT_IMAGE_PIXELS: all of them, since Mitsuba decodes each in
-        full and ten thousand small PNGs of zeros are as large as one huge one."""
-        try:
-            size = image_size(path)
-        except (ValueError, OSError, IndexError, KeyError) as error:
-            raise SceneError(f"{where}: not a readable {path.suffix} image: {error}") from None
-        if size is None:
-            return
-        self.image_pixels += size[0] * size[1]
+    def count_images(self, root: ET.Element) -> None:
+        """Add the pixels of the image that each plugin of the flattened scene that loads a
+        Bitmap from its filename (BITMAP_PLUGINS) declares to the scene's, which must stay
+        within PATHFARM_LIMIT_IMAGE_PIXELS; refuse such a plugin whose file is no image
+        Mitsuba reads, or that names none (a bitmap texture without a filename crashes
+        Mitsuba 3.9, and the API process with it).
+
+        Every plugin's image counts, a file named twice twice: loading with optimize=False,
+        as the loader does, Mitsuba decodes the file once for each plugin that names it (only
+        a <ref> shares one), and holds all of them, so that ten thousand small PNGs of zeros,
+        or one named ten thousand times, are as large as one huge one."""
         limit = get_settings().limits.image_pixels
-        if self.image_pixels > limit:
-            raise SceneError(f"{where}: the image is {size[0]}x{size[1]}, {size[0] * size[1]:,} pixels, which makes the "
-                             f"scene's images {self.image_pixels:,} pixels in all, over the limit of {limit:,} "
-                             f"(PATHFARM_LIMIT_IMAGE_PIXELS): Mitsuba decodes every image in full")
+        for plugin in root.iter():
+            if (plugin.tag, plugin.get("type")) not in BITMAP_PLUGINS:
+                continue
+            filenames = plugin.findall("string[@name='filename']")
+            if not filenames:
+                raise SceneError(f"{self.where(plugin)}: <{plugin.tag} type={plugin.get('type')!r}> names no image: "
+                                 f"give it one with <string name=\"filename\" value=\"...\"/>")
+            for filename in filenames:
+                path = Path(filename.get("value"))  # the checked real path
+                where = f"{self.where(filename)}, {self.label(path)!r}"
+                try:
+                    size = image_size(path)
+                except OSError as error:
+                    raise SceneError(f"{where}: cannot read it: {error.strerror}") from None
+                except ValueError as error:
+                    raise SceneError(f"{where}: {error}") from None
+                if size is None:
+                    raise SceneError(f"{where}: not an image Mitsuba reads, whatever its name: <{plugin.tag} "
+                                     f"type={plugin.get('type')!r}> loads it as PNG, JPEG, OpenEXR, RGBE (.hdr), PFM, "
+                                     f"binary PPM (P6), BMP or TGA 2.0, told by its content, and it is none of them")
+                self.image_pixels += size[0] * size[1]
+                if self.image_pixels > limit:
+                    raise SceneError(f"{where}: the image is {size[0]}x{size[1]}, {size[0] * size[1]:,} pixels, which "
+                                     f"makes the scene's images {self.image_pixels:,} pixels in all, over the limit "
+                                     f"of {limit:,} (PATHFARM_LIMIT_IMAGE_PIXELS): Mitsuba decodes every image in "
+                                     f"full")
 
     def count_serialized_meshes(self, root: ET.Element) -> None:
         """Add the size each <shape type="serialized"> of the flattened scene declares for
@@ -519,7 +638,7 @@ class _Checker:
         checked, since a shape's shape_index may follow its filename. Only the mesh the
         shape names is counted, which is the one Mitsuba reads (it refuses a shape_index
         given twice or as other than an <integer>), whatever the file's suffix; each
-        (file, mesh) once, as an image used twice is."""
+        (file, mesh) once."""
         limit = get_settings().limits.mesh_bytes
         for shape in root.iter("shape"):
             if shape.get("type") != "serialized":
@@ -673,8 +792,9 @@ def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDo
 
     Raises SceneError naming the file, line and attribute of the first problem:
     malformed XML, an unknown element or plugin type, an absolute path, `..`, a link
-    leaving the bundle, a missing file, an undefined `$parameter`, images or .serialized
-    meshes whose headers declare more than their limit."""
+    leaving the bundle, a missing file, an undefined `$parameter`, a bitmap texture or
+    envmap whose file is no image Mitsuba reads, images or .serialized meshes whose
+    headers declare more than their limit."""
     xml_path = Path(xml_path)
     bundle_root = Path(bundle_root) if bundle_root is not None else xml_path.parent
     if not bundle_root.is_dir():
@@ -689,6 +809,7 @@ def check_references(xml_path: Path, bundle_root: Path | None = None) -> SceneDo
     if _depth(root) > MAX_ELEMENT_DEPTH:
         raise SceneError(f"{checker.label(real_xml)}: with its includes inlined, elements nest deeper than "
                          f"{MAX_ELEMENT_DEPTH}")
+    checker.count_images(root)
     checker.count_serialized_meshes(root)
     return SceneDocument(root=root, xml_path=real_xml, bundle_root=checker.bundle_root,
                          files=list(checker.files), _origins=checker.origins)

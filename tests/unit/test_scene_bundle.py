@@ -312,20 +312,116 @@ def test_the_xml_parsed_in_all_is_bounded_counting_each_inclusion(tmp_path, monk
         check_references(write_scene(bundle, '<include filename="big.xml"/>' * 5))
 
 
-@pytest.mark.parametrize("suffix", [".png", ".jpg", ".exr", ".hdr", ".pfm"])
-def test_image_sizes_are_read_from_their_headers(tmp_path, suffix):
-    import cv2
+# --- images ---------------------------------------------------------------------------
 
-    path = tmp_path / f"image{suffix}"
-    pixels = np.zeros((7, 13, 3), np.float32 if suffix in (".exr", ".hdr", ".pfm") else np.uint8)
-    if suffix == ".exr":
+
+def bitmap_texture(filename: str) -> str:
+    return (f'<bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
+            f'<string name="filename" value="{filename}"/></texture></bsdf>')
+
+
+def envmap(filename: str) -> str:
+    return f'<emitter type="envmap"><string name="filename" value="{filename}"/></emitter>'
+
+
+def write_image(path: Path, image_format: str, width: int = 13, height: int = 7) -> Path:
+    """A width x height image in `image_format` (as Mitsuba names it) at `path`, whatever
+    its name, written by OpenCV, Pillow (TGA, with the TGA 2.0 footer) or pathfarm."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pixels = np.random.default_rng(7).random((height, width, 3), np.float32)
+    if image_format == "OpenEXR":
         from services.store.exr import write_exr
 
-        write_exr(path, {"color": pixels})
+        write_exr(path.with_suffix(".exr"), {"color": pixels})
+        path.with_suffix(".exr").rename(path)
+    elif image_format == "TGA":
+        data = io.BytesIO()
+        Image.fromarray((pixels * 255).astype(np.uint8)).save(data, format="TGA")
+        path.write_bytes(data.getvalue())
     else:
-        assert cv2.imwrite(str(path), pixels)
+        extension = {"PNG": ".png", "JPEG": ".jpg", "RGBE": ".hdr", "PFM": ".pfm", "PPM": ".ppm", "BMP": ".bmp",
+                     "PGM": ".pgm", "TIFF": ".tiff"}[image_format]
+        ok, data = cv2.imencode(extension, pixels if image_format in ("RGBE", "PFM") else
+                                (pixels * 255).astype(np.uint8)[..., : 1 if image_format == "PGM" else 3])
+        assert ok
+        path.write_bytes(data.tobytes())
+    return path
+
+
+def png_declaring(width: int, height: int) -> bytes:
+    """A PNG of a few dozen bytes whose header declares width x height: Mitsuba allocates
+    for the header before it inflates a byte."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("image_format", ["PNG", "JPEG", "OpenEXR", "RGBE", "PFM", "PPM", "BMP", "TGA"])
+def test_an_image_is_told_by_its_content_and_sized_as_mitsuba_reads_it(tmp_path, image_format):
+    """Mitsuba's Bitmap reads the format from the file's first bytes, not its name."""
+    from services.mitsuba_env import mitsuba
+
+    path = write_image(tmp_path / "image.bin", image_format)
     assert bundle_module.image_size(path) == (13, 7)
-    assert bundle_module.image_size(tmp_path / "mesh.obj") is None
+    assert tuple(mitsuba().Bitmap(str(path)).size()) == (13, 7)
+
+
+def test_a_file_of_no_format_mitsuba_reads_has_no_image_size(tmp_path):
+    """Mitsuba refuses these as of no format it knows: a PGM, a TIFF, a TGA without the
+    TGA 2.0 footer (Mitsuba's one sign of a TGA), text, a PNG signature cut short, nothing."""
+    from services.mitsuba_env import mitsuba
+
+    tga = write_image(tmp_path / "tga.bin", "TGA").read_bytes()
+    files = [write_image(tmp_path / "image.pgm", "PGM"), write_image(tmp_path / "image.tiff", "TIFF"),
+             tmp_path / "old.tga", tmp_path / "mesh.obj", tmp_path / "broken.png", tmp_path / "empty.png"]
+    files[2].write_bytes(tga[:-26])
+    files[3].write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    files[4].write_bytes(b"\x89PNG not really")
+    files[5].write_bytes(b"")
+    for path in files:
+        assert bundle_module.image_size(path) is None, path.name
+        with pytest.raises(RuntimeError):
+            mitsuba().Bitmap(str(path))
+
+
+def rgbe(header_lines: list[bytes], width: int = 13, height: int = 7) -> bytes:
+    return b"#?RADIANCE\n" + b"".join(line + b"\n" for line in header_lines) + b"\x10\x10\x10\x80" * (width * height)
+
+
+@pytest.mark.parametrize("data", [
+    # Mitsuba takes the first line that splits at spaces and commas into "-Y h +X w"
+    rgbe([b"FORMAT=32-bit_rle_rgbe", b"+Y 1 +X 1", b"-Y\t1\t+X\t1", b"", b"-Y 7 +X 13"]),
+    rgbe([b"FORMAT=32-bit_rle_rgbe", b"-Y 1 +X 1 \r", b"", b"-Y,7,+X,13"]),  # a '\r' stays in the line
+    rgbe([b"FORMAT=32-bit_rle_rgbe\r", b"\r", b"-Y 7 +X 13\r"]),
+    b"PF 13 7 -1\n" + np.zeros(13 * 7 * 3, np.float32).tobytes(),
+    b"Pf\n13\n7\n-1.0\n" + np.zeros(13 * 7, np.float32).tobytes(),
+    b"P6 13 7 255\n" + bytes(13 * 7 * 3),
+])
+def test_a_header_is_read_as_mitsuba_reads_it(tmp_path, data):
+    """Where intake and Mitsuba read a header differently, a file can declare a small image
+    to one and a huge one to the other."""
+    from services.mitsuba_env import mitsuba
+
+    path = tmp_path / "image"
+    path.write_bytes(data)
+    assert bundle_module.image_size(path) == (13, 7)
+    assert tuple(mitsuba().Bitmap(str(path)).size()) == (13, 7)
+
+
+def test_a_tga_width_is_signed_as_mitsuba_reads_it(tmp_path):
+    """Mitsuba casts a TGA's int16 width to uint32 (its log says 4294967294x1 for this one,
+    which it is not asked to load here: 12 GB): Pillow said 65534x1."""
+    path = tmp_path / "wide.tga"
+    path.write_bytes(bytes([0, 0, 2]) + bytes(9) + struct.pack("<hhBB", -2, 1, 24, 0) + bytes(30)
+                     + bytes(8) + b"TRUEVISION-XFILE.\0")
+    assert bundle_module.image_size(path) == (4294967294, 1)
 
 
 def test_images_over_the_pixel_limit_are_refused_before_mitsuba_decodes_them(tmp_path, monkeypatch):
@@ -342,24 +438,80 @@ def test_images_over_the_pixel_limit_are_refused_before_mitsuba_decodes_them(tmp
         (bundle / "textures").mkdir(parents=True)
         cv2.imwrite(str(bundle / "textures" / "small.png"), np.zeros((100, 100, 3), np.uint8))
         cv2.imwrite(str(bundle / "textures" / "big.png"), np.zeros((100, 101, 3), np.uint8))
-        (bundle / "textures" / "broken.png").write_bytes(b"\x89PNG not really")
-        texture = ('<bsdf type="diffuse"><texture type="bitmap" name="reflectance">'
-                   '<string name="filename" value="textures/{}"/></texture></bsdf>')
-        check_references(write_scene(bundle, texture.format("small.png")))
+        check_references(write_scene(bundle, bitmap_texture("textures/small.png")))
         with pytest.raises(SceneError, match=r"'textures/big.png'.*101x100, 10,100 pixels, which makes the scene's "
                                              r"images 10,100 pixels in all, over the limit of 10,000"):
-            check_references(write_scene(bundle, texture.format("big.png")))
-        # all of them together, a file used twice once
+            check_references(write_scene(bundle, bitmap_texture("textures/big.png")))
+        with pytest.raises(SceneError, match=r"'textures/big.png'.*over the limit of 10,000"):
+            check_references(write_scene(bundle, envmap("textures/big.png")))
+        # all of them together, and a file once for each plugin that names it: Mitsuba
+        # decodes it for each (only a <ref> shares one)
         cv2.imwrite(str(bundle / "textures" / "half.png"), np.zeros((50, 100, 3), np.uint8))
-        check_references(write_scene(bundle, texture.format("half.png") * 3))
+        check_references(write_scene(bundle, bitmap_texture("textures/half.png") * 2))
+        with pytest.raises(SceneError, match=r"'textures/half.png'.*15,000 pixels in all"):
+            check_references(write_scene(bundle, bitmap_texture("textures/half.png") * 3))
+        shared = ('<texture type="bitmap" id="half"><string name="filename" value="textures/half.png"/></texture>'
+                  + '<bsdf type="diffuse"><ref name="reflectance" id="half"/></bsdf>' * 3)
+        check_references(write_scene(bundle, shared))
         (bundle / "textures" / "other.png").write_bytes((bundle / "textures" / "half.png").read_bytes())
         with pytest.raises(SceneError, match=r"'textures/small.png'.*20,000 pixels in all"):
-            check_references(write_scene(bundle, texture.format("half.png") + texture.format("other.png")
-                                         + texture.format("small.png")))
-        with pytest.raises(SceneError, match=r"'textures/broken.png'.*not a readable .png image"):
-            check_references(write_scene(bundle, texture.format("broken.png")))
+            check_references(write_scene(bundle, bitmap_texture("textures/half.png")
+                                         + bitmap_texture("textures/other.png") + bitmap_texture("textures/small.png")))
+        (bundle / "textures" / "broken.png").write_bytes((bundle / "textures" / "half.png").read_bytes()[:12])
+        with pytest.raises(SceneError, match=r"'textures/broken.png'.*not a readable PNG image: its first chunk is "
+                                             r"not IHDR"):
+            check_references(write_scene(bundle, bitmap_texture("textures/broken.png")))
     finally:
         get_settings.cache_clear()
+
+
+@pytest.mark.parametrize("name", ["huge.bin", "huge.txt", "huge", "huge.jpg"])
+@pytest.mark.parametrize("plugin", [bitmap_texture, envmap])
+def test_an_image_is_bounded_whatever_its_name_says(tmp_path, name, plugin):
+    """Mitsuba loads a PNG named anything, so the bound reads the content."""
+    bundle = tmp_path / "bundle"
+    (bundle / "textures").mkdir(parents=True)
+    (bundle / "textures" / name).write_bytes(png_declaring(40000, 40000))
+    with pytest.raises(SceneError, match=rf"'textures/{name}': the image is 40000x40000, 1,600,000,000 pixels, "
+                                         rf"which makes the scene's images 1,600,000,000 pixels in all, over the "
+                                         rf"limit of 134,217,728 \(PATHFARM_LIMIT_IMAGE_PIXELS\)"):
+        check_references(write_scene(bundle, plugin(f"textures/{name}")))
+
+
+def test_a_small_image_under_any_name_loads(tmp_path):
+    from services.mitsuba_env import mitsuba
+
+    bundle = tmp_path / "bundle"
+    write_image(bundle / "textures" / "wood.bin", "PNG", 4, 3)
+    write_image(bundle / "sky", "RGBE", 8, 4)
+    loaded = load_scene(write_scene(bundle, '<shape type="sphere">' + bitmap_texture("textures/wood.bin") + "</shape>"
+                                    + envmap("sky")))
+    params = mitsuba().traverse(loaded.scene)
+    assert [params[key].shape for key in params.keys() if key.endswith("reflectance.data")] == [(3, 4, 3)]
+    assert "EnvironmentMapEmitter" in [str(emitter).split("[")[0] for emitter in loaded.scene.emitters()]
+
+
+@pytest.mark.parametrize("plugin", [bitmap_texture, envmap])
+def test_a_file_that_is_no_image_is_refused_where_an_image_is_loaded(tmp_path, plugin):
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    (bundle / "notes.txt").write_text("not an image\n")
+    with pytest.raises(SceneError, match=r"scene.xml line 6, 'notes.txt': not an image Mitsuba reads, whatever its "
+                                         r"name: .* loads it as PNG, JPEG, OpenEXR, RGBE \(.hdr\), PFM, binary PPM "
+                                         r"\(P6\), BMP or TGA 2.0, told by its content, and it is none of them"):
+        check_references(write_scene(bundle, plugin("notes.txt")))
+    # elsewhere a file is what its plugin makes of it
+    check_references(write_scene(bundle, '<shape type="sphere"><string name="notes" value="notes.txt"/></shape>'))
+
+
+@pytest.mark.parametrize("body", ['<bsdf type="diffuse"><texture type="bitmap" name="reflectance"/></bsdf>',
+                                  '<emitter type="envmap"><string name="FileName" value="sky.hdr"/></emitter>'])
+def test_a_plugin_that_loads_an_image_must_name_one(tmp_path, body):
+    """Mitsuba 3.9 crashes the process on a bitmap texture without a filename."""
+    write_image(tmp_path / "sky.hdr", "RGBE", 8, 4)
+    with pytest.raises(SceneError, match=r"scene.xml line 6: <(texture type='bitmap'|emitter type='envmap')> names "
+                                         r"no image: give it one with <string name=\"filename\""):
+        check_references(write_scene(tmp_path, body))
 
 
 # --- .serialized meshes ---------------------------------------------------------------
