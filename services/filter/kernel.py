@@ -3,15 +3,29 @@
 
     û(p) = Σ_q w(p,q) u(q) / Σ_q w(p,q),        w = min(w_c, w_f)
 
-    Δ_i²(p,q) = [(u_i(p) − u_i(q))² − (Var_i[p] + Var_i[q,p])] / [ε + k_c² (Var_i[p] + Var_i[q])]
-    Var_i[q,p] = min(Var_i[q], Var_i[p])
+    Δ_i²(p,q) = [(u_i(p) − u_i(q))² − (Var_i[p] + Var_i[q,p])]
+                / [ε + k_c² max(Var_i[p] + Var_i[q], β (V̄[p] + V̄[q]))]
+    Var_i[q,p] = min(Var_i[q], Var_i[p]),   V̄ the variance's local mean (below)
     d_c²(P(p),P(q)) = 1 / (C (2f+1)²) · Σ_i Σ_{n∈P(0)} Δ_i²(p+n, q+n),   w_c = exp(−max(0, d_c²))
 
     Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))]
                 / (k_f² · max(τ, ‖∇f_j[p]‖², s Var_j[p])),         w_f = exp(−max_j Φ_j²)
     Var_j = Σ_k Var_jk, the variance summed over the feature's channels k
 
-(s Var_j[p], the feature's own noise, is this project's: `NLMeansParams.feature_variance_scale`.
+(β V̄, the floor of Δ²'s scale, is this project's: `NLMeansParams.variance_floor`, β = 0.1,
+and V̄ the mean of the variance over the channels and over the patch's (2f+1)² pixels
+around the pixel, in its own frame; for the centres, frame t's pooled variance, not
+their own, which a firefly's would raise all around it. Two pixels of equal value score −1/k_c² a channel,
+the least Δ² there is, however small their variances: noise-free pixels whose pooled
+variance is 1e-7, exact zeros beside the lamp's noisy highlight (0.14) in the glass
+ball, matched each other as if they were alike within large noise, and a patch half on
+them outweighed the mismatch of its other half, so the highlight's edge took the
+zeros' 0 in some frames and not in others. With the floor such pairs score about 0,
+neither like nor unlike; where the variances are their neighbourhood's, as they are
+almost everywhere, β < 1 changes nothing. Not for the features' own prefilter, whose
+exact edges (a flat wall's normal, variance 0) it blurred: with β = 0.2 there, 13% more
+relMSE at 1 spp at 320x240.
+(s Var_j[p], the feature's own noise, is this project's too: `NLMeansParams.feature_variance_scale`.
 The min is taken of the summed variances, not channel by channel as Δ_i² takes it:
 one per feature keeps Φ² to one min per slot.)
 
@@ -102,12 +116,12 @@ def exp_neg(d):
 
 
 @njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
-def _delta2(u_p, u_q, var_p, var_q, k_c2, eps):
+def _delta2(u_p, u_q, var_p, var_q, floor_pq, k_c2, eps):
     """Δ_i²(p,q) of one channel, capped both ways (NaN fails the tests and goes to the
     cap: no resemblance)."""
     var_qp = min(var_q, var_p)
     diff = u_p - u_q
-    d = (diff * diff - (var_p + var_qp)) / (eps + k_c2 * (var_p + var_q))
+    d = (diff * diff - (var_p + var_qp)) / (eps + k_c2 * max(var_p + var_q, floor_pq))
     return max(-_DISTANCE_CAP, d) if d < _DISTANCE_CAP else _DISTANCE_CAP
 
 
@@ -173,7 +187,7 @@ def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_be
 # cannot occur (ε > 0, the centre weight is 1). nogil, as every parallel function of
 # the filter's: two components are filtered at once, from two threads (stage.py).
 @njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
-def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, group_start, inv_feature_norm,
+def joint_nlmeans_kernel(values, variances, noise_floor, valid, features, feature_variances, group_start, inv_feature_norm,
                          height, width, pad, r, f, k_c, epsilon, want_variance):
     frames, channels = values.shape[0], values.shape[1]
     slots = _feature_slots(group_start)
@@ -210,6 +224,7 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
         # are contiguous and stay in cache for all (2r+1)² offsets.
         p_values = _tile_planes(values[0], y_begin, x_begin, copy_rows, pitch)
         p_variances = _tile_planes(variances[0], y_begin, x_begin, copy_rows, pitch)
+        p_floor = _tile_planes(noise_floor[0:1], y_begin, x_begin, copy_rows, pitch)[0]
         p_features, p_feature_variances = _slotted_tile(features[0], feature_variances[0], group_start, slots,
                                                         y_begin, x_begin, copy_rows, pitch)
         # 1 / (k_f² max(τ, ‖∇f_j[p]‖², s Var_j[p])) at the tile's pixels by slot, in the same pitch
@@ -241,6 +256,7 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                 continue  # no candidate of frame s may contribute to this tile
             q_values = _tile_planes(values[s], y_begin, x_begin, copy_rows, pitch)
             q_variances = _tile_planes(variances[s], y_begin, x_begin, copy_rows, pitch)
+            q_floor = _tile_planes(noise_floor[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
             q_features, q_feature_variances = _slotted_tile(features[s], feature_variances[s], group_start, slots,
                                                             y_begin, x_begin, copy_rows, pitch)
             for dy in range(-r, r + 1):
@@ -255,17 +271,20 @@ def joint_nlmeans_kernel(values, variances, valid, features, feature_variances, 
                         va_p, va_q = p_variances[0, p0:p0 + n], q_variances[0, q0:q0 + n]
                         vb_p, vb_q = p_variances[1, p0:p0 + n], q_variances[1, q0:q0 + n]
                         vc_p, vc_q = p_variances[2, p0:p0 + n], q_variances[2, q0:q0 + n]
+                        fl_p, fl_q = p_floor[p0:p0 + n], q_floor[q0:q0 + n]
                         for i in range(n):
-                            delta2[i] = (_delta2(a_p[i], a_q[i], va_p[i], va_q[i], k_c2, eps)
-                                         + _delta2(b_p[i], b_q[i], vb_p[i], vb_q[i], k_c2, eps)
-                                         + _delta2(c_p[i], c_q[i], vc_p[i], vc_q[i], k_c2, eps))
+                            floor_pq = fl_p[i] + fl_q[i]
+                            delta2[i] = (_delta2(a_p[i], a_q[i], va_p[i], va_q[i], floor_pq, k_c2, eps)
+                                         + _delta2(b_p[i], b_q[i], vb_p[i], vb_q[i], floor_pq, k_c2, eps)
+                                         + _delta2(c_p[i], c_q[i], vc_p[i], vc_q[i], floor_pq, k_c2, eps))
                     else:
                         delta2[:n] = 0.0
+                        fl_p, fl_q = p_floor[p0:p0 + n], q_floor[q0:q0 + n]
                         for c in range(channels):
                             u_p, u_q = p_values[c, p0:p0 + n], q_values[c, q0:q0 + n]
                             var_p, var_q = p_variances[c, p0:p0 + n], q_variances[c, q0:q0 + n]
                             for i in range(n):
-                                delta2[i] += _delta2(u_p[i], u_q[i], var_p[i], var_q[i], k_c2, eps)
+                                delta2[i] += _delta2(u_p[i], u_q[i], var_p[i], var_q[i], fl_p[i] + fl_q[i], k_c2, eps)
                     # Vertical box sums, running down the tile (a loop-carried sum from
                     # row to row, so one loop per row): safe because every Δ² is capped,
                     # so no huge value can swamp the small ones it passes.

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numba import njit, prange
 
@@ -36,6 +37,16 @@ class NLMeansParams:
     # 30 and 1000, 10 came within 1% of the lowest relMSE at every spp measured at
     # 320x240 and 640x360; the flicker fell as s grew, but from 30 on the relMSE rose.
     feature_variance_scale: float = 10.0
+    # β in Δ²'s denominator, ε + k_c² max(Var_i[p] + Var_i[q], β (V̄[p] + V̄[q])), V̄ the
+    # variance's local mean (kernel.py): pairs far less noisy than their surroundings
+    # are no longer scored as alike within large noise. On cornell-glass against β = 0
+    # (README, "bench tradeoff", the same renders), from 2 spp on: at 640x360 the
+    # flicker 1-7% lower (8, 32, 64 spp: 0.0192 -> 0.0186, 0.0107 -> 0.0101, 0.0089 ->
+    # 0.0084, now below OIDN's) and the relMSE 1-4% lower; at 320x240 the flicker 2-27%
+    # lower and the relMSE 0.6-3% lower but at 16 and 32 spp (2% and 0.5% higher); at 1
+    # spp both within 0.3%. β = 0.2 lowered the flicker more and raised the 16-spp
+    # relMSE at 320x240 more (4%).
+    variance_floor: float = 0.1
 
     def __post_init__(self):
         for name in ("radius", "spatial_radius", "patch", "feature_radius", "feature_patch"):
@@ -46,6 +57,8 @@ class NLMeansParams:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"NL-means {name} must be positive and finite, got {value!r}")
+        if not (np.isfinite(self.variance_floor) and 0 <= self.variance_floor <= 1):
+            raise ValueError(f"NL-means variance_floor must be in 0..1, got {self.variance_floor!r}")
         if not (np.isfinite(self.feature_variance_scale) and self.feature_variance_scale >= 0):
             raise ValueError(f"NL-means feature_variance_scale must be finite and at least 0, "
                              f"got {self.feature_variance_scale!r}")
@@ -102,6 +115,10 @@ class PackedWindow:
     height: int
     width: int
     pad: int
+    # The frame whose variances give the centres' local mean V̄ (kernel.py): their own
+    # where the centres are candidates too, frame t's pooled ones where window[0]
+    # holds a centre's own variance, which a firefly's would raise all around it.
+    centre_noise_slot: int = 0
 
 
 @njit(parallel=True, nogil=True, fastmath=False, cache=True)
@@ -171,10 +188,29 @@ def group_starts(sizes: list[int]) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
 
 
+def local_variance_floor(window: PackedWindow, patch: int, variance_floor: float) -> np.ndarray:
+    """β V̄ of kernel.py for every frame of a packed window, (S, H + 2 pad, W + 2 pad):
+    the variance's mean over its channels and over the (2f+1)² pixels around, edges
+    replicated, times β = `variance_floor` (all 0 for β = 0); in the pad, the edge
+    pixels' own, as the pad's values and variances are."""
+    frames, pad = window.variances.shape[0], window.pad
+    if variance_floor == 0:
+        return np.zeros((frames,) + window.variances.shape[2:], np.float32)
+    side = 2 * patch + 1
+    slots = [window.centre_noise_slot] + list(range(1, frames))
+    inside = window.variances[slots, :, pad:pad + window.height, pad:pad + window.width]
+    means = inside.mean(axis=1, dtype=np.float32) * np.float32(variance_floor)
+    return np.stack([cv2.copyMakeBorder(cv2.blur(plane, (side, side), borderType=cv2.BORDER_REPLICATE),
+                                        pad, pad, pad, pad, cv2.BORDER_REPLICATE) for plane in means])
+
+
 def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, epsilon: float,
-                  want_variance: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
-    """Filter a packed window's frame t: (filtered (H, W, C), its variance or None)."""
-    out, out_variance = joint_nlmeans_kernel(window.values, window.variances, window.valid, window.features,
+                  want_variance: bool = False, variance_floor: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+    """Filter a packed window's frame t: (filtered (H, W, C), its variance or None);
+    `variance_floor`: β of kernel.py (0: Δ² as RMZ13 has it)."""
+    out, out_variance = joint_nlmeans_kernel(window.values, window.variances,
+                                             local_variance_floor(window, patch, variance_floor),
+                                             window.valid, window.features,
                                              window.feature_variances, window.group_start, window.inv_feature_norm,
                                              window.height, window.width, window.pad, radius, patch,
                                              np.float32(k_c), np.float32(epsilon), want_variance)
@@ -219,9 +255,9 @@ def pack_window(window: list[WindowFrame], pad: int, k_f: float, tau: float,
 def joint_nlmeans(window: list[WindowFrame], radius: int, patch: int, k_c: float, k_f: float,
                   tau: float, epsilon: float, feature_names: list[str] | None = None,
                   want_variance: bool = False,
-                  feature_variance_scale: float = NLMeansParams.feature_variance_scale
-                  ) -> tuple[np.ndarray, np.ndarray | None]:
+                  feature_variance_scale: float = NLMeansParams.feature_variance_scale,
+                  variance_floor: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
     """Filter window[0] (frame t) with candidates from every frame of the window.
     Returns (filtered (H, W, C), its variance Σ w² Var / (Σ w)² or None)."""
     return filter_packed(pack_window(window, radius + patch, k_f, tau, feature_names, feature_variance_scale),
-                         radius, patch, k_c, epsilon, want_variance)
+                         radius, patch, k_c, epsilon, want_variance, variance_floor)

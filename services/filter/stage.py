@@ -146,7 +146,8 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
                                | brightness.fireflies(pooled, CENTRE_FIREFLY_SIGMAS))
         window = packer.pack(value, variance, pooled, neighbours, radius + params.patch,
                              without_features=by_colour_alone)
-        filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon)
+        filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon,
+                                    variance_floor=params.variance_floor)
     if centre.render.is_diffuse(component):
         filtered = filtered * centre.render.layers[f"{component}.albedo"]
     return filtered.astype(np.float32), described, radius

@@ -21,19 +21,26 @@ from services.store.png import read_png
 CAP = 1e4
 
 
-def reference_nlmeans(window, r, f, k_c, k_f, tau, eps, names, variance_scale=NLMeansParams.feature_variance_scale):
-    """seed-notes §4 pixel by pixel, in float64, with the kernel's edge replication, and
-    the feature's own variance in Φ²'s normaliser (`NLMeansParams.feature_variance_scale`)."""
+def reference_nlmeans(window, r, f, k_c, k_f, tau, eps, names, variance_scale=NLMeansParams.feature_variance_scale,
+                      variance_floor=0.0):
+    """seed-notes §4 pixel by pixel, in float64, with the kernel's edge replication, the
+    feature's own variance in Φ²'s normaliser (`NLMeansParams.feature_variance_scale`)
+    and Δ²'s scale floored at β times the variance's local mean (`variance_floor`)."""
     centre = window[0]
     height, width, channels = centre.value.shape
     clamp = lambda v, n: min(max(v, 0), n - 1)
 
+    def local_mean(s, p):  # over the channels and the (2f+1)² pixels around p, edges replicated
+        return np.mean([window[s].variance[clamp(p[0] + ny, height), clamp(p[1] + nx, width)]
+                        for ny in range(-f, f + 1) for nx in range(-f, f + 1)])
+
     def delta2(s, p, q):
         total = 0.0
+        floor = variance_floor * (local_mean(0, p) + local_mean(s, q))
         for i in range(channels):
             u_p, u_q = centre.value[p + (i,)], window[s].value[q + (i,)]
             v_p, v_q = centre.variance[p + (i,)], window[s].variance[q + (i,)]
-            d = ((u_p - u_q) ** 2 - (v_p + min(v_q, v_p))) / (eps + k_c ** 2 * (v_p + v_q))
+            d = ((u_p - u_q) ** 2 - (v_p + min(v_q, v_p))) / (eps + k_c ** 2 * max(v_p + v_q, floor))
             total += min(max(d, -CAP), CAP)
         return total
 
@@ -107,6 +114,39 @@ def test_kernel_matches_the_equations_with_the_features_taken_as_noise_free():
                                 feature_variance_scale=0.0)
     expected = reference_nlmeans(window, 2, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo", "depth"], variance_scale=0.0)
     np.testing.assert_allclose(filtered, expected, rtol=2e-4, atol=2e-5)
+
+
+def test_kernel_matches_the_equations_with_the_variance_floor():
+    rng = np.random.default_rng(7)
+    window = random_window(rng, 9, 11, 2)
+    for frame in window:  # pixels far less noisy than their surroundings, where the floor binds
+        frame.variance[rng.uniform(size=frame.variance.shape[:2]) < 0.3] = 1e-6
+    filtered, _ = joint_nlmeans(window, 2, 2, 0.45, 0.6, 0.001, 1e-10, ["albedo"], variance_floor=0.5)
+    expected = reference_nlmeans(window, 2, 2, 0.45, 0.6, 0.001, 1e-10, ["albedo"], variance_floor=0.5)
+    np.testing.assert_allclose(filtered, expected, rtol=2e-4, atol=2e-5)
+    unfloored = reference_nlmeans(window, 2, 2, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    assert np.abs(unfloored - expected).max() > 1e-3  # the floor changed the weights
+
+
+def test_exact_zeros_beside_a_noisy_highlight_neither_match_it_nor_take_its_edge():
+    """The lamp's highlight in the glass ball at 64 spp: hits of 0.25 (a mean of 1,
+    variance 0.25) beside exact zeros (pooled variance 1e-7). Pairs of zeros scored
+    −1/k_c², as alike as noisy pixels can be, so patches half on the zeros matched the
+    highlight's edge, which came out 18% darker than its noisy mean, and the zeros took
+    a quarter of its light. With the floor of Δ²'s scale (NLMeansParams.variance_floor)
+    the edge loses 6% and the zeros under a tenth."""
+    rng = np.random.default_rng(2)
+    value = np.zeros((32, 40, 3), np.float32)
+    variance = np.full((32, 40, 3), 1e-7, np.float32)
+    value[:, 20:] = (rng.poisson(4, (32, 20)) * 0.25)[..., None]
+    variance[:, 20:] = 0.25
+    frame = WindowFrame(value, variance, np.ones((32, 40), np.float32), {}, {})
+    params = NLMeansParams()
+    filtered, _ = joint_nlmeans([frame], params.radius, params.patch, params.k_c, params.k_f, params.tau,
+                                params.epsilon, variance_floor=params.variance_floor)
+    edge, noisy_edge = filtered[:, 20:22].mean(), value[:, 20:22].mean()
+    assert edge > 0.9 * noisy_edge, (edge, noisy_edge)
+    assert filtered[:, :20].max() < 0.12
 
 
 def test_a_feature_difference_within_its_own_noise_does_not_keep_pixels_apart():
