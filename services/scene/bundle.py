@@ -554,7 +554,6 @@ class _Checker:
         self.xml_bytes = 0
         self.image_pixels = 0
         self.mesh_bytes = 0
-        self.meshes: set[tuple[Path, int]] = set()  # (file, shape_index) of the meshes counted
 
     def label(self, path: Path) -> str:
         try:
@@ -637,8 +636,9 @@ class _Checker:
         Counted once the scene is flattened, its $parameters substituted and its files
         checked, since a shape's shape_index may follow its filename. Only the mesh the
         shape names is counted, which is the one Mitsuba reads (it refuses a shape_index
-        given twice or as other than an <integer>), whatever the file's suffix; each
-        (file, mesh) once."""
+        given twice or as other than an <integer>), whatever the file's suffix; once for
+        each shape that names it, since Mitsuba loads a mesh for every shape, as it
+        decodes an image for every plugin (count_images)."""
         limit = get_settings().limits.mesh_bytes
         for shape in root.iter("shape"):
             if shape.get("type") != "serialized":
@@ -654,9 +654,6 @@ class _Checker:
                                      f"(an integer from 0)")
             for filename in shape.findall("string[@name='filename']"):
                 path = Path(filename.get("value"))  # the checked real path
-                if (path, shape_index) in self.meshes:
-                    continue
-                self.meshes.add((path, shape_index))
                 where = f"{self.where(filename)}, {self.label(path)!r} mesh {shape_index}"
                 try:
                     mesh = serialized_mesh_header(path, shape_index)

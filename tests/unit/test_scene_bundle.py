@@ -593,7 +593,9 @@ def test_a_serialized_mesh_that_declares_gigabytes_is_refused_before_mitsuba_all
         check_references(write_scene(tmp_path / "bundle", serialized_shape("meshes/bomb.bin")))
 
 
-def test_the_meshes_a_scene_loads_are_bounded_together_each_once(tmp_path, monkeypatch):
+def test_the_meshes_a_scene_loads_are_bounded_together_once_for_each_shape(tmp_path, monkeypatch):
+    """Mitsuba loads a mesh for every shape that names it: three shapes of one mesh are
+    three meshes' memory."""
     from services.settings import get_settings
 
     quad_bytes = 4 * 8 * 4 + 2 * 3 * 4  # 152
@@ -606,13 +608,15 @@ def test_the_meshes_a_scene_loads_are_bounded_together_each_once(tmp_path, monke
                                                        serialized_mesh(**QUAD)])
         write_serialized(bundle / "quad.serialized", [serialized_mesh(**QUAD)])
         write_serialized(bundle / "other.serialized", [serialized_mesh(**QUAD)])
-        check_references(write_scene(bundle, serialized_shape("mixed.serialized", 1) * 3
+        check_references(write_scene(bundle, serialized_shape("mixed.serialized", 1)
                                      + serialized_shape("quad.serialized")))
         with pytest.raises(SceneError, match=r"'other.serialized' mesh 0: the mesh declares 4 vertices and 2 "
                                              r"triangles, 152 bytes decoded, which makes the scene's .serialized "
                                              r"meshes 456 bytes in all, over the limit of 304"):
             check_references(write_scene(bundle, serialized_shape("mixed.serialized", 1)
                                          + serialized_shape("quad.serialized") + serialized_shape("other.serialized")))
+        with pytest.raises(SceneError, match=r"'quad.serialized' mesh 0: .* 456 bytes in all, over the limit of 304"):
+            check_references(write_scene(bundle, serialized_shape("quad.serialized") * 3))
         with pytest.raises(SceneError, match=r"'mixed.serialized' mesh 0: the mesh declares 1,000,000,000 vertices"):
             check_references(write_scene(bundle, serialized_shape("mixed.serialized")))
     finally:
