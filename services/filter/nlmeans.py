@@ -11,6 +11,7 @@ import numpy as np
 from numba import njit, prange
 
 from services.filter.kernel import joint_nlmeans_kernel
+from services.store.exr import FLOAT32_MAX
 
 
 @dataclass(frozen=True)
@@ -38,14 +39,14 @@ class NLMeansParams:
     # 320x240 and 640x360; the flicker fell as s grew, but from 30 on the relMSE rose.
     feature_variance_scale: float = 10.0
     # β in Δ²'s denominator, ε + k_c² max(Var_i[p] + Var_i[q], β (V̄[p] + V̄[q])), V̄ the
-    # variance's local mean (kernel.py): pairs far less noisy than their surroundings
-    # are no longer scored as alike within large noise. On cornell-glass against β = 0
-    # (README, "bench tradeoff", the same renders), from 2 spp on: at 640x360 the
-    # flicker 1-7% lower (8, 32, 64 spp: 0.0192 -> 0.0186, 0.0107 -> 0.0101, 0.0089 ->
-    # 0.0084, now below OIDN's) and the relMSE 1-4% lower; at 320x240 the flicker 2-27%
-    # lower and the relMSE 0.6-3% lower but at 16 and 32 spp (2% and 0.5% higher); at 1
-    # spp both within 0.3%. β = 0.2 lowered the flicker more and raised the 16-spp
-    # relMSE at 320x240 more (4%).
+    # pooled variance's local mean (kernel.py): pairs far less noisy than their
+    # surroundings are no longer scored as alike within large noise. On cornell-glass
+    # against β = 0 (README, "bench tradeoff", the same renders), from 2 spp on: at
+    # 640x360 the flicker 1-6% lower (8, 32, 64 spp: 0.0192 -> 0.0186, 0.0107 -> 0.0101,
+    # 0.0089 -> 0.0084, now below OIDN's) and the relMSE 2-4% lower; at 320x240 the
+    # flicker 2-27% lower and the relMSE 0.4-3% lower but at 16 and 32 spp (2% and 0.3%
+    # higher); at 1 spp both within 0.4%. β = 0.2 lowered the flicker more and raised
+    # the 16-spp relMSE at 320x240 more (4%).
     variance_floor: float = 0.1
 
     def __post_init__(self):
@@ -199,9 +200,12 @@ def local_variance_floor(window: PackedWindow, patch: int, variance_floor: float
     side = 2 * patch + 1
     slots = [window.centre_noise_slot] + list(range(1, frames))
     inside = window.variances[slots, :, pad:pad + window.height, pad:pad + window.width]
-    means = inside.mean(axis=1, dtype=np.float32) * np.float32(variance_floor)
-    return np.stack([cv2.copyMakeBorder(cv2.blur(plane, (side, side), borderType=cv2.BORDER_REPLICATE),
-                                        pad, pad, pad, pad, cv2.BORDER_REPLICATE) for plane in means])
+    # in float64: pooled variances reach the largest float32, whose sums overflow
+    means = inside.mean(axis=1, dtype=np.float64) * variance_floor
+    floors = [np.minimum(cv2.blur(plane, (side, side), borderType=cv2.BORDER_REPLICATE), FLOAT32_MAX)
+              for plane in means]
+    return np.stack([cv2.copyMakeBorder(plane.astype(np.float32), pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+                     for plane in floors])
 
 
 def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, epsilon: float,

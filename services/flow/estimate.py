@@ -112,7 +112,8 @@ def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
     """Both frames as float32 grey on a common 0..255 scale of log luminance, and the
     median per-pixel noise of that grey (in grey levels) from the variance layers."""
     lum_t, lum_t1 = luminance(image_t), luminance(image_t1)
-    mean = (float(np.mean(lum_t)) + float(np.mean(lum_t1))) / 2
+    # summed in float64: a float32 sum of 1e30s overflows
+    mean = (float(np.mean(lum_t, dtype=np.float64)) + float(np.mean(lum_t1, dtype=np.float64))) / 2
     step = _sample_step(lum_t.size)
     # The offset keeps log finite at black pixels and stops the noise of near-black
     # pixels from dominating: 0.1% of the mean is below anything visible. At most 0.1%
