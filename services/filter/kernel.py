@@ -14,17 +14,17 @@
 
 (β V̄, the floor of Δ²'s scale, is this project's: `NLMeansParams.variance_floor`, β = 0.1,
 and V̄ the mean of the variance over the channels and over the patch's (2f+1)² pixels
-around the pixel, in its own frame; for the centres, frame t's pooled variance, not
-their own, which a firefly's would raise all around it. Two pixels of equal value score −1/k_c² a channel,
-the least Δ² there is, however small their variances: noise-free pixels whose pooled
-variance is 1e-7, exact zeros beside the lamp's noisy highlight (0.14) in the glass
-ball, matched each other as if they were alike within large noise, and a patch half on
-them outweighed the mismatch of its other half, so the highlight's edge took the
-zeros' 0 in some frames and not in others. With the floor such pairs score about 0,
-neither like nor unlike; where the variances are their neighbourhood's, as they are
-almost everywhere, β < 1 changes nothing. Not for the features' own prefilter, whose
-exact edges (a flat wall's normal, variance 0) it blurred: with β = 0.2 there, 13% more
-relMSE at 1 spp at 320x240.
+around the pixel, in its own frame; for the centres, of frame t's pooled variance, not
+of their own, which a firefly's would raise all around it. Two pixels of equal value
+score −1/k_c² a channel, the least Δ² there is, however small their variances:
+noise-free pixels whose pooled variance is 1e-7, exact zeros beside the lamp's noisy
+highlight (0.14) in the glass ball, matched each other as if they were alike within
+large noise, and a patch half on them outweighed the mismatch of its other half, so
+the highlight's edge took the zeros' 0 in some frames and not in others. With the
+floor such pairs score about 0, neither like nor unlike; where the variances are their
+neighbourhood's, as they are almost everywhere, β < 1 changes nothing. Not for the
+features' own prefilter, whose exact edges (a flat wall's normal, variance 0) it
+blurred: with β = 0.2 there, 13% more relMSE at 1 spp at 320x240.
 (s Var_j[p], the feature's own noise, is this project's too: `NLMeansParams.feature_variance_scale`.
 The min is taken of the summed variances, not channel by channel as Δ_i² takes it:
 one per feature keeps Φ² to one min per slot.)
@@ -42,7 +42,8 @@ visibility), each in a fixed slot so that Φ² is one pass (`_feature_slots`).
 Layout: every image is channel-planar (frame, channel, row, column) and padded by
 r + f pixels on each side (edge replicated) so that no index is ever clamped inside
 the loops; a `valid` plane per frame is 0 in the pad and wherever the frame's
-motion is unknown or occluded, so such q contribute nothing.
+motion is unknown or occluded, so such q contribute nothing; a `scale_floor` plane per
+frame holds β V̄ (`nlmeans.local_variance_floor`).
 
 Components are sparse in real scenes (emission is the lamps, transmission the glass,
 reflection the metal), so a tile whose window holds nothing but zeros is not
@@ -187,8 +188,8 @@ def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_be
 # cannot occur (ε > 0, the centre weight is 1). nogil, as every parallel function of
 # the filter's: two components are filtered at once, from two threads (stage.py).
 @njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
-def joint_nlmeans_kernel(values, variances, noise_floor, valid, features, feature_variances, group_start, inv_feature_norm,
-                         height, width, pad, r, f, k_c, epsilon, want_variance):
+def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, feature_variances, group_start,
+                         inv_feature_norm, height, width, pad, r, f, k_c, epsilon, want_variance):
     frames, channels = values.shape[0], values.shape[1]
     slots = _feature_slots(group_start)
     # Empty slots give Φ² = 0, which changes no weight: with none filled, the Φ² pass is skipped.
@@ -224,7 +225,7 @@ def joint_nlmeans_kernel(values, variances, noise_floor, valid, features, featur
         # are contiguous and stay in cache for all (2r+1)² offsets.
         p_values = _tile_planes(values[0], y_begin, x_begin, copy_rows, pitch)
         p_variances = _tile_planes(variances[0], y_begin, x_begin, copy_rows, pitch)
-        p_floor = _tile_planes(noise_floor[0:1], y_begin, x_begin, copy_rows, pitch)[0]
+        p_floor = _tile_planes(scale_floor[0:1], y_begin, x_begin, copy_rows, pitch)[0]
         p_features, p_feature_variances = _slotted_tile(features[0], feature_variances[0], group_start, slots,
                                                         y_begin, x_begin, copy_rows, pitch)
         # 1 / (k_f² max(τ, ‖∇f_j[p]‖², s Var_j[p])) at the tile's pixels by slot, in the same pitch
@@ -256,7 +257,7 @@ def joint_nlmeans_kernel(values, variances, noise_floor, valid, features, featur
                 continue  # no candidate of frame s may contribute to this tile
             q_values = _tile_planes(values[s], y_begin, x_begin, copy_rows, pitch)
             q_variances = _tile_planes(variances[s], y_begin, x_begin, copy_rows, pitch)
-            q_floor = _tile_planes(noise_floor[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
+            q_floor = _tile_planes(scale_floor[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
             q_features, q_feature_variances = _slotted_tile(features[s], feature_variances[s], group_start, slots,
                                                             y_begin, x_begin, copy_rows, pitch)
             for dy in range(-r, r + 1):
@@ -284,7 +285,8 @@ def joint_nlmeans_kernel(values, variances, noise_floor, valid, features, featur
                             u_p, u_q = p_values[c, p0:p0 + n], q_values[c, q0:q0 + n]
                             var_p, var_q = p_variances[c, p0:p0 + n], q_variances[c, q0:q0 + n]
                             for i in range(n):
-                                delta2[i] += _delta2(u_p[i], u_q[i], var_p[i], var_q[i], fl_p[i] + fl_q[i], k_c2, eps)
+                                delta2[i] += _delta2(u_p[i], u_q[i], var_p[i], var_q[i], fl_p[i] + fl_q[i],
+                                                     k_c2, eps)
                     # Vertical box sums, running down the tile (a loop-carried sum from
                     # row to row, so one loop per row): safe because every Δ² is capped,
                     # so no huge value can swamp the small ones it passes.
