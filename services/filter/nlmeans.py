@@ -198,14 +198,20 @@ def local_variance_floor(window: PackedWindow, patch: int, variance_floor: float
     if variance_floor == 0:
         return np.zeros((frames,) + window.variances.shape[2:], np.float32)
     side = 2 * patch + 1
-    slots = [window.centre_noise_slot] + list(range(1, frames))
-    inside = window.variances[slots, :, pad:pad + window.height, pad:pad + window.width]
-    # in float64: pooled variances reach the largest float32, whose sums overflow
-    means = inside.mean(axis=1, dtype=np.float64) * variance_floor
-    floors = [np.minimum(cv2.blur(plane, (side, side), borderType=cv2.BORDER_REPLICATE), FLOAT32_MAX)
-              for plane in means]
-    return np.stack([cv2.copyMakeBorder(plane.astype(np.float32), pad, pad, pad, pad, cv2.BORDER_REPLICATE)
-                     for plane in floors])
+
+    def padded_floor(slot: int) -> np.ndarray:
+        inside = window.variances[slot, :, pad:pad + window.height, pad:pad + window.width]
+        # in float64: pooled variances reach the largest float32, whose sums overflow
+        mean = inside.mean(axis=0, dtype=np.float64) * variance_floor
+        floor = np.minimum(cv2.blur(mean, (side, side), borderType=cv2.BORDER_REPLICATE), FLOAT32_MAX)
+        return cv2.copyMakeBorder(floor.astype(np.float32), pad, pad, pad, pad, cv2.BORDER_REPLICATE)
+
+    floors = np.empty((frames,) + window.variances.shape[2:], np.float32)
+    for slot in range(1, frames):
+        floors[slot] = padded_floor(slot)
+    # the centres' is made once: a candidates' slot's where that holds their noise
+    floors[0] = floors[window.centre_noise_slot] if window.centre_noise_slot else padded_floor(0)
+    return floors
 
 
 def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, epsilon: float,
