@@ -69,6 +69,8 @@ def _run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str
         try:
             seconds = execute(layout, spec, key, attempt)
         except Exception as exc:  # the stage's failure is data: count it, retry or give up
+            if not layout.spec.exists():  # deleted while it ran: nothing to record it in
+                return "job deleted"
             failure = ledger.fail_attempt(job_id, gen, key, describe(exc), settings.task_attempts, attempt)
             if failure.status == "failed":
                 save_record(layout, key, failure.record)
@@ -82,7 +84,10 @@ def _run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str
     # whatever kills this process next (a cancel's SIGKILL, say).
     done = verdict.record.completed(seconds)
     if seconds is not None or not layout.task_record(key.filename).exists():
-        save_record(layout, key, done)
+        try:
+            save_record(layout, key, done)
+        except FileNotFoundError:
+            return "job deleted"
     finished = ledger.finish(job_id, gen, key, seconds, dependents, finished=done.finished)
     if finished.status == "stale":
         return "stale"

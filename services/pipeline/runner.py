@@ -54,7 +54,7 @@ class _ThisThread(logging.Filter):
 
 @contextmanager
 def captured_log(path: Path, header: str) -> Iterator[None]:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(exist_ok=True)  # not its parents, as atomic_path, for a deleted job
     handler = logging.FileHandler(path, mode="a", encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     handler.addFilter(_ThisThread())

@@ -42,6 +42,7 @@ def run_stages_on_tiny_job(root: Path) -> None:
     from services.store.layout import JobLayout
 
     layout = JobLayout(root)
+    root.mkdir(parents=True, exist_ok=True)
     scene = SyntheticScene(16, 16)
     for t in range(3):
         write_exr(layout.render(t), *scene.noisy(t, 4))

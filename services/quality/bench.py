@@ -178,6 +178,7 @@ def _flow_pairs(layout: JobLayout, frames: int) -> float:
 
 def _synthetic_job(root: Path, scene: SyntheticScene, frames: int, spp: int) -> tuple[JobLayout, float]:
     layout = JobLayout(root)
+    root.mkdir(parents=True, exist_ok=True)
     for t in range(frames):
         layers, attributes = scene.noisy(t, spp)
         write_exr(layout.render(t), layers, attributes)

@@ -16,9 +16,13 @@ _TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}(\.[^.]+)?$")
 
 @contextmanager
 def atomic_path(final: Path) -> Iterator[Path]:
-    """Yield a temporary path beside `final`; rename it over `final` on success."""
+    """Yield a temporary path beside `final`; rename it over `final` on success.
+
+    The folder `final` goes in is made if missing, but not the folders above it: a
+    stage still writing into a job that was deleted meanwhile (its SIGKILL not yet
+    arrived) must fail with FileNotFoundError, not bring the job's folder back."""
     final = Path(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
+    final.parent.mkdir(exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=final.suffix, dir=final.parent)
     os.close(fd)
     os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide outputs from other users of the store

@@ -143,6 +143,31 @@ def test_cancel_mid_job_stops_queued_and_running_work(farm, alice):
     _every_output_finite(farm, job_id, range(8))
 
 
+def test_a_stage_outrun_by_its_jobs_deletion_does_not_bring_the_folder_back(farm):
+    # The folder removed as DELETE removes it, but no revoke sent: the SIGKILL that
+    # would stop the running render is what arrives late here.
+    from services.pipeline.jobs import delete_job, load_job
+
+    from workers.ledger import Ledger
+
+    job_id = farm.submit(frames="0:2", **SLOW)
+    _, record = wait_until(lambda: (farm.running(job_id) or [None])[0], 60, interval=0.01, what="a render to start")
+    layout = farm.layout(job_id)
+    assert delete_job(load_job(layout.root))
+
+    def outcome():
+        for log in farm.workers.folder.glob("worker-*.log"):
+            for line in log.read_text(errors="replace").splitlines():
+                if f"[{record['task_id']}] succeeded" in line:
+                    return line
+    line = wait_until(outcome, 60, what="the render to end")
+    assert "'job deleted'" in line, line
+    time.sleep(1.0)  # the job's other render, queued, is delivered meanwhile
+    assert not layout.root.exists(), sorted(str(p.relative_to(layout.root)) for p in layout.root.rglob("*"))
+    assert len(farm.workers.alive()) == 2
+    Ledger(farm.redis_server.client()).forget(job_id)  # what DELETE would have done
+
+
 def test_retry_after_a_forced_failure_requeues_only_the_failed_frame(farm, alice):
     job_id = farm.submit(frames="0:4")
     layout = farm.layout(job_id)

@@ -284,6 +284,7 @@ def test_feature_layouts_the_kernel_has_no_slot_for_are_refused():
 
 def _job(tmp_path, scene: SyntheticScene, frames: int, spp: int, filter_spec: FilterSpec | None = None):
     layout = JobLayout(tmp_path)
+    tmp_path.mkdir(exist_ok=True)  # the job's folder, as create_job makes it
     for t in range(frames):
         layers, attributes = scene.noisy(t, spp)
         write_exr(layout.render(t), layers, attributes)

@@ -8,12 +8,16 @@ import shutil
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from services.pipeline.graph import TaskKey
 from services.pipeline.jobs import JobError, create_job, delete_job
 from services.pipeline.spec import JobSpec
+from services.pipeline.state import TaskRecord, save_record
 from services.render.stage import scene_argument
 from services.scene.animation import AnimationSpec
+from services.store.exr import write_exr
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "scenes" / "cornell-xml"
 TINY = {"frames": "0:1", "spp": 1, "resolution": (8, 8)}
@@ -88,6 +92,16 @@ def test_a_job_deleted_twice_is_gone_the_second_time(tmp_path):
     job = create_job(JobSpec(**TINY), "builtin:diffuse-box", root=tmp_path / "job")
     assert delete_job(job) and not job.layout.root.exists()
     assert not delete_job(job)
+
+
+def test_writing_into_a_deleted_job_fails_and_makes_no_folder(tmp_path):
+    job = create_job(JobSpec(**TINY), "builtin:diffuse-box", root=tmp_path / "job")
+    assert delete_job(job)
+    with pytest.raises(FileNotFoundError):
+        write_exr(job.layout.filtered(0), {"color": np.zeros((2, 2, 3), np.float32)})
+    with pytest.raises(FileNotFoundError):
+        save_record(job.layout, TaskKey("filter", 0), TaskRecord())
+    assert not job.layout.root.exists()
 
 
 def test_a_builtins_own_animation_counts_against_the_frame_limit(tmp_path, monkeypatch):
