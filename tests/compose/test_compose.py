@@ -131,8 +131,11 @@ def assert_complete(farm: ComposeFarm, job_id: str, status: dict) -> None:
     report = farm.client.get(f"/jobs/{job_id}/report")
     assert report.status_code == 200, report.text
     assert report.json()["frames"] == [0, 4]
+    assert report.json()["outputs"]["no_animation"] is None  # the image's workers have ffmpeg
     preview = farm.client.get(f"/jobs/{job_id}/frames/3/preview.png")
     assert preview.status_code == 200 and preview.content[:8] == b"\x89PNG\r\n\x1a\n"
+    video = farm.client.get(f"{farm.url}/dashboard/jobs/{job_id}/animation.mp4")
+    assert video.status_code == 200 and video.content[4:8] == b"ftyp", video.status_code
 
 
 @pytest.fixture(scope="module")
