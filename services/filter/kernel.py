@@ -46,9 +46,11 @@ motion is unknown or occluded, so such q contribute nothing; a `scale_floor` pla
 frame holds β V̄ (`nlmeans.local_variance_floor`).
 
 Components are sparse in real scenes (emission is the lamps, transmission the glass,
-reflection the metal), so a tile whose window holds nothing but zeros is not
-filtered at all, and a frame none of whose candidates may contribute to a tile is
-skipped for it; both give the same result, bit for bit, as filtering.
+reflection the metal), so a tile is narrowed to the pixels within r of a non-zero
+candidate, and not filtered at all where there is none, and a frame none of whose
+candidates may contribute to a tile is skipped for it: the pixels left out are 0
+exactly, as filtering makes them, and the rest the same to float32 rounding (their
+running sums start at another row).
 """
 from __future__ import annotations
 
@@ -183,6 +185,26 @@ def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_be
     return slotted, slotted_variances
 
 
+@njit(cache=True)
+def _nonzero_bounds(values, variances, with_variances, y_begin, y_end, x_begin, x_end):
+    """(first row, last row, first column, last column) of the block [y_begin, y_end) x
+    [x_begin, x_end) of every frame and channel holding a non-zero value (or, with
+    `with_variances`, variance), relative to the block; (0, −1, 0, −1) where none does."""
+    first_row, last_row, first_column, last_column = y_end - y_begin, -1, x_end - x_begin, -1
+    for s in range(values.shape[0]):
+        for c in range(values.shape[1]):
+            for y in range(y_begin, y_end):
+                for x in range(x_begin, x_end):
+                    if values[s, c, y, x] != 0 or (with_variances and variances[s, c, y, x] != 0):
+                        first_row = min(first_row, y - y_begin)
+                        last_row = max(last_row, y - y_begin)
+                        first_column = min(first_column, x - x_begin)
+                        last_column = max(last_column, x - x_begin)
+    if last_row < 0:
+        return 0, -1, 0, -1
+    return first_row, last_row, first_column, last_column
+
+
 # error_model="numpy": Python's error model checks every division for zero, which
 # stops LLVM from vectorising the inner loops (4x slower); here a zero denominator
 # cannot occur (ε > 0, the centre weight is 1). nogil, as every parallel function of
@@ -207,6 +229,23 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
         x_begin = (tile % tiles_x) * _TILE_COLUMNS
         rows = min(_TILE_ROWS, height - y_begin)
         cols = min(_TILE_COLUMNS, width - x_begin)
+        # The tile narrowed to the pixels within r of a non-zero candidate: elsewhere
+        # every candidate is 0, and so is the weighted mean, exactly (out stays 0). A
+        # sparse component (the lamps, the glass, the metal) then costs its own extent.
+        # Pixel (y, x) of the tile has its candidates at (y + pad + dy, x + pad + dx) of
+        # the block that starts at (y_begin, x_begin).
+        first_row, last_row, first_column, last_column = _nonzero_bounds(
+            values, variances, want_variance, y_begin, y_begin + rows + 2 * pad, x_begin, x_begin + cols + 2 * pad)
+        if last_row < 0:
+            continue
+        skip_rows = max(0, first_row - pad - r)
+        skip_columns = max(0, first_column - pad - r)
+        rows = min(rows, last_row - pad + r + 1) - skip_rows
+        cols = min(cols, last_column - pad + r + 1) - skip_columns
+        if rows <= 0 or cols <= 0:
+            continue
+        y_begin += skip_rows
+        x_begin += skip_columns
         # The tile with its halo, every plane flattened with a row pitch of `pitch`: the
         # pixel (y, x) of the tile's padded copy is at y · pitch + x, and a candidate at
         # offset (dy, dx) is `shift` further on. Each step below is then one loop over
@@ -215,11 +254,6 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
         # Positions in the pad columns between rows are computed too and never read.
         pitch = cols + 2 * pad
         copy_rows = rows + 2 * pad
-        y_end = y_begin + copy_rows
-        x_end = x_begin + pitch
-        if not np.any(values[:, :, y_begin:y_end, x_begin:x_end]) and not (
-                want_variance and np.any(variances[:, :, y_begin:y_end, x_begin:x_end])):
-            continue  # every candidate is 0, so is the weighted mean: out stays 0, exactly
         # Copied out once per frame: rows of the full image are pages apart, and an
         # offset's reads over 18 planes of 30-odd rows each missed the TLB; the copies
         # are contiguous and stay in cache for all (2r+1)² offsets.

@@ -185,6 +185,30 @@ def test_sparse_component_matches_the_equations_where_tiles_are_skipped():
     assert np.all(filtered[12:] == 0.0) and np.any(filtered[:6])
 
 
+def test_a_blob_is_filtered_as_the_equations_say_and_nothing_beyond_its_reach():
+    """A component that is 0 but for a blob in the middle of the tile: the kernel
+    filters only the pixels within r of it, which must agree with the equations, and
+    leaves the rows and columns on every side 0. Asked for the variance too, which is
+    non-zero everywhere, it filters the whole tile, to the same values."""
+    rng = np.random.default_rng(11)
+    window = random_window(rng, 30, 36, 2)
+    for frame in window:
+        blob = frame.value[12:18, 14:21].copy()
+        frame.value[:] = 0.0
+        frame.value[12:18, 14:21] = blob
+        frame.variance[:] = 0.5  # so noisy that the pixels at r from it still weigh it
+    r = 2
+    filtered, _ = joint_nlmeans(window, r, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    expected = reference_nlmeans(window, r, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"])
+    np.testing.assert_allclose(filtered, expected, rtol=2e-4, atol=2e-5)
+    reach = np.zeros((30, 36), bool)
+    reach[12 - r:18 + r, 14 - r:21 + r] = True
+    assert np.all(filtered[~reach] == 0.0) and np.all(filtered[reach] > 0)
+    whole_tile, variance = joint_nlmeans(window, r, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"], want_variance=True)
+    np.testing.assert_allclose(whole_tile, filtered, rtol=1e-5, atol=1e-7)
+    assert np.all(variance[~reach] > 0)
+
+
 def test_output_variance_is_that_of_a_weighted_mean():
     rng = np.random.default_rng(1)
     window = random_window(rng, 24, 24, 1)
