@@ -20,6 +20,18 @@ that deviation over the spp (the variance of a mean of spp samples each that far
 off), which fades as the render's own estimate becomes sound. On cornell-glass
 (16384-spp reference) it took 12% off the filtered relMSE at 2 spp, 2-3% at 4-16 and
 nothing measurable from 64 on, at 320x240 and 640x360.
+
+From 2 spp on, the deviation is also spread over its 5x5 neighbourhood (twice its
+mean there, where that is more): where a pixel's paths land on two surfaces at
+random, as at the edge of the lamp's highlight in the metal ball, the pixels of the
+majority match their median exactly and so were taken as noise-free, and weighed
+only each other; each pixel then came out as its own samples' kind, a new pattern
+every frame. Spread, the whole scatter is noise, and straight edges with no jump
+within two pixels stay exact. Over five frames at 640x360 (512-spp reference) the
+flicker fell 14% at 2 spp and 8% at 4, the relMSE 5% at both; at 320x240 the relMSE
+0.4-5% at 2-16 spp. Not at 1 spp: there every pixel along the lamp's own edge is one
+sample's hit or miss, and spread, that edge's features blurred and the lamp bled
+over it (at 320x240 the emission's error 6x, the relMSE 2.4x).
 """
 from __future__ import annotations
 
@@ -57,12 +69,30 @@ def one_sample_variance(feature: np.ndarray) -> np.ndarray:
     return (feature - median) ** 2
 
 
+# From 2 spp on, a feature's deviation from its median counts over this neighbourhood,
+# at this multiple of its mean there (the module's docstring says why and what it measured).
+SCATTER_SIDE = 5
+SCATTER_WEIGHT = np.float32(2.0)
+
+
+def feature_noise_floor(feature: np.ndarray, spp: int) -> np.ndarray:
+    """The least variance a feature of a render of `spp` samples per pixel is taken to
+    have, (H, W, C): `one_sample_variance` over the spp, and from 2 spp on at least
+    SCATTER_WEIGHT times its mean over the SCATTER_SIDE² pixels around."""
+    deviation = one_sample_variance(feature)
+    if spp > 1:
+        scatter = np.stack([cv2.blur(np.ascontiguousarray(deviation[..., c]), (SCATTER_SIDE, SCATTER_SIDE),
+                                     borderType=cv2.BORDER_REPLICATE) for c in range(deviation.shape[-1])], axis=-1)
+        deviation = np.maximum(deviation, SCATTER_WEIGHT * scatter)
+    return deviation / np.float32(spp)
+
+
 def prefiltered_features(layers: dict[str, np.ndarray], names: list[str], params: NLMeansParams,
                          scale_of_depth: float, spp: int = 1) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Each feature NL-means filtered on its own frame; returns (features, variances).
     A feature that is constant over the frame passes through unchanged (the filter
-    would return it exactly); the others' variance is at least `one_sample_variance`
-    over `spp`, the render's samples per pixel."""
+    would return it exactly); the others' variance is at least `feature_noise_floor`
+    for `spp`, the render's samples per pixel."""
     features, variances = {}, {}
     for name in names:
         value = np.asarray(layers[name], np.float32)
@@ -73,7 +103,7 @@ def prefiltered_features(layers: dict[str, np.ndarray], names: list[str], params
         if np.ptp(value) == 0:
             features[name], variances[name] = value, variance
             continue
-        variance = np.maximum(variance, one_sample_variance(value) / np.float32(spp))
+        variance = np.maximum(variance, feature_noise_floor(value, spp))
         frame = WindowFrame(value, variance, np.ones(value.shape[:2], np.float32), {}, {})
         filtered, filtered_variance = joint_nlmeans([frame], params.feature_radius, params.feature_patch,
                                                     params.feature_k_c, params.k_f, params.tau, params.epsilon,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.filter import NLMeansParams
-from services.filter.features import one_sample_variance, prefiltered_features
+from services.filter.features import feature_noise_floor, one_sample_variance, prefiltered_features
 
 
 def depth_with_an_edge_and_jumps():
@@ -26,6 +26,26 @@ def test_one_sample_variance_sees_jumps_not_edges():
     variance[tuple(np.array(jumps).T)] = 0
     assert not np.any(variance)  # both sides of the edge, and the jumps' neighbours
     assert not np.any(one_sample_variance(np.ones((2, 5, 3), np.float32)))
+
+
+def test_from_two_spp_a_scatter_of_two_surfaces_is_noise_on_both_sides_and_edges_are_not():
+    """A highlight's edge in a metal ball: three pixels in ten, at random, are a second
+    surface (depth 0.5 among 4), and the render saw no variance in any (a pixel's two
+    paths went the same way). The majority's pixels equal their median, yet are noisy
+    too from 2 spp on; at 1 spp, and on either side of a straight edge, nothing
+    changes."""
+    rng = np.random.default_rng(3)
+    depth, _ = depth_with_an_edge_and_jumps()
+    depth[:, :8] = np.where(rng.uniform(size=(16, 8)) < 0.3, 0.5, 4.0)[..., None]
+    one_sample = one_sample_variance(depth)
+    majority = np.zeros(depth.shape[:2], bool)  # the pixels of 4 that match their median exactly
+    majority[2:-2, 2:6] = (depth[2:-2, 2:6, 0] == 4.0) & (one_sample[2:-2, 2:6, 0] == 0)
+    assert majority.sum() > 20
+    np.testing.assert_array_equal(feature_noise_floor(depth, 1), one_sample)
+    at_two = feature_noise_floor(depth, 2)
+    assert np.all(at_two[majority] > 0.1)
+    assert np.all(at_two >= one_sample / 2)
+    assert not np.any(at_two[:, 10:14])  # the edge at 11 | 12, no jump within two pixels
 
 
 def test_a_feature_without_variance_loses_its_jumps_and_keeps_its_edge():
