@@ -29,7 +29,8 @@ only each other; each pixel then came out as its own samples' kind, a new patter
 every frame. Spread, the whole scatter is noise, and straight edges with no jump
 within two pixels stay exact. Over five frames at 640x360 (512-spp reference) the
 flicker fell 14% at 2 spp and 8% at 4, the relMSE 5% at both; at 320x240 the relMSE
-0.4-5% at 2-16 spp. Not at 1 spp: there every pixel along the lamp's own edge is one
+0.4-5% at 2-16 spp; at 160x120, where edges are more of the image, it rose 2-2.5% at
+2-4 spp and stayed within 0.5% from 8 to 256 spp. Not at 1 spp: there every pixel along the lamp's own edge is one
 sample's hit or miss, and spread, that edge's features blurred and the lamp bled
 over it (at 320x240 the emission's error 6x, the relMSE 2.4x).
 """
