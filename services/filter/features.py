@@ -21,18 +21,32 @@ off), which fades as the render's own estimate becomes sound. On cornell-glass
 (16384-spp reference) it took 12% off the filtered relMSE at 2 spp, 2-3% at 4-16 and
 nothing measurable from 64 on, at 320x240 and 640x360.
 
-From 2 spp on, the deviation is also spread over its 5x5 neighbourhood (twice its
-mean there, where that is more): where a pixel's paths land on two surfaces at
-random, as at the edge of the lamp's highlight in the metal ball, the pixels of the
-majority match their median exactly and so were taken as noise-free, and weighed
-only each other; each pixel then came out as its own samples' kind, a new pattern
-every frame. Spread, the whole scatter is noise, and straight edges with no jump
-within two pixels stay exact. Over five frames at 640x360 (512-spp reference) the
-flicker fell 14% at 2 spp and 8% at 4, the relMSE 5% at both; at 320x240 the relMSE
-0.4-5% at 2-16 spp; at 160x120, where edges are more of the image, it rose 2-2.5% at
-2-4 spp and stayed within 0.5% from 8 to 256 spp. Not at 1 spp: there every pixel along the lamp's own edge is one
-sample's hit or miss, and spread, that edge's features blurred and the lamp bled
-over it (at 320x240 the emission's error 6x, the relMSE 2.4x).
+The deviation is also spread over its 5x5 neighbourhood (twice its mean there,
+where that is more): where a pixel's paths land on two surfaces at random, as at the
+edge of the lamp's highlight in the metal ball, the pixels of the majority match
+their median exactly and so were taken as noise-free, and weighed only each other;
+each pixel then came out as its own samples' kind, a new pattern every frame.
+Spread, the whole scatter is noise, and straight edges with no jump within two
+pixels stay exact. From 2 spp on, over five frames at 640x360 (512-spp reference),
+the flicker fell 14% at 2 spp and 8% at 4, the relMSE 5% at both; at 320x240 the
+relMSE 0.4-5% at 2-16 spp; at 160x120, where edges are more of the image, it rose
+2-2.5% at 2-4 spp and stayed within 0.5% from 8 to 256 spp.
+
+The components that hold an emitter's outline keep their features unspread
+(`stage.keeps_exact_features`): there the hit-or-miss pattern is the outline itself,
+between a lamp and a surface far darker, which the colour cannot hold apart (the
+pooled variance of such a mix is as large as its contrast), and spread, the lamp bled
+over its edge. That is the emission, the emitter seen directly, at every spp, and at
+1 spp also the residual, which holds the lamp seen through the balls (at 1 spp every
+pixel of that blob's outline is one sample's hit or miss). Measured on cornell-glass
+with the spread for every component, then without it for these (relMSE): at 1 spp, at 320x240 0.0346 against 0.0111 (the emission's error 12x), at
+160x120 0.110 against 0.0256; the residual spread at 1 spp as well took the flicker
+over five frames at 640x360 from 0.072 to 0.048, but put 12% on the relMSE at
+320x240 and 2.9x at 160x120. Against the spread for none at 1 spp, this took 13%,
+10%, 5% off the relMSE at 640x360, 320x240, 160x120 (and 6%, 3%, 2% off the
+flicker). From 2 spp on, the emission's features unspread took 1.7% off the relMSE
+and 10% off the flicker at 2 spp at 320x240, and elsewhere moved the relMSE by at
+most 1.1% (always down) and the flicker by -4.5% to +1.8%.
 """
 from __future__ import annotations
 
@@ -70,18 +84,18 @@ def one_sample_variance(feature: np.ndarray) -> np.ndarray:
     return (feature - median) ** 2
 
 
-# From 2 spp on, a feature's deviation from its median counts over this neighbourhood,
-# at this multiple of its mean there (the module's docstring says why and what it measured).
+# A feature's deviation from its median counts over this neighbourhood, at this
+# multiple of its mean there (the module's docstring says why and what it measured).
 SCATTER_SIDE = 5
 SCATTER_WEIGHT = np.float32(2.0)
 
 
-def feature_noise_floor(feature: np.ndarray, spp: int) -> np.ndarray:
+def feature_noise_floor(feature: np.ndarray, spp: int, spread: bool = True) -> np.ndarray:
     """The least variance a feature of a render of `spp` samples per pixel is taken to
-    have, (H, W, C): `one_sample_variance` over the spp, and from 2 spp on at least
+    have, (H, W, C): `one_sample_variance` over the spp, where `spread` at least
     SCATTER_WEIGHT times its mean over the SCATTER_SIDE² pixels around."""
     deviation = one_sample_variance(feature)
-    if spp > 1:
+    if spread:
         scatter = np.stack([cv2.blur(np.ascontiguousarray(deviation[..., c]), (SCATTER_SIDE, SCATTER_SIDE),
                                      borderType=cv2.BORDER_REPLICATE) for c in range(deviation.shape[-1])], axis=-1)
         deviation = np.maximum(deviation, SCATTER_WEIGHT * scatter)
@@ -89,11 +103,12 @@ def feature_noise_floor(feature: np.ndarray, spp: int) -> np.ndarray:
 
 
 def prefiltered_features(layers: dict[str, np.ndarray], names: list[str], params: NLMeansParams,
-                         scale_of_depth: float, spp: int = 1) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+                         scale_of_depth: float, spp: int = 1, spread: bool = True
+                         ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Each feature NL-means filtered on its own frame; returns (features, variances).
     A feature that is constant over the frame passes through unchanged (the filter
     would return it exactly); the others' variance is at least `feature_noise_floor`
-    for `spp`, the render's samples per pixel."""
+    for `spp`, the render's samples per pixel, and `spread`."""
     features, variances = {}, {}
     for name in names:
         value = np.asarray(layers[name], np.float32)
@@ -104,7 +119,7 @@ def prefiltered_features(layers: dict[str, np.ndarray], names: list[str], params
         if np.ptp(value) == 0:
             features[name], variances[name] = value, variance
             continue
-        variance = np.maximum(variance, feature_noise_floor(value, spp))
+        variance = np.maximum(variance, feature_noise_floor(value, spp, spread))
         frame = WindowFrame(value, variance, np.ones(value.shape[:2], np.float32), {}, {})
         filtered, filtered_variance = joint_nlmeans([frame], params.feature_radius, params.feature_patch,
                                                     params.feature_k_c, params.k_f, params.tau, params.epsilon,

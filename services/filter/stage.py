@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.flow.inputs import RenderFrame
+from services.flow.inputs import RESIDUAL, RenderFrame
 from services.filter.features import available_features, depth_scale, prefiltered_features
 from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, filter_packed
 from services.filter.variance import CENTRE_FIREFLY_SIGMAS, brightness_of, pooled_variance, without_fireflies
@@ -81,6 +81,26 @@ def window_frames(spec: JobSpec, t: int) -> list[int]:
     if not (spec.filter.method == "nlmeans" and spec.filter.temporal):
         return [t]
     return [t] + [s for s in (t - 1, t + 1) if s in spec.frame_range]
+
+
+def keeps_exact_features(component: str, render: RenderFrame) -> bool:
+    """Whether the component's features are prepared without the spread of their noise
+    floor (`features.py` says why and what it measured): the emitter seen directly,
+    and at 1 spp the residual, where the lamp is seen through the balls."""
+    return component in render.emission_components or (component == RESIDUAL and render.spp == 1)
+
+
+def prepared_frames(renders: dict[int, RenderFrame], t: int, feature_names: list[str], params: NLMeansParams,
+                    spread: bool) -> dict[int, PreparedFrame]:
+    """Every frame of the window with its features prefiltered, and frame t's
+    gradients; the depth of every frame on frame t's scale."""
+    scale = depth_scale(renders[t].layers)
+    frames = {}
+    for s, render in renders.items():
+        features, variances = prefiltered_features(render.layers, feature_names, params, scale, render.spp, spread)
+        gradients = {n: feature_gradient_norm(features[n]) for n in feature_names} if s == t else {}
+        frames[s] = PreparedFrame(s, render, features, variances, gradients)
+    return frames
 
 
 def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
@@ -144,7 +164,7 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         if centre.render.spp > 1:
             by_colour_alone = (by_colour_alone | brightness.scattered
                                | brightness.fireflies(pooled, CENTRE_FIREFLY_SIGMAS))
-        window = packer.pack(value, variance, pooled, neighbours, radius + params.patch,
+        window = packer.pack(centre, value, variance, pooled, neighbours, radius + params.patch,
                              without_features=by_colour_alone)
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon,
                                     variance_floor=params.variance_floor)
@@ -219,12 +239,12 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
         layers["color"] = centre.layers["color"]
     else:
         feature_names = available_features(centre.layers)
-        scale = depth_scale(centre.layers)
-        frames = {}
-        for s, render in renders.items():
-            features, variances = prefiltered_features(render.layers, feature_names, params, scale, render.spp)
-            gradients = {n: feature_gradient_norm(features[n]) for n in feature_names} if s == t else {}
-            frames[s] = PreparedFrame(s, render, features, variances, gradients)
+        # The second set only where a component that keeps its features exact has
+        # anything to filter in the window (a component of zeros needs no features).
+        exact = [c for c in centre.components if keeps_exact_features(c, centre)
+                 and any(np.any(render.filtered_signal(c)[0]) for render in renders.values())]
+        frame_sets = {spread: prepared_frames(renders, t, feature_names, params, spread)
+                      for spread in ([True, False] if exact else [True])}
         seconds["prefilter"] = time.perf_counter() - started
         attributes["filter.features"] = ",".join(feature_names)
         # Components are filtered two at a time, each with its own window buffers: the
@@ -235,11 +255,12 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
         workers = min(_concurrent_components(), len(centre.components))
         packers: queue.SimpleQueue[WindowPacker] = queue.SimpleQueue()
         for _ in range(workers):
-            packers.put(WindowPacker(frames[t], len(frames) - 1, feature_names, params.k_f, params.tau,
+            packers.put(WindowPacker(len(renders) - 1, feature_names, params.k_f, params.tau,
                                      params.feature_variance_scale))
 
         def filter_one(component: str):
             packer, component_started = packers.get(), time.perf_counter()
+            frames = frame_sets[component not in exact]
             try:
                 return (*filter_component(component, frames, t, inputs.flows, packer, params),
                         time.perf_counter() - component_started)

@@ -138,37 +138,38 @@ class WindowPacker:
     """The windows of frame t's components, packed for the kernel (nlmeans.PackedWindow)
     into buffers they share: window[0] holds the centres with valid 0, window[1] frame
     t's candidates, then the neighbours warped to t. What is the same for every
-    component is packed once, when the buffers are made: frame t's features, their
-    variances and inverse norms, in windows 0 and 1, and their valid planes. A
-    component then packs its signal and warps its neighbours into the rest, over the
-    previous component's; a window lives until the next `pack`."""
+    component of one prepared frame t is packed once, when the buffers are made for
+    it: its features, their variances and inverse norms, in windows 0 and 1, and their
+    valid planes. A component then packs its signal and warps its neighbours into the
+    rest, over the previous component's; a window lives until the next `pack`. Frame
+    t prepared with other features (`stage.keeps_exact_features`) makes the buffers
+    anew, in the place of the old ones."""
 
-    def __init__(self, centre: PreparedFrame, neighbour_frames: int, feature_names: list[str], k_f: float,
-                 tau: float, feature_variance_scale: float):
-        self.centre = centre
+    def __init__(self, neighbour_frames: int, feature_names: list[str], k_f: float, tau: float,
+                 feature_variance_scale: float):
         self.slots = 2 + neighbour_frames
         self.feature_names = feature_names
         self.k_f, self.tau, self.feature_variance_scale = k_f, tau, feature_variance_scale
+        self._centre: PreparedFrame | None = None
         self._key: tuple | None = None
         self._buffers: PackedWindow | None = None
 
-    def compared_features(self, neighbours: list[Neighbour]) -> list[str]:
+    def compared_features(self, centre: PreparedFrame, neighbours: list[Neighbour]) -> list[str]:
         """The features the window compares: a feature with one value over the whole
         window has Φ_j² ≤ 0 everywhere, which never raises max(max(0, d_c²), Φ²), so
         leaving it out changes no weight. Frame t decides for most; a feature constant
         there is warped from each neighbour to see whether it stays so."""
         def constant_in(name: str, neighbour: Neighbour) -> bool:
             warped, _ = warp(neighbour.frame.features[name], neighbour.motion.vectors)
-            return bool(np.all(warped == self.centre.features[name].flat[0]))
+            return bool(np.all(warped == centre.features[name].flat[0]))
         return [n for n in self.feature_names
-                if not (self.centre.constant_features[n] and all(constant_in(n, nb) for nb in neighbours))]
+                if not (centre.constant_features[n] and all(constant_in(n, nb) for nb in neighbours))]
 
-    def _buffers_for(self, channels: int, names: list[str], pad: int) -> PackedWindow:
+    def _buffers_for(self, centre: PreparedFrame, channels: int, names: list[str], pad: int) -> PackedWindow:
         key = (channels, tuple(names), pad)
-        if key == self._key:
+        if key == self._key and centre is self._centre:
             return self._buffers
         self._buffers = None  # the old buffers go before the new ones are made
-        centre = self.centre
         height, width = centre.render.shape
         padded = (height + 2 * pad, width + 2 * pad)
         values = np.empty((self.slots, channels) + padded, np.float32)
@@ -196,17 +197,18 @@ class WindowPacker:
             inv_feature_norm = np.zeros((0, 1, 1), np.float32)
         self._buffers = PackedWindow(values, variances, valid, features, feature_variances, group_start,
                                      inv_feature_norm, height, width, pad)
-        self._key = key
+        self._centre, self._key = centre, key
         return self._buffers
 
-    def pack(self, value: np.ndarray, variance: np.ndarray, pooled: np.ndarray, neighbours: list[Neighbour],
-             pad: int, without_features: np.ndarray | None = None) -> PackedWindow:
-        """A component's window: frame t's signal (value, its own variance and its
-        pooled variance, `variance.py`) as centres and as candidates, then each
-        neighbour warped to t. Centres where `without_features` (H, W) is set are
-        weighed by colour alone (their 1 / ‖∇f‖² terms 0, so every Φ_j² is 0)."""
-        names = self.compared_features(neighbours)
-        buffers = self._buffers_for(value.shape[-1], names, pad)
+    def pack(self, centre: PreparedFrame, value: np.ndarray, variance: np.ndarray, pooled: np.ndarray,
+             neighbours: list[Neighbour], pad: int, without_features: np.ndarray | None = None) -> PackedWindow:
+        """A component's window: frame t (`centre`: its features) and its signal there
+        (value, its own variance and its pooled variance, `variance.py`) as centres
+        and as candidates, then each neighbour warped to t. Centres where
+        `without_features` (H, W) is set are weighed by colour alone (their 1 / ‖∇f‖²
+        terms 0, so every Φ_j² is 0)."""
+        names = self.compared_features(centre, neighbours)
+        buffers = self._buffers_for(centre, value.shape[-1], names, pad)
         frames = 2 + len(neighbours)
         pack_into(buffers.values[0], np.asarray(value, np.float32), pad, False)
         buffers.values[1] = buffers.values[0]

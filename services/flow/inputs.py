@@ -1,8 +1,9 @@
 """The render EXR as the flow and filter stages read it (DESIGN.md, "Frame file").
 
-A frame names its components (attribute `components`, `residual` last) and which of
-them are diffuse (`diffuse_components`); a diffuse component is also stored as
-albedo × irradiance. Motion layers are optional: a render without path-space motion
+A frame names its components (attribute `components`, `residual` last), which of
+them are diffuse (`diffuse_components`) and which are the emitters seen directly
+(`emission_components`, optional); a diffuse component is also stored as albedo ×
+irradiance. Motion layers are optional: a render without path-space motion
 simply has no `<c>.motion`.
 """
 from __future__ import annotations
@@ -28,6 +29,7 @@ class RenderFrame:
     attributes: dict[str, str]
     components: list[str]
     diffuse_components: list[str]
+    emission_components: list[str]
 
     @classmethod
     def read(cls, path: Path) -> "RenderFrame":
@@ -43,10 +45,11 @@ class RenderFrame:
         components = _names(attributes, "components")
         if not components:
             raise ValueError(f"{path}: the attribute 'components' is missing or empty")
-        diffuse = _names(attributes, "diffuse_components")
-        unknown = [c for c in diffuse if c not in components]
-        if unknown:
-            raise ValueError(f"{path}: diffuse_components {unknown} are not among components {components}")
+        diffuse, emission = _names(attributes, "diffuse_components"), _names(attributes, "emission_components")
+        for key, names in (("diffuse_components", diffuse), ("emission_components", emission)):
+            unknown = [c for c in names if c not in components]
+            if unknown:
+                raise ValueError(f"{path}: {key} {unknown} are not among components {components}")
         required = ["color"]
         for c in components:
             required += [c, f"{c}.var"]
@@ -58,7 +61,7 @@ class RenderFrame:
         spp = attributes.get("spp")
         if spp not in (None, "") and not (str(spp).isdigit() and int(spp) >= 1):
             raise ValueError(f"{path}: the attribute 'spp' is {spp!r}, not a whole number of samples of 1 or more")
-        return cls(path, layers, attributes, components, diffuse)
+        return cls(path, layers, attributes, components, diffuse, emission)
 
     @property
     def shape(self) -> tuple[int, int]:

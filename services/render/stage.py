@@ -237,6 +237,7 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
         "components": ",".join(written),
         "diffuse_components": ",".join(c for c in analysis.diffuse_components if c in written),
         "specular_components": ",".join(c for c in analysis.specular_components if c in written),
+        "emission_components": ",".join(c for c in analysis.emission_components if c in written),
         "analysis": json.dumps(analysis.to_dict()),
     }
     path = layout.render(t)

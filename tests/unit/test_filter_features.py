@@ -1,11 +1,17 @@
 """The features' prefilter (filter/features.py) when the render gives them no
-variance (1 spp): isolated jumps, as behind glass, are noise; straight edges are not."""
+variance (1 spp): isolated jumps, as behind glass, are noise; straight edges are not;
+and which components keep their features unspread (filter/stage.py)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from services.filter import NLMeansParams
 from services.filter.features import feature_noise_floor, one_sample_variance, prefiltered_features
+from services.filter.stage import FilterInputs, filter_inputs, keeps_exact_features
+from services.flow.inputs import RenderFrame
+from services.pipeline.spec import JobSpec
+from services.render.stage import variance_of_mean
 
 
 def depth_with_an_edge_and_jumps():
@@ -28,12 +34,11 @@ def test_one_sample_variance_sees_jumps_not_edges():
     assert not np.any(one_sample_variance(np.ones((2, 5, 3), np.float32)))
 
 
-def test_from_two_spp_a_scatter_of_two_surfaces_is_noise_on_both_sides_and_edges_are_not():
+def test_a_scatter_of_two_surfaces_is_noise_on_both_sides_and_edges_are_not():
     """A highlight's edge in a metal ball: three pixels in ten, at random, are a second
-    surface (depth 0.5 among 4), and the render saw no variance in any (a pixel's two
-    paths went the same way). The majority's pixels equal their median, yet are noisy
-    too from 2 spp on; at 1 spp, and on either side of a straight edge, nothing
-    changes."""
+    surface (depth 0.5 among 4), and the render saw no variance in any (a pixel's one or
+    two paths went the same way). The majority's pixels equal their median, yet are
+    noisy too, spread; unspread, and on either side of a straight edge, they are not."""
     rng = np.random.default_rng(3)
     depth, _ = depth_with_an_edge_and_jumps()
     depth[:, :8] = np.where(rng.uniform(size=(16, 8)) < 0.3, 0.5, 4.0)[..., None]
@@ -41,11 +46,12 @@ def test_from_two_spp_a_scatter_of_two_surfaces_is_noise_on_both_sides_and_edges
     majority = np.zeros(depth.shape[:2], bool)  # the pixels of 4 that match their median exactly
     majority[2:-2, 2:6] = (depth[2:-2, 2:6, 0] == 4.0) & (one_sample[2:-2, 2:6, 0] == 0)
     assert majority.sum() > 20
-    np.testing.assert_array_equal(feature_noise_floor(depth, 1), one_sample)
-    at_two = feature_noise_floor(depth, 2)
-    assert np.all(at_two[majority] > 0.1)
-    assert np.all(at_two >= one_sample / 2)
-    assert not np.any(at_two[:, 10:14])  # the edge at 11 | 12, no jump within two pixels
+    for spp in (1, 2):
+        np.testing.assert_array_equal(feature_noise_floor(depth, spp, spread=False), one_sample / spp)
+        spread = feature_noise_floor(depth, spp) * spp
+        assert np.all(spread[majority] > 0.2)
+        assert np.all(spread >= one_sample)
+        assert not np.any(spread[:, 10:14])  # the edge at 11 | 12, no jump within two pixels
 
 
 def test_a_feature_without_variance_loses_its_jumps_and_keeps_its_edge():
@@ -75,3 +81,55 @@ def test_at_a_few_spp_jumps_the_render_saw_no_variance_in_are_noise_still():
     features, _ = prefiltered_features(layers, ["depth"], NLMeansParams(), 1.0, spp=4096)
     for y, x in jumps:
         assert features["depth"][y, x, 0] < 1.0
+
+
+@pytest.mark.parametrize("spp", [1, 2, 16])
+def test_the_emitters_outline_keeps_its_features_exact_and_the_residual_at_one_spp(spp):
+    frame = RenderFrame.from_layers(
+        {name: np.zeros((1, 1, 3), np.float32) for c in ("emission", "residual", "reflection") for name in (c, c + ".var")}
+        | {"color": np.zeros((1, 1, 3), np.float32)},
+        {"components": "reflection,emission,residual", "emission_components": "emission", "spp": str(spp)})
+    assert keeps_exact_features("emission", frame)
+    assert keeps_exact_features("residual", frame) == (spp == 1)
+    assert not keeps_exact_features("reflection", frame)
+
+
+def lamp_and_its_mirror_image(size=48, seed=0):
+    """1 spp, one frame: a lamp seen directly (emission 17), the pixels of whose outline
+    are each one sample's hit or miss; beside it the lamp seen in a mirror (the
+    reflection), a scatter of hits (13.4) among the misses that saw the ceiling. A hit's
+    features are the lamp's (albedo 0), a miss's the ceiling's (0.8)."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size]
+    box = lambda lo, hi: (y >= lo) & (y < hi) & (x >= lo) & (x < hi)
+    outline = box(7, 25) & ~box(9, 23)
+    lamp = np.where(outline, rng.uniform(size=(size, size)) < 0.5, box(8, 24))
+    mirrored = box(28, 44) & (rng.uniform(size=(size, size)) < 0.6)
+    three = lambda a: np.repeat(a[..., None], 3, -1).astype(np.float32)
+    layers = {"emission": three(17.0 * lamp), "reflection": three(13.4 * mirrored)}
+    for c in ("emission", "reflection"):  # at 1 spp the render's variance is the 3x3 spread
+        layers[f"{c}.var"] = variance_of_mean(layers[c], layers[c] ** 2, 1).astype(np.float32)
+    layers["color"] = layers["emission"] + layers["reflection"]
+    layers["albedo"] = three(np.where(lamp | mirrored, 0.0, 0.8))
+    layers["normal"] = np.broadcast_to(np.array([0, -1, 0], np.float32), (size, size, 3)).copy()
+    layers["depth"] = np.full((size, size, 1), 2.0, np.float32)
+    layers["visibility"] = np.ones((size, size, 1), np.float32)
+    for feature in ("albedo", "normal", "depth", "visibility"):
+        layers[f"{feature}.var"] = np.zeros_like(layers[feature])
+    attributes = {"components": "emission,reflection", "emission_components": "emission", "spp": "1", "frame": "0"}
+    return RenderFrame.from_layers(layers, attributes), box
+
+
+def test_at_one_spp_a_mirrored_scatter_is_smoothed_and_the_lamp_stays_within_its_outline():
+    """The reflection's features spread, its hits and misses are one noisy surface and
+    average out (unspread, each kept its kind: the core's spread 4.8 of the input's
+    6.7); the emission's kept exact, no light leaves the lamp's outline and none of its
+    inside is lost (under 1e-3 and 0.01) (spread, 0.21 leaked two pixels out and the inside fell to 16.25)."""
+    frame, box = lamp_and_its_mirror_image()
+    inputs = FilterInputs(0, {0: frame}, {"prev": None, "next": None}, 0, 0, 0.0)
+    filtered, _, _ = filter_inputs(inputs, JobSpec(frames="0:1", spp=1, resolution=(48, 48)))
+    emission, reflection = filtered["emission"][..., 0], filtered["reflection"][..., 0]
+    assert emission[box(4, 28) & ~box(6, 26)].max() < 1e-3
+    assert emission[box(10, 22)].min() > 16.99
+    core = box(31, 41)
+    assert reflection[core].std() < 0.25 * frame.layers["reflection"][..., 0][core].std()

@@ -102,18 +102,20 @@ def assert_packed_alike(packed, expected):
 
 
 def test_packed_windows_are_the_window_frames_packed_for_every_component_in_turn():
-    """Three components in a row through one packer, so that each finds the buffers
-    of the one before: two neighbours, then one (fewer frames, same buffers), then
-    none (frame t alone, another pad)."""
+    """Components in a row through one packer, so that each finds the buffers of the
+    one before: two neighbours, then one (fewer frames, same buffers), then none
+    (frame t alone, another pad), then two again with frame t prepared with other
+    features (as the components that keep their features exact have it), then back."""
     rng = np.random.default_rng(3)
-    centre = prepared(rng, 1)
+    centre, other_centre = prepared(rng, 1), prepared(rng, 1)
     frames = [prepared(rng, 0), prepared(rng, 2)]
-    packer = WindowPacker(centre, 2, NAMES, K_F, TAU, VARIANCE_SCALE)
-    for count, pad in ((2, 8), (1, 8), (0, 13)):
+    packer = WindowPacker(2, NAMES, K_F, TAU, VARIANCE_SCALE)
+    for count, pad, centre in ((2, 8, centre), (1, 8, centre), (0, 13, centre), (0, 13, other_centre),
+                               (2, 8, centre)):
         centre.render = render_of(rng, 1)  # another component, the same features
         value, variance, pooled = signal(centre)
         neighbours = [neighbour_of(rng, frame) for frame in frames[:count]]
-        packed = packer.pack(value, variance, pooled, neighbours, pad)
+        packed = packer.pack(centre, value, variance, pooled, neighbours, pad)
         expected = pack_window(reference_window(centre, value, variance, pooled, neighbours), pad, K_F, TAU, NAMES,
                                VARIANCE_SCALE)
         assert_packed_alike(packed, expected)
@@ -133,10 +135,10 @@ def test_a_feature_constant_in_frame_t_is_compared_only_where_a_neighbour_breaks
         visibility[10:20, 5:30] = 1.0
     frames = [prepared(rng, 0, visibility=shadow), prepared(rng, 2, visibility=visibility)]
     neighbours = [neighbour_of(rng, frame) for frame in frames]
-    packer = WindowPacker(centre, 2, NAMES, K_F, TAU, VARIANCE_SCALE)
-    assert packer.compared_features(neighbours) == (NAMES if broken else NAMES[:3])
+    packer = WindowPacker(2, NAMES, K_F, TAU, VARIANCE_SCALE)
+    assert packer.compared_features(centre, neighbours) == (NAMES if broken else NAMES[:3])
     value, variance, pooled = signal(centre)
-    packed = packer.pack(value, variance, pooled, neighbours, 8)
+    packed = packer.pack(centre, value, variance, pooled, neighbours, 8)
     expected = pack_window(reference_window(centre, value, variance, pooled, neighbours), 8, K_F, TAU, NAMES,
                            VARIANCE_SCALE)
     assert_packed_alike(packed, expected)
@@ -154,7 +156,7 @@ def test_a_component_black_in_frame_t_is_zero_only_where_its_whole_window_is(lit
                  "light." + ("flow_bwd" if d == "prev" else "flow_fwd") + "_valid": m.valid[..., None]}
              for d, m in motions.items()}
     params = NLMeansParams()
-    packer = WindowPacker(frames[1], 2, NAMES, params.k_f, params.tau, params.feature_variance_scale)
+    packer = WindowPacker(2, NAMES, params.k_f, params.tau, params.feature_variance_scale)
     filtered, described, radius = filter_component("light", frames, 1, flows, packer, params)
     assert described == ["1", "0:flow", "2:flow"] and radius == params.radius
     if lit is None:

@@ -46,6 +46,8 @@ def test_frame_holds_designs_layers(glass_frame):
         assert layers[feature].shape[2] == channels
         assert feature + ".var" in layers
     assert attributes["spp"] == "8" and attributes["frame"] == "1"
+    assert attributes["diffuse_components"] == "diffuse_direct,diffuse_indirect"
+    assert attributes["emission_components"] == "emission"  # the lamp seen directly (EL)
     analysis = json.loads(attributes["analysis"])
     assert set(analysis["reasons"]) == set(components)
 
