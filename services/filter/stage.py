@@ -19,6 +19,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from services.flow.inputs import RESIDUAL, RenderFrame
@@ -81,6 +82,16 @@ def window_frames(spec: JobSpec, t: int) -> list[int]:
     if not (spec.filter.method == "nlmeans" and spec.filter.temporal):
         return [t]
     return [t] + [s for s in (t - 1, t + 1) if s in spec.frame_range]
+
+
+# At 1 spp the residual's centres this near a hole go by colour alone (filter_component).
+RESIDUAL_HOLE_REACH = 2
+
+
+def within(mask: np.ndarray, reach: int) -> np.ndarray:
+    """The pixels within `reach` pixels of one set in `mask` (H, W) (a square around each)."""
+    side = 2 * reach + 1
+    return cv2.dilate(mask.astype(np.uint8), np.ones((side, side), np.uint8)).astype(bool)
 
 
 def keeps_exact_features(component: str, render: RenderFrame) -> bool:
@@ -160,10 +171,24 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # ball, the ceiling beside the lamp). Compared, they matched that surface and
         # kept the hole dark, a new hole every frame: by colour alone, at 640x360 the
         # flicker fell 6% at 2 spp and the relMSE 4% at 1 (README, "bench tradeoff").
+        #
+        # At 1 spp the residual's centres near a hole go by colour alone as well: where
+        # the lamp is seen through the balls, each pixel's one path hit it or missed,
+        # and a hit's features, the lamp's, keep it to the other hits, so each came out
+        # as its own kind (13 where the truth is 4-10), a new pattern every frame. By
+        # colour, with the pooled variance of that mix, hits and misses average.
+        # Cornell-glass, `bench tradeoff`, relMSE and flicker at 1 spp: five frames at
+        # 640x360 0.00556 -> 0.00545, 0.0720 -> 0.0443 (OIDN 0.0563 with albedo/normal);
+        # 320x240 0.01114 -> 0.01121, 0.258 -> 0.243; 160x120 0.0256 -> 0.0263, 0.629 ->
+        # 0.366. Within one pixel, the flicker at 320x240 rose to 0.313. At 2 and 4 spp,
+        # where the pattern is a scatter and its features are spread, it rose 18-117%
+        # (but for 4 spp at 640x360, 12% down).
         by_colour_alone = brightness.holes
         if centre.render.spp > 1:
             by_colour_alone = (by_colour_alone | brightness.scattered
                                | brightness.fireflies(pooled, CENTRE_FIREFLY_SIGMAS))
+        elif component == RESIDUAL:
+            by_colour_alone = within(by_colour_alone, RESIDUAL_HOLE_REACH)
         window = packer.pack(centre, value, variance, pooled, neighbours, radius + params.patch,
                              without_features=by_colour_alone)
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon,

@@ -1,6 +1,7 @@
 """The features' prefilter (filter/features.py) when the render gives them no
 variance (1 spp): isolated jumps, as behind glass, are noise; straight edges are not;
-and which components keep their features unspread (filter/stage.py)."""
+and which components keep their features unspread, and which centres go by colour
+alone at 1 spp (filter/stage.py)."""
 from __future__ import annotations
 
 import numpy as np
@@ -94,11 +95,12 @@ def test_the_emitters_outline_keeps_its_features_exact_and_the_residual_at_one_s
     assert not keeps_exact_features("reflection", frame)
 
 
-def lamp_and_its_mirror_image(size=48, seed=0):
+def lamp_and_its_mirror_image(mirror="reflection", size=48, seed=0):
     """1 spp, one frame: a lamp seen directly (emission 17), the pixels of whose outline
-    are each one sample's hit or miss; beside it the lamp seen in a mirror (the
-    reflection), a scatter of hits (13.4) among the misses that saw the ceiling. A hit's
-    features are the lamp's (albedo 0), a miss's the ceiling's (0.8)."""
+    are each one sample's hit or miss; beside it the lamp seen in a mirror (`mirror`:
+    the reflection, or the residual, where a lamp seen through specular chains goes), a
+    scatter of hits (13.4) among the misses that saw the ceiling. A hit's features are
+    the lamp's (albedo 0), a miss's the ceiling's (0.8)."""
     rng = np.random.default_rng(seed)
     y, x = np.mgrid[0:size, 0:size]
     box = lambda lo, hi: (y >= lo) & (y < hi) & (x >= lo) & (x < hi)
@@ -106,30 +108,33 @@ def lamp_and_its_mirror_image(size=48, seed=0):
     lamp = np.where(outline, rng.uniform(size=(size, size)) < 0.5, box(8, 24))
     mirrored = box(28, 44) & (rng.uniform(size=(size, size)) < 0.6)
     three = lambda a: np.repeat(a[..., None], 3, -1).astype(np.float32)
-    layers = {"emission": three(17.0 * lamp), "reflection": three(13.4 * mirrored)}
-    for c in ("emission", "reflection"):  # at 1 spp the render's variance is the 3x3 spread
+    layers = {"emission": three(17.0 * lamp), mirror: three(13.4 * mirrored)}
+    for c in ("emission", mirror):  # at 1 spp the render's variance is the 3x3 spread
         layers[f"{c}.var"] = variance_of_mean(layers[c], layers[c] ** 2, 1).astype(np.float32)
-    layers["color"] = layers["emission"] + layers["reflection"]
+    layers["color"] = layers["emission"] + layers[mirror]
     layers["albedo"] = three(np.where(lamp | mirrored, 0.0, 0.8))
     layers["normal"] = np.broadcast_to(np.array([0, -1, 0], np.float32), (size, size, 3)).copy()
     layers["depth"] = np.full((size, size, 1), 2.0, np.float32)
     layers["visibility"] = np.ones((size, size, 1), np.float32)
     for feature in ("albedo", "normal", "depth", "visibility"):
         layers[f"{feature}.var"] = np.zeros_like(layers[feature])
-    attributes = {"components": "emission,reflection", "emission_components": "emission", "spp": "1", "frame": "0"}
+    attributes = {"components": f"emission,{mirror}", "emission_components": "emission", "spp": "1", "frame": "0"}
     return RenderFrame.from_layers(layers, attributes), box
 
 
-def test_at_one_spp_a_mirrored_scatter_is_smoothed_and_the_lamp_stays_within_its_outline():
-    """The reflection's features spread, its hits and misses are one noisy surface and
-    average out (unspread, each kept its kind: the core's spread 4.8 of the input's
-    6.7); the emission's kept exact, no light leaves the lamp's outline and none of its
-    inside is lost (under 1e-3 and 0.01) (spread, 0.21 leaked two pixels out and the inside fell to 16.25)."""
-    frame, box = lamp_and_its_mirror_image()
+@pytest.mark.parametrize("mirror", ["reflection", "residual"])
+def test_at_one_spp_a_mirrored_scatter_is_smoothed_and_the_lamp_stays_within_its_outline(mirror):
+    """The lamp in a mirror: the reflection's features spread, its hits and misses are
+    one noisy surface; the residual's kept exact, but its centres near a miss weighed by
+    colour alone; either way they average out (before, each kept its kind: the core's
+    spread 4.8 of the input's 6.7). The emission's features kept exact, no light leaves
+    the lamp's outline and none of its inside is lost (spread, 0.21 leaked two pixels
+    out and the inside fell to 16.25)."""
+    frame, box = lamp_and_its_mirror_image(mirror)
     inputs = FilterInputs(0, {0: frame}, {"prev": None, "next": None}, 0, 0, 0.0)
     filtered, _, _ = filter_inputs(inputs, JobSpec(frames="0:1", spp=1, resolution=(48, 48)))
-    emission, reflection = filtered["emission"][..., 0], filtered["reflection"][..., 0]
+    emission, mirrored = filtered["emission"][..., 0], filtered[mirror][..., 0]
     assert emission[box(4, 28) & ~box(6, 26)].max() < 1e-3
     assert emission[box(10, 22)].min() > 16.99
     core = box(31, 41)
-    assert reflection[core].std() < 0.25 * frame.layers["reflection"][..., 0][core].std()
+    assert mirrored[core].std() < 0.25 * frame.layers[mirror][..., 0][core].std()
