@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from services.flow.inputs import RESIDUAL, RenderFrame
-from services.filter.features import available_features, depth_scale, prefiltered_features
+from services.filter.features import FEATURE_NAMES, available_features, depth_scale, prefiltered_features
 from services.filter.nlmeans import NLMeansParams, feature_gradient_norm, filter_packed
 from services.filter.variance import CENTRE_FIREFLY_SIGMAS, brightness_of, pooled_variance, without_fireflies
 from services.filter.window import Neighbour, PreparedFrame, WindowPacker, motion_to_neighbour
@@ -43,18 +43,29 @@ VALUE_LIMIT = np.float32(1e30)
 # at VALUE_LIMIT made it look exact enough to keep (it came out 3.5e15, and one of 1e18
 # as it was). This still keeps the weighted sums of (2 · 10 + 1)² variances finite.
 VARIANCE_LIMIT = np.float32(1e35)
+# A feature's noise floor and its gradient are squares of its differences, which must
+# stay finite in float32: a normal of -Inf, replaced by -VALUE_LIMIT, squared to inf.
+# Every sound feature is within ±1 (depth is divided by the frame's largest).
+FEATURE_LIMIT = np.float32(1e15)
+
+
+def _limit_of(name: str) -> np.float32:
+    if is_variance_layer(name):
+        return VARIANCE_LIMIT
+    return FEATURE_LIMIT if name in FEATURE_NAMES else VALUE_LIMIT
 
 
 def _sanitized(layers: dict[str, np.ndarray], counts: Counter) -> dict[str, np.ndarray]:
     """NaN/Inf replaced in every layer (counted as `nonfinite`; `exr.sanitize`: a
     value's ±Inf and a variance's NaN/Inf become the limit) and magnitudes clamped to
-    VALUE_LIMIT, variances to VARIANCE_LIMIT (`clamped`): one bad sample must not
-    spread through the filter's window, nor stay as it is for want of a variance."""
+    VALUE_LIMIT, features to FEATURE_LIMIT, variances to VARIANCE_LIMIT (`clamped`):
+    one bad sample must not spread through the filter's window, nor stay as it is for
+    want of a variance."""
     clean = {}
     for name, array in layers.items():
-        variance = is_variance_layer(name)
-        limit = VARIANCE_LIMIT if variance else VALUE_LIMIT
-        array, replaced = sanitize(np.asarray(array, np.float32), variance=variance, largest=float(limit))
+        limit = _limit_of(name)
+        array, replaced = sanitize(np.asarray(array, np.float32), variance=is_variance_layer(name),
+                                   largest=float(limit))
         counts["nonfinite"] += replaced
         if array.size and (array.max() > limit or array.min() < -limit):
             counts["clamped"] += int(np.count_nonzero(np.abs(array) > limit))

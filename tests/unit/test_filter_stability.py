@@ -253,6 +253,9 @@ def test_a_tiny_steady_lamp_keeps_its_brightness(tmp_path):
         assert around.max() < 0.6 and around.min() > -0.3
 
 
+# A -Inf normal, replaced by the largest magnitude a value may have, once overflowed
+# the squares of the features' noise floor and gradient.
+@pytest.mark.filterwarnings("error::RuntimeWarning")
 def test_nonfinite_inputs_are_replaced_and_counted(tmp_path):
     frames = []
     injected = 0
