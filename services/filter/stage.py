@@ -3,7 +3,8 @@ then summed (DESIGN.md, "Stages and their data"; seed-notes §1, §4).
 
 Diffuse components are filtered on their irradiance (smooth lighting, where the
 patch distance can average a lot) and multiplied by the albedo of frame t
-afterwards, so texture detail is never blurred. Writes `filtered/TTTT.exr` (`color`
+afterwards (its `primary_albedo` where the render holds one), so texture detail is
+never blurred. Writes `filtered/TTTT.exr` (`color`
 and each filtered component under its own name), `preview/TTTT.png` and the noisy
 input's `preview/TTTT-noisy.png`. Statistics (non-finite inputs replaced, the
 window) go into the EXR attributes under `filter.`; the timings go to the task log
@@ -205,7 +206,7 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         filtered, _ = filter_packed(window, radius, params.patch, params.k_c, params.epsilon,
                                     variance_floor=params.variance_floor)
     if centre.render.is_diffuse(component):
-        filtered = filtered * centre.render.layers[f"{component}.albedo"]
+        filtered = filtered * centre.render.albedo_to_multiply(component)
     return filtered.astype(np.float32), described, radius
 
 

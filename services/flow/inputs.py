@@ -86,6 +86,12 @@ class RenderFrame:
     def is_diffuse(self, component: str) -> bool:
         return component in self.diffuse_components
 
+    def albedo_to_multiply(self, component: str) -> np.ndarray:
+        """What a diffuse component's filtered irradiance is multiplied back by: the
+        frame's `primary_albedo`, from more samples than a render of few spp has
+        (render/stage.ALBEDO_SPP), else the component's own albedo."""
+        return self.layers.get("primary_albedo", self.layers[f"{component}.albedo"])
+
     def filtered_signal(self, component: str) -> tuple[np.ndarray, np.ndarray]:
         """What the flow and the filter work on: the irradiance of a diffuse
         component (smooth; the albedo texture is multiplied back afterwards), the

@@ -5,7 +5,8 @@ reloads nor recompiles between a job's frames), moved to frame t in place, analy
 once ("what does this scene require?") and rendered by the FSM integrator. The
 integrator's AOVs are sample means and second moments; here they become the frame's
 layers: components, their variance of the mean, albedo × irradiance for the diffuse
-components, and the features.
+components, and the features; below ALBEDO_SPP, also the primary albedo from a pass
+of primary rays alone.
 """
 from __future__ import annotations
 
@@ -46,6 +47,16 @@ log = logging.getLogger(__name__)
 # the neighbours' light lent a pixel whose component is 0 (24x18, 2 spp: 4.3 where
 # the reference is 0).
 ALBEDO_FLOOR = 1e-3
+# Below this many samples a pixel, the frame also holds the primary albedo from a pass
+# of this many (`primary_albedo`), which the filter multiplies the diffuse components'
+# filtered irradiance back by. The render's own albedo is its few samples' mean: at a
+# texture's edge (a checkered floor) one sample's albedo is one square's or the other's,
+# and multiplied back it gave that noise back, a new pattern every frame. The pass
+# traces primary rays alone, about 1/20 of a path's cost a sample. bench tradeoff,
+# relMSE at 1 and 4 spp (320x240, against the filter multiplying by the render's own):
+# cornell-glass 0.0112 -> 0.0099 and 0.00547 -> 0.00506, studio 0.052 -> 0.037 and
+# 0.0153 -> 0.0125; a 64-spp pass gained 1-7% more for 3.6x its time.
+ALBEDO_SPP = 16
 SCENE_CACHE_SIZE = 2
 # Motion is averaged over a few jittered samples per pixel, like any other layer.
 MOTION_SPP = 4
@@ -180,6 +191,16 @@ def render_aovs(prepared: PreparedScene, spp: int, seed: int) -> dict[str, np.nd
     return split_aovs(np.array(image), prepared.plan)
 
 
+def albedo_pass(prepared: PreparedScene, spp: int, seed: int) -> np.ndarray:
+    """The primary hit's diffuse albedo, (H, W, 3), from `spp` primary rays a pixel
+    (Mitsuba's `aov` integrator evaluates the same diffuse reflectance at the first
+    hit as the path integrator's `primary_albedo`), floored and capped as
+    `frame_layers` does the render's own."""
+    integrator = mi.load_dict({"type": "aov", "aovs": "albedo:albedo"})
+    albedo = np.array(mi.render(prepared.loaded.scene, integrator=integrator, spp=spp, seed=seed))[..., :3]
+    return np.where(albedo > ALBEDO_FLOOR, np.minimum(albedo, 1.0), 1.0).astype(np.float32)
+
+
 def motion_requests(analysis: SceneAnalysis, written: list[str]) -> tuple[list[str], dict[str, str]]:
     """Which components get primary-hit motion and which path-space motion (name ->
     "R" or "T"). Residual has none: the flow stage estimates its motion from images.
@@ -228,6 +249,8 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
     skip_zero = set() if analysis.residual_nonzero else {"residual"}
     layers, written = frame_layers(aovs, prepared.plan, spec.spp, skip_zero)
     layers.update(frame_motion(prepared, spec, t, written, frame_seed(layout.root.name, t, "motion")))
+    if spec.spp < ALBEDO_SPP and any(c in analysis.diffuse_components for c in written):
+        layers["primary_albedo"] = albedo_pass(prepared, ALBEDO_SPP, frame_seed(layout.root.name, t, "albedo"))
     attributes = {
         "frame": t,
         "spp": spec.spp,

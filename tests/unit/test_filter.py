@@ -389,6 +389,28 @@ def test_albedo_texture_is_multiplied_back_untouched(tmp_path):
     np.testing.assert_allclose(filtered["diffuse_direct"], layers["diffuse_direct.albedo"] * 0.7, rtol=1e-5)
 
 
+def test_a_primary_albedo_of_more_samples_is_what_the_irradiance_is_multiplied_back_by(tmp_path):
+    """Noise-free irradiance over a checkerboard whose edges the render's one sample a
+    pixel aliased: the frame's `primary_albedo`, from more samples, is what comes back,
+    not the render's own aliased albedo."""
+    scene = SyntheticScene(20, 20, components=("diffuse_direct", "residual"), diffuse=("diffuse_direct",))
+    layout, spec = _job(tmp_path, scene, 1, spp=1)
+    layers, attributes = read_exr(layout.render(0))
+    rng = np.random.default_rng(1)
+    squares = (np.add.outer(np.arange(20) // 5, np.arange(20) // 5) % 2).astype(np.float32)[..., None]
+    coverage = np.clip(squares + rng.uniform(-0.5, 0.5, squares.shape), 0, 1)  # a sample per pixel
+    aliased = np.repeat(np.where(rng.uniform(size=squares.shape) < coverage, 0.8, 0.15), 3, -1).astype(np.float32)
+    antialiased = np.repeat(0.15 + 0.65 * coverage, 3, -1).astype(np.float32)
+    layers["diffuse_direct.albedo"] = aliased
+    layers["diffuse_direct.irradiance"] = np.full_like(aliased, 0.7)
+    layers["diffuse_direct.irradiance.var"] = np.zeros_like(aliased)
+    layers["diffuse_direct"] = aliased * 0.7
+    layers["primary_albedo"] = antialiased
+    write_exr(layout.render(0), layers, attributes)
+    filtered, _ = read_exr(filter_frame(layout, spec, 0))
+    np.testing.assert_allclose(filtered["diffuse_direct"], antialiased * 0.7, rtol=1e-5)
+
+
 def test_missing_inputs_are_named(tmp_path):
     scene = SyntheticScene(16, 16)
     layout, spec = _job(tmp_path, scene, 2, spp=4)

@@ -12,7 +12,7 @@ import pytest
 
 from services.pipeline.jobs import create_job
 from services.pipeline.spec import JobSpec
-from services.render.stage import render_frame, variance_of_mean
+from services.render.stage import ALBEDO_FLOOR, ALBEDO_SPP, render_frame, variance_of_mean
 from services.store.exr import read_exr
 from services.store.png import read_png
 
@@ -50,6 +50,24 @@ def test_frame_holds_designs_layers(glass_frame):
     assert attributes["emission_components"] == "emission"  # the lamp seen directly (EL)
     analysis = json.loads(attributes["analysis"])
     assert set(analysis["reasons"]) == set(components)
+
+
+def test_below_16_spp_the_frame_holds_the_primary_albedo_of_16(glass_frame, tmp_path):
+    """At 8 spp the frame holds the primary albedo of a 16-spp pass: floored and capped
+    as the render's own, and the same where the render's is the same over 3x3 (inside
+    a surface of one colour); at 16 spp the render's own is enough and none is written."""
+    _, layers, _ = glass_frame
+    primary, own = layers["primary_albedo"], layers["diffuse_direct.albedo"]
+    assert primary.shape == own.shape and primary.min() >= ALBEDO_FLOOR and primary.max() <= 1.0
+    flat = np.ones(own.shape[:2], bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            flat &= np.all(np.roll(own, (dy, dx), (0, 1)) == own, axis=-1)
+    flat[[0, -1]], flat[:, [0, -1]] = False, False
+    assert flat.sum() > 100
+    np.testing.assert_allclose(primary[flat], own[flat], atol=0.02)
+    job = make_job(tmp_path, "builtin:cornell-glass", spp=ALBEDO_SPP, frames="0:1")
+    assert "primary_albedo" not in read_exr(render_frame(job.layout, job.spec, 0))[0]
 
 
 def test_the_noisy_preview_is_there_once_the_frame_is_rendered(glass_frame):
