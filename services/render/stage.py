@@ -70,6 +70,7 @@ class PreparedScene:
     analysis: SceneAnalysis
     plan: RenderPlan
     integrator: object
+    albedo_integrator: object  # Mitsuba's `aov` integrator, for `albedo_pass`
     animation: AnimationSpec | None
     load_seconds: float
 
@@ -118,7 +119,9 @@ def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:
     plan = RenderPlan(analysis.automaton, lobes, tuple(analysis.components), tuple(analysis.diffuse_components))
     integrator = mi.load_dict({"type": PLUGIN_NAME, **integrator_settings})
     integrator.configure(plan)
-    prepared = PreparedScene(loaded, analysis, plan, integrator, animation, time.perf_counter() - started)
+    albedo_integrator = mi.load_dict({"type": "aov", "aovs": "albedo:albedo"})
+    prepared = PreparedScene(loaded, analysis, plan, integrator, albedo_integrator, animation,
+                             time.perf_counter() - started)
     _cache[key] = prepared
     while len(_cache) > SCENE_CACHE_SIZE:
         _cache.popitem(last=False)
@@ -196,8 +199,8 @@ def albedo_pass(prepared: PreparedScene, spp: int, seed: int) -> np.ndarray:
     (Mitsuba's `aov` integrator evaluates the same diffuse reflectance at the first
     hit as the path integrator's `primary_albedo`), floored and capped as
     `frame_layers` does the render's own."""
-    integrator = mi.load_dict({"type": "aov", "aovs": "albedo:albedo"})
-    albedo = np.array(mi.render(prepared.loaded.scene, integrator=integrator, spp=spp, seed=seed))[..., :3]
+    albedo = np.array(mi.render(prepared.loaded.scene, integrator=prepared.albedo_integrator, spp=spp,
+                                seed=seed))[..., :3]
     return np.where(albedo > ALBEDO_FLOOR, np.minimum(albedo, 1.0), 1.0).astype(np.float32)
 
 
