@@ -39,8 +39,9 @@ pooled variance of such a mix is as large as its contrast), and spread, the lamp
 over its edge. That is the emission, the emitter seen directly, at every spp, and at
 1 spp also the residual, which holds the lamp seen through the balls (at 1 spp every
 pixel of that blob's outline is one sample's hit or miss). Measured on cornell-glass
-with the spread for every component, then without it for these (relMSE): at 1 spp, at 320x240 0.0346 against 0.0111 (the emission's error 12x), at
-160x120 0.110 against 0.0256; the residual spread at 1 spp as well took the flicker
+with the spread for every component, then without it for these (relMSE): at 1 spp,
+at 320x240 0.0346 against 0.0111 (the emission's error 12x), at 160x120 0.110
+against 0.0256; the residual spread at 1 spp as well took the flicker
 over five frames at 640x360 from 0.072 to 0.048, but put 12% on the relMSE at
 320x240 and 2.9x at 160x120. Against the spread for none at 1 spp, this took 13%,
 10%, 5% off the relMSE at 640x360, 320x240, 160x120 (and 6%, 3%, 2% off the
