@@ -89,8 +89,20 @@ class RenderFrame:
     def albedo_to_multiply(self, component: str) -> np.ndarray:
         """What a diffuse component's filtered irradiance is multiplied back by: the
         frame's `primary_albedo`, from more samples than a render of few spp has
-        (render/stage.ALBEDO_SPP), else the component's own albedo."""
-        return self.layers.get("primary_albedo", self.layers[f"{component}.albedo"])
+        (render/stage.PRIMARY_PASS_SPP), else the component's own albedo; and the own one
+        where the pass found none, but the render's samples did (a diffuse edge
+        its rays missed, or a pixel whose component is not 0 however dark)."""
+        own = self.layers[f"{component}.albedo"]
+        primary = self.layers.get("primary_albedo")
+        return own if primary is None else np.where(primary > 0, primary, own)
+
+    def emission_from_primary_pass(self, component: str) -> np.ndarray | None:
+        """An emission component's `primary_emission`, the emitters seen directly from
+        more primary rays than a render of few spp has (render/stage.PRIMARY_PASS_SPP),
+        or None where the frame holds none or the component is no emission."""
+        if component not in self.emission_components:
+            return None
+        return self.layers.get("primary_emission")
 
     def filtered_signal(self, component: str) -> tuple[np.ndarray, np.ndarray]:
         """What the flow and the filter work on: the irradiance of a diffuse

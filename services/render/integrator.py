@@ -15,6 +15,13 @@ The AOVs are, per component, the sample mean and the sample second moment (the
 per-pixel variance of the mean follows from both, given a box reconstruction
 filter), the albedo of the primary hit (to factor the diffuse components into
 albedo × irradiance) and the features of the first non-specular vertex.
+
+The primary albedo is the diffuse reflectance of a primary hit whose BSDF has a lobe
+classed D, and 0 at any other (glass, a mirror, a glossy metal classed R, the sky):
+no diffuse component has paths there, and the filter multiplies the diffuse
+components' filtered irradiance back by this albedo (filter/stage.py), so 0 keeps
+what the neighbours lend a pixel from showing. `PrimaryPassIntegrator` traces the
+same albedo, and the emitter seen directly, with primary rays alone.
 """
 from __future__ import annotations
 
@@ -31,10 +38,12 @@ from services.store.exr import channel_letters
 mi = mitsuba()
 
 PLUGIN_NAME = "pathfarm_fsm"
+PRIMARY_PASS_PLUGIN_NAME = "pathfarm_primary_pass"
 
 # Features of the first non-specular vertex (DESIGN.md "Frame file"), with channels.
 FEATURES = (("albedo", 3), ("normal", 3), ("position", 3), ("depth", 1), ("visibility", 1))
 PRIMARY_ALBEDO = "primary_albedo"
+PRIMARY_EMISSION = "primary_emission"  # written by the render stage, from PrimaryPassIntegrator
 SECOND_MOMENT = ".sq"
 
 
@@ -64,6 +73,20 @@ class RenderPlan:
         layers += list(FEATURES)
         layers += [(name + SECOND_MOMENT, n) for name, n in FEATURES]
         return layers
+
+
+def _primary_intersection(integrator, scene, ray, active):
+    """The first intersection of the camera ray, and the distance to it already
+    travelled (the depth feature counts from the camera): hidden area emitters are
+    seen through, as in `path`."""
+    path_length = mi.Float(0)
+    pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
+    if dr.hint(integrator.hide_emitters, mode="scalar"):
+        skip = pi.is_valid() & (pi.shape.emitter() != None) & active  # noqa: E711 (Dr.Jit pointer test)
+        si_skip = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, skip)
+        pi[skip] = integrator.skip_area_emitters(scene, si_skip.spawn_ray(ray.d), True, skip)
+        path_length[skip] = si_skip.t
+    return pi, path_length
 
 
 def _mis_weight(pdf_a, pdf_b):
@@ -147,17 +170,10 @@ class FSMIntegrator(mi.SamplingIntegrator):
         f_position = mi.Point3f(0)
         f_depth = mi.Float(0)
         f_visibility = mi.Float(0)
-        path_length = mi.Float(0)
         primary_albedo = mi.Color3f(0)
         seen_through = mi.Bool(True)  # every vertex so far a null one (a mask, a thin glass passed straight)
 
-        pi = scene.ray_intersect_preliminary(ray, coherent=True, active=active)
-        if dr.hint(self.hide_emitters, mode="scalar"):
-            # Hidden area emitters are seen through, as in `path`
-            skip = pi.is_valid() & (pi.shape.emitter() != None) & active  # noqa: E711 (Dr.Jit pointer test)
-            si_skip = pi.compute_surface_interaction(ray, mi.RayFlags.Minimal, skip)
-            pi[skip] = self.skip_area_emitters(scene, si_skip.spawn_ray(ray.d), True, skip)
-            path_length[skip] = si_skip.t  # the depth feature counts from the camera
+        pi, path_length = _primary_intersection(self, scene, ray, active)
 
         while dr.hint(active, max_iterations=self.max_depth, label="pathfarm FSM path tracer"):
             si = pi.compute_surface_interaction(ray, ray_flags=mi.RayFlags.All)
@@ -181,7 +197,7 @@ class FSMIntegrator(mi.SamplingIntegrator):
             record = active & ~feature_found & (non_specular | ~si.is_valid())
             record_valid = record & si.is_valid()
             # One albedo evaluation serves both the primary hit and the feature vertex
-            first_hit = active & (depth == 0) & si.is_valid()
+            first_hit = active & (depth == 0) & si.is_valid() & non_specular
             albedo = bsdf.eval_diffuse_reflectance(si, record_valid | first_hit)
             if dr.hint(want_primary_albedo, mode="scalar"):
                 primary_albedo[first_hit] = albedo
@@ -310,10 +326,51 @@ def _route(L_c, contribution, component):
     return [L + dr.select(component == c, contribution, 0) for c, L in enumerate(L_c)]
 
 
+class PrimaryPassIntegrator(mi.SamplingIntegrator):
+    """What a primary ray alone finds, for the render's primary pass: the FSM
+    integrator's `primary_albedo` (the diffuse reflectance of a first hit whose BSDF
+    has a lobe classed D, else 0; Mitsuba's `aov` integrator knows no such class and
+    gave a glossy metal its lobe's value at normal incidence, a diffuse albedo where
+    no diffuse light is), and the emitter it sees (the `EL` paths: the same emitter
+    the FSM integrator's first vertex reads, with the same visibility), as AOVs
+    `albedo` and `emission`."""
+
+    AOVS = ("albedo", "emission")
+
+    def __init__(self, props: mi.Properties):
+        super().__init__(props)
+        self._has_diffuse = None
+
+    def configure(self, lobes: LobeTable) -> None:
+        self._has_diffuse = mi.UInt32(lobes.has_diffuse)
+
+    def aov_names(self):
+        return [f"{name}.{letter}" for name in self.AOVS for letter in "RGB"]
+
+    def to_string(self):
+        return "PrimaryPassIntegrator[]"
+
+    def sample(self, scene, sampler, ray, medium=None, active=True):
+        ray = mi.Ray3f(ray)
+        active = mi.Bool(active)
+        pi, _ = _primary_intersection(self, scene, ray, active)
+        si = pi.compute_surface_interaction(ray, ray_flags=mi.RayFlags.All)
+        bsdf = si.bsdf(ray)
+        hit = active & si.is_valid()
+        diffuse = hit & (dr.gather(mi.UInt32, self._has_diffuse, dr.reinterpret_array(mi.UInt32, bsdf), hit) != 0)
+        albedo = dr.select(diffuse, bsdf.eval_diffuse_reflectance(si, diffuse), 0)
+        visible = mi.Bool(active)
+        if dr.hint(self.hide_emitters, mode="scalar"):
+            visible &= si.is_valid()  # a hidden environment
+        emitted = si.emitter(scene).eval(si, visible)
+        return emitted, hit, _channels([albedo, emitted])
+
+
 def register() -> None:
-    """Make `pathfarm_fsm` loadable by name (idempotent)."""
+    """Make `pathfarm_fsm` and `pathfarm_primary_pass` loadable by name (idempotent)."""
     if not getattr(register, "done", False):
         mi.register_integrator(PLUGIN_NAME, lambda props: FSMIntegrator(props))
+        mi.register_integrator(PRIMARY_PASS_PLUGIN_NAME, lambda props: PrimaryPassIntegrator(props))
         register.done = True
 
 

@@ -145,6 +145,9 @@ class LobeTable:
                              for a BSDF whose `eval` cannot be split by lobe
     by_component[rid]        1 if the BSDF's `eval` splits by lobe
                              (`evaluates_by_component`)
+
+    `seen_through`: whether any BSDF has a null lobe, so that a camera ray may pass
+    its first surface (a mask, a thin dielectric) and find what lies behind.
     """
 
     lobes: int
@@ -154,6 +157,7 @@ class LobeTable:
     smooth_symbol: np.ndarray
     by_component: np.ndarray
     several_smooth_lobes: bool
+    seen_through: bool
 
     @classmethod
     def build(cls, scene, threshold: float) -> "LobeTable":
@@ -165,12 +169,13 @@ class LobeTable:
         glossy_as_diffuse = np.zeros(size, dtype=np.uint32)
         smooth_symbol = np.full(size, NULL, dtype=np.uint32)
         by_component = np.ones(size, dtype=np.uint32)
-        several = False
+        several = seen_through = False
         for bsdf in bsdfs:
             rid, as_diffuse = registry_id(bsdf), glossy_counts_as_diffuse(bsdf, threshold)
             symbols = lobe_symbols(bsdf, as_diffuse)
             symbol[rid * lobes : rid * lobes + len(symbols)] = [SYMBOL_IDS[s] for s in symbols]
             has_diffuse[rid] = "D" in symbols
+            seen_through |= "N" in symbols
             glossy_as_diffuse[rid] = as_diffuse
             smooth = [k for k in range(bsdf.component_count()) if int(bsdf.flags(k)) & int(mi.BSDFFlags.Smooth)]
             several |= len(smooth) > 1
@@ -179,4 +184,5 @@ class LobeTable:
         if several:
             for bsdf, splits in zip(bsdfs, evaluates_by_component(bsdfs)):
                 by_component[registry_id(bsdf)] = splits
-        return cls(lobes, symbol, has_diffuse, glossy_as_diffuse, smooth_symbol, by_component, several)
+        return cls(lobes, symbol, has_diffuse, glossy_as_diffuse, smooth_symbol, by_component, several,
+                   seen_through)

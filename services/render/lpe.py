@@ -49,9 +49,9 @@ RESERVED_NAMES = frozenset({RESIDUAL, "color", "albedo", "normal", "position", "
 # Layer names whose channels the frame files fix (XY: store/exr.py's channel_letters),
 # so a component of three (RGB) could not be written under them.
 _CHANNEL_NAMES = frozenset({"motion", "motion_prev", "flow_fwd", "flow_bwd"})
-# The integrator's own AOVs (integrator.PRIMARY_ALBEDO): a component of the same name
-# would give the film two layers of one name, which Mitsuba cannot prepare.
-RENDERER_AOV_NAMES = frozenset({"primary_albedo"})
+# The renderer's own layers (integrator.PRIMARY_ALBEDO, PRIMARY_EMISSION): a component
+# of the same name would give the film, or the frame file, two layers of one name.
+RENDERER_AOV_NAMES = frozenset({"primary_albedo", "primary_emission"})
 _NAME_PATTERN = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 

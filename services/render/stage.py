@@ -5,8 +5,8 @@ reloads nor recompiles between a job's frames), moved to frame t in place, analy
 once ("what does this scene require?") and rendered by the FSM integrator. The
 integrator's AOVs are sample means and second moments; here they become the frame's
 layers: components, their variance of the mean, albedo × irradiance for the diffuse
-components, and the features; below ALBEDO_SPP, also the primary albedo from a pass
-of primary rays alone.
+components, and the features; below PRIMARY_PASS_SPP, also the primary albedo and
+the emitter seen directly, from a pass of primary rays alone.
 """
 from __future__ import annotations
 
@@ -23,7 +23,8 @@ import numpy as np
 
 from services.mitsuba_env import mitsuba
 from services.pipeline.spec import JobSpec
-from services.render.integrator import FEATURES, PLUGIN_NAME, PRIMARY_ALBEDO, SECOND_MOMENT, RenderPlan
+from services.render.integrator import (FEATURES, PLUGIN_NAME, PRIMARY_ALBEDO, PRIMARY_EMISSION,
+                                        PRIMARY_PASS_PLUGIN_NAME, SECOND_MOMENT, RenderPlan)
 from services.render.lobes import LobeTable
 from services.render.lpe import compile_components
 from services.render.motion import motion_layers
@@ -39,24 +40,35 @@ from services.store.png import write_png
 mi = mitsuba()
 log = logging.getLogger(__name__)
 
-# Where the true albedo is below this, the albedo layer holds 1 instead, so the
-# irradiance stays finite and albedo × irradiance is still the component. Above 1 it
-# holds 1 too: Mitsuba's diffuse reflectance of a glossy lobe (a rough metal, seen
-# head-on) is its value at normal incidence times π, up to 66 on cornell-glass's metal
-# ball, and the filtered irradiance multiplied back by that made a firefly of what
-# the neighbours' light lent a pixel whose component is 0 (24x18, 2 spp: 4.3 where
-# the reference is 0).
+# Where the primary albedo is below this, no primary hit of the pixel was diffuse
+# (glass, a mirror, the sky: integrator.py), or it was too dark to tell its light
+# apart: the albedo layer holds 0 where the component is 0 too, and 1 where it is
+# not, so that albedo × irradiance is still the component and the irradiance stays
+# finite. The filter multiplies its filtered irradiance back by this albedo: with 1
+# where a pixel's component is 0, it showed the light the neighbours lent the pixel
+# (studio at 16 spp: 0.62 beside the glass ball where the reference is 0, half of the
+# indirect light's error; README, "bench tradeoff"). Above 1 it holds 1: Mitsuba's
+# diffuse reflectance of a glossy lobe is its value at normal incidence times π, up
+# to 66 on cornell-glass's rough metal ball (when every primary hit had an albedo),
+# and times that the lent light was a firefly (24x18, 2 spp: 4.3 where the
+# reference is 0).
 ALBEDO_FLOOR = 1e-3
-# Below this many samples a pixel, the frame also holds the primary albedo from a pass
-# of this many (`primary_albedo`), which the filter multiplies the diffuse components'
-# filtered irradiance back by. The render's own albedo is its few samples' mean: at a
-# texture's edge (a checkered floor) one sample's albedo is one square's or the other's,
-# and multiplied back it gave that noise back, a new pattern every frame. The pass
-# traces primary rays alone, about 1/20 of a path's cost a sample. bench tradeoff,
-# relMSE at 1 and 4 spp (320x240, against the filter multiplying by the render's own):
-# cornell-glass 0.0112 -> 0.0099 and 0.00547 -> 0.00506, studio 0.052 -> 0.037 and
-# 0.0153 -> 0.0125; a 64-spp pass gained 1-7% more for 3.6x its time.
-ALBEDO_SPP = 16
+# Below this many samples a pixel, the frame also holds what a pass of this many
+# primary rays finds (integrator.PrimaryPassIntegrator), about 1/20 of a path's cost
+# a sample:
+# - `primary_albedo`, which the filter multiplies the diffuse components' filtered
+#   irradiance back by. The render's own albedo is its few samples' mean: at a
+#   texture's edge (a checkered floor) one sample's albedo is one square's or the
+#   other's, and multiplied back it gave that noise back, a new pattern every frame.
+#   bench tradeoff, relMSE at 1 and 4 spp (320x240, against the filter multiplying by
+#   the render's own): cornell-glass 0.0112 -> 0.0099 and 0.00547 -> 0.00506, studio
+#   0.052 -> 0.037 and 0.0153 -> 0.0125; a 64-spp pass gained 1-7% more for 3.6x its
+#   time.
+# - `primary_emission`, the emitters seen directly (the `EL` paths), which the filter
+#   takes for the emission components (filter/stage.py). Only where no surface can be
+#   seen through (LobeTable.seen_through): behind a mask the pass, which stops at the
+#   first surface, would miss the emitter the render's paths reach.
+PRIMARY_PASS_SPP = 16
 SCENE_CACHE_SIZE = 2
 # Motion is averaged over a few jittered samples per pixel, like any other layer.
 MOTION_SPP = 4
@@ -70,7 +82,7 @@ class PreparedScene:
     analysis: SceneAnalysis
     plan: RenderPlan
     integrator: object
-    albedo_integrator: object  # Mitsuba's `aov` integrator, for `albedo_pass`
+    primary_integrator: object  # integrator.PrimaryPassIntegrator, for `primary_pass`
     animation: AnimationSpec | None
     load_seconds: float
 
@@ -119,8 +131,10 @@ def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:
     plan = RenderPlan(analysis.automaton, lobes, tuple(analysis.components), tuple(analysis.diffuse_components))
     integrator = mi.load_dict({"type": PLUGIN_NAME, **integrator_settings})
     integrator.configure(plan)
-    albedo_integrator = mi.load_dict({"type": "aov", "aovs": "albedo:albedo"})
-    prepared = PreparedScene(loaded, analysis, plan, integrator, albedo_integrator, animation,
+    primary_integrator = mi.load_dict({"type": PRIMARY_PASS_PLUGIN_NAME,
+                                       "hide_emitters": integrator_settings["hide_emitters"]})
+    primary_integrator.configure(lobes)
+    prepared = PreparedScene(loaded, analysis, plan, integrator, primary_integrator, animation,
                              time.perf_counter() - started)
     _cache[key] = prepared
     while len(_cache) > SCENE_CACHE_SIZE:
@@ -154,6 +168,13 @@ def variance_of_mean(mean: np.ndarray, second_moment: np.ndarray, spp: int,
     return spread.reshape(mean.shape)
 
 
+def bounded_albedo(primary_albedo: np.ndarray, component: np.ndarray | None = None) -> np.ndarray:
+    """The primary albedo at most 1, and below ALBEDO_FLOOR 0, or 1 where `component`
+    (of the same shape, channel by channel) is not 0 there."""
+    below = np.float32(0) if component is None else np.where(component != 0, np.float32(1), np.float32(0))
+    return np.where(primary_albedo > ALBEDO_FLOOR, np.minimum(primary_albedo, 1.0), below).astype(np.float32)
+
+
 def frame_layers(aovs: dict[str, np.ndarray], plan: RenderPlan, spp: int,
                  skip_zero: set[str]) -> tuple[dict[str, np.ndarray], list[str]]:
     """Frame-file layers from the integrator's AOVs; returns (layers, components written)."""
@@ -166,11 +187,11 @@ def frame_layers(aovs: dict[str, np.ndarray], plan: RenderPlan, spp: int,
         layers[c] = mean
         layers[c + ".var"] = var
         if c in plan.diffuse_components:
-            true_albedo = aovs[PRIMARY_ALBEDO]
-            albedo = np.where(true_albedo > ALBEDO_FLOOR, np.minimum(true_albedo, 1.0), 1.0).astype(np.float32)
+            albedo = bounded_albedo(aovs[PRIMARY_ALBEDO], mean)
+            divisor = np.where(albedo > 0, albedo, np.float32(1))  # the component is 0 where albedo is
             layers[c + ".albedo"] = albedo
-            layers[c + ".irradiance"] = mean / albedo
-            layers[c + ".irradiance.var"] = var / (albedo * albedo)
+            layers[c + ".irradiance"] = mean / divisor
+            layers[c + ".irradiance.var"] = var / (divisor * divisor)
     for name, _ in FEATURES:
         layers[name] = aovs[name]
         layers[name + ".var"] = variance_of_mean(aovs[name], aovs[name + SECOND_MOMENT], spp,
@@ -194,14 +215,26 @@ def render_aovs(prepared: PreparedScene, spp: int, seed: int) -> dict[str, np.nd
     return split_aovs(np.array(image), prepared.plan)
 
 
-def albedo_pass(prepared: PreparedScene, spp: int, seed: int) -> np.ndarray:
-    """The primary hit's diffuse albedo, (H, W, 3), from `spp` primary rays a pixel
-    (Mitsuba's `aov` integrator evaluates the same diffuse reflectance at the first
-    hit as the path integrator's `primary_albedo`), floored and capped as
-    `frame_layers` does the render's own."""
-    albedo = np.array(mi.render(prepared.loaded.scene, integrator=prepared.albedo_integrator, spp=spp,
-                                seed=seed))[..., :3]
-    return np.where(albedo > ALBEDO_FLOOR, np.minimum(albedo, 1.0), 1.0).astype(np.float32)
+def primary_pass(prepared: PreparedScene, spp: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The primary hit's diffuse albedo, at most 1 and 0 below ALBEDO_FLOOR, and the
+    emitter seen directly, each (H, W, 3), from `spp` primary rays a pixel
+    (`PrimaryPassIntegrator`)."""
+    image = np.array(mi.render(prepared.loaded.scene, integrator=prepared.primary_integrator, spp=spp, seed=seed))
+    albedo, emission = image[..., -6:-3], image[..., -3:]
+    return bounded_albedo(albedo), np.ascontiguousarray(emission, np.float32)
+
+
+def primary_layers(prepared: PreparedScene, written: list[str], seed: int) -> dict[str, np.ndarray]:
+    """`primary_albedo` and `primary_emission` (PRIMARY_PASS_SPP says when), where
+    the frame has a component that takes them."""
+    diffuse = any(c in prepared.analysis.diffuse_components for c in written)
+    emission = (any(c in prepared.analysis.emission_components for c in written)
+                and not prepared.plan.lobes.seen_through)
+    if not (diffuse or emission):
+        return {}
+    albedo, emitted = primary_pass(prepared, PRIMARY_PASS_SPP, seed)
+    return {name: layer for name, layer, wanted in ((PRIMARY_ALBEDO, albedo, diffuse),
+                                                    (PRIMARY_EMISSION, emitted, emission)) if wanted}
 
 
 def motion_requests(analysis: SceneAnalysis, written: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -252,8 +285,8 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
     skip_zero = set() if analysis.residual_nonzero else {"residual"}
     layers, written = frame_layers(aovs, prepared.plan, spec.spp, skip_zero)
     layers.update(frame_motion(prepared, spec, t, written, frame_seed(layout.root.name, t, "motion")))
-    if spec.spp < ALBEDO_SPP and any(c in analysis.diffuse_components for c in written):
-        layers["primary_albedo"] = albedo_pass(prepared, ALBEDO_SPP, frame_seed(layout.root.name, t, "albedo"))
+    if spec.spp < PRIMARY_PASS_SPP:
+        layers.update(primary_layers(prepared, written, frame_seed(layout.root.name, t, "primary")))
     attributes = {
         "frame": t,
         "spp": spec.spp,

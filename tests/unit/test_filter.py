@@ -411,6 +411,30 @@ def test_a_primary_albedo_of_more_samples_is_what_the_irradiance_is_multiplied_b
     np.testing.assert_allclose(filtered["diffuse_direct"], antialiased * 0.7, rtol=1e-5)
 
 
+def test_where_the_albedo_is_0_the_filtered_diffuse_component_is_0(tmp_path):
+    """A line of pixels whose paths all began on glass (albedo 0, component 0) amid
+    lit floor: the filter lends it the floor's irradiance, and multiplied by 0 none of
+    it shows. Where the pass found no albedo but the render's own sample did (a
+    diffuse edge its rays missed), the render's own is what comes back."""
+    scene = SyntheticScene(20, 20, components=("diffuse_direct", "residual"), diffuse=("diffuse_direct",))
+    layout, spec = _job(tmp_path, scene, 1, spp=1)
+    layers, attributes = read_exr(layout.render(0))
+    albedo = np.full((20, 20, 3), 0.5, np.float32)
+    albedo[:, 9] = 0.0
+    primary = albedo.copy()
+    primary[3, 4] = 0.0
+    irradiance = np.where(albedo > 0, np.float32(0.7), np.float32(0.0))
+    layers["diffuse_direct.albedo"] = albedo
+    layers["diffuse_direct.irradiance"] = irradiance
+    layers["diffuse_direct.irradiance.var"] = np.full_like(albedo, 0.01)
+    layers["diffuse_direct"] = albedo * irradiance
+    layers["primary_albedo"] = primary
+    write_exr(layout.render(0), layers, attributes)
+    filtered = read_exr(filter_frame(layout, spec, 0))[0]["diffuse_direct"]
+    assert np.all(filtered[:, 9] == 0)
+    assert filtered[3, 4].min() > 0.3  # 0.5 × 0.7, not 0
+
+
 def test_missing_inputs_are_named(tmp_path):
     scene = SyntheticScene(16, 16)
     layout, spec = _job(tmp_path, scene, 2, spp=4)

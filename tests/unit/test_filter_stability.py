@@ -135,8 +135,6 @@ def test_black_stays_exactly_black(tmp_path):
     for t in range(3):
         layers, attributes = contract_frame(12, 14, value=0.0, variance=0.0, albedo=0.0, t=t)
         layers = {k: np.zeros_like(v) for k, v in layers.items()}
-        # The contract's albedo layer is 1 where the true albedo is ~0.
-        layers["diffuse_direct.albedo"] = np.ones_like(layers["diffuse_direct.albedo"])
         frames.append((layers, attributes))
     layout, results = run_job(tmp_path, frames)
     assert_sound(results, 12, 14)

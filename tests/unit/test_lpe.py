@@ -294,6 +294,7 @@ def test_whitespace_is_ignored_and_positions_count_it():
     ([("residual", "EDL")], "'residual' is reserved"),
     ([("albedo", "EDL")], "'albedo' is reserved: the frame file has a layer"),
     ([("primary_albedo", "EDL")], "'primary_albedo' is reserved: the renderer writes a layer"),
+    ([("primary_emission", "EL")], "'primary_emission' is reserved: the renderer writes a layer"),
     ([("a", "EDL"), ("a", "ERL")], "'a' is used twice"),
     ([("diffuse.direct", "EDL")], "must be identifier-like"),
     ([("9lives", "EDL")], "must be identifier-like"),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from services.mitsuba_env import mitsuba
-from services.render.integrator import PLUGIN_NAME, PRIMARY_ALBEDO, RenderPlan
+from services.render.integrator import PLUGIN_NAME, PRIMARY_ALBEDO, PRIMARY_PASS_PLUGIN_NAME, RenderPlan
 from services.render.lpe import RENDERER_AOV_NAMES, compile_components
 from services.render.stage import split_aovs
 
@@ -228,6 +228,34 @@ def test_max_depth_one_renders_only_emitters():
         if name != "emission":
             assert aovs[name].max() == 0.0, name
     assert aovs["emission"].max() > 1.0
+
+
+@pytest.mark.parametrize("name", ["diffuse", "glass", "glossy-below-threshold", "glossy-above-threshold"])
+@pytest.mark.parametrize("hide_emitters", [False, True])
+def test_the_primary_pass_sees_what_the_paths_first_vertex_sees(name, hide_emitters):
+    """The primary pass's albedo and emission are the FSM integrator's primary albedo
+    and `emission` (EL) component, from primary rays alone: the same means, up to
+    their sampling noise. The albedo is 0 on the boxes that have no lobe classed D
+    (glass, a smooth or glossy metal below the threshold), whose diffuse reflectance
+    Mitsuba gives as a glossy lobe's value."""
+    scene_dict = mi.cornell_box()
+    scene_dict["sensor"]["film"].update({"width": SIZE, "height": SIZE, "rfilter": {"type": "box"}})
+    scene_dict["small-box"]["bsdf"], scene_dict["large-box"]["bsdf"] = SCENES[name]
+    scene = mi.load_dict(scene_dict)
+    fsm = mi.load_dict({"type": PLUGIN_NAME, "max_depth": 6, "hide_emitters": hide_emitters})
+    fsm.configure(RenderPlan.for_scene(scene))
+    pass_integrator = mi.load_dict({"type": PRIMARY_PASS_PLUGIN_NAME, "hide_emitters": hide_emitters})
+    pass_integrator.configure(fsm.plan.lobes)
+    aovs = split_aovs(render(scene, fsm, 64, seed=2), fsm.plan)
+    primary = render(scene, pass_integrator, 64, seed=3)
+    albedo, emission = primary[..., -6:-3], primary[..., -3:]
+    for ours, theirs in ((albedo, aovs[PRIMARY_ALBEDO]), (emission, aovs["emission"])):
+        assert abs(ours.mean() - theirs.mean()) <= 0.03 * theirs.mean() + 1e-6
+        # pixel by pixel, but for which part of an edge pixel each one's samples saw
+        assert np.abs(ours - theirs).mean() <= 0.15 * theirs.mean() + 1e-6
+    assert (emission.max() == 0) == hide_emitters
+    if SCENES[name][0]["type"] in ("dielectric", "roughconductor") and name != "glossy-above-threshold":
+        assert np.mean(np.all(albedo == 0, axis=-1)) > 0.04  # the small box
 
 
 def test_features_of_the_first_non_specular_vertex():

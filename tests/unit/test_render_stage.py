@@ -12,7 +12,7 @@ import pytest
 
 from services.pipeline.jobs import create_job
 from services.pipeline.spec import JobSpec
-from services.render.stage import ALBEDO_FLOOR, ALBEDO_SPP, render_frame, variance_of_mean
+from services.render.stage import ALBEDO_FLOOR, PRIMARY_PASS_SPP, render_frame, variance_of_mean
 from services.store.exr import read_exr
 from services.store.png import read_png
 
@@ -58,7 +58,8 @@ def test_below_16_spp_the_frame_holds_the_primary_albedo_of_16(glass_frame, tmp_
     a surface of one colour); at 16 spp the render's own is enough and none is written."""
     _, layers, _ = glass_frame
     primary, own = layers["primary_albedo"], layers["diffuse_direct.albedo"]
-    assert primary.shape == own.shape and primary.min() >= ALBEDO_FLOOR and primary.max() <= 1.0
+    assert primary.shape == own.shape and primary.max() <= 1.0
+    assert np.all((primary == 0) | (primary >= ALBEDO_FLOOR))
     flat = np.ones(own.shape[:2], bool)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
@@ -66,8 +67,46 @@ def test_below_16_spp_the_frame_holds_the_primary_albedo_of_16(glass_frame, tmp_
     flat[[0, -1]], flat[:, [0, -1]] = False, False
     assert flat.sum() > 100
     np.testing.assert_allclose(primary[flat], own[flat], atol=0.02)
-    job = make_job(tmp_path, "builtin:cornell-glass", spp=ALBEDO_SPP, frames="0:1")
+    job = make_job(tmp_path, "builtin:cornell-glass", spp=PRIMARY_PASS_SPP, frames="0:1")
     assert "primary_albedo" not in read_exr(render_frame(job.layout, job.spec, 0))[0]
+
+
+def lamp_scene(tmp_path, leaf: str = "") -> str:
+    """A lamp seen directly over a diffuse floor; `leaf`, a surface in front of it."""
+    xml = f"""<scene version="3.0.0">
+  <sensor type="perspective"><float name="fov" value="40"/>
+    <transform name="to_world"><lookat origin="0, 0, 4" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="32"/><integer name="height" value="24"/></film></sensor>
+  <shape type="rectangle"><transform name="to_world"><scale value="0.4"/><translate z="-0.5"/></transform>
+    <emitter type="area"><rgb name="radiance" value="8"/></emitter></shape>
+  <shape type="rectangle"><transform name="to_world"><scale value="3"/><translate z="-1"/></transform>
+    <bsdf type="diffuse"/></shape>
+  {leaf}
+</scene>"""
+    path = tmp_path / "lamp.xml"
+    path.write_text(xml)
+    return str(path)
+
+
+def test_below_16_spp_the_frame_holds_the_lamp_seen_directly_from_16_rays_a_pixel(tmp_path):
+    """`primary_emission` is the lamp as the `emission` component sees it, from the
+    primary pass; not where a surface may be seen through (a mask, half opaque, in
+    front of the lamp), which the pass, stopping at the first surface, cannot."""
+    job = make_job(tmp_path, lamp_scene(tmp_path), spp=2, frames="0:1")
+    layers, attributes = read_exr(render_frame(job.layout, job.spec, 0))
+    assert attributes["emission_components"] == "emission"
+    emission, from_pass = layers["emission"], layers["primary_emission"]
+    assert from_pass.max() == np.float32(8)
+    lit = emission.min(axis=-1) == 8  # both of the pixel's samples saw the lamp
+    inside = lit & np.roll(lit, 1, 0) & np.roll(lit, -1, 0) & np.roll(lit, 1, 1) & np.roll(lit, -1, 1)
+    assert inside.sum() > 20 and np.all(from_pass[inside] == 8)
+    assert abs(from_pass.sum() - emission.sum()) < 0.1 * emission.sum()
+    leaf = """<shape type="rectangle"><transform name="to_world"><scale value="2"/></transform>
+    <bsdf type="mask"><float name="opacity" value="0.5"/><bsdf type="diffuse"/></bsdf></shape>"""
+    (tmp_path / "masked").mkdir()
+    masked = make_job(tmp_path, lamp_scene(tmp_path / "masked", leaf), name="masked-job", spp=2, frames="0:1")
+    layers, _ = read_exr(render_frame(masked.layout, masked.spec, 0))
+    assert layers["emission"].max() > 0 and "primary_emission" not in layers
 
 
 def test_the_noisy_preview_is_there_once_the_frame_is_rendered(glass_frame):
@@ -87,7 +126,25 @@ def test_components_sum_to_color_and_albedo_times_irradiance_is_the_component(gl
         # The filter multiplies its irradiance back by this albedo: above 1 (a glossy
         # lobe's reflectance at normal incidence, the metal ball's) it would amplify
         # whatever light the filter lent a pixel.
-        assert (layers[c + ".albedo"] > 0).all() and (layers[c + ".albedo"] <= 1).all()
+        assert (layers[c + ".albedo"] >= 0).all() and (layers[c + ".albedo"] <= 1).all()
+
+
+@pytest.mark.parametrize("layer", ["diffuse_direct.albedo", "primary_albedo"])
+def test_the_albedo_is_0_where_no_primary_hit_is_diffuse(glass_frame, layer):
+    """Where every path of a pixel began on a ball (smooth glass, a metal whose glossy
+    lobe is classed R), no diffuse component has light: the albedo the filter
+    multiplies their irradiance back by is 0 there, so no light it lends them shows.
+    Mitsuba's own diffuse reflectance is 0 on glass but the lobe's value on the metal,
+    and a floor of 1 had held both at 1."""
+    _, layers, _ = glass_frame
+    no_diffuse = np.all((layers["diffuse_direct"] == 0) & (layers["diffuse_indirect"] == 0), axis=-1)
+    specular = np.any(layers["reflection"] + layers["transmission"] > 0, axis=-1)
+    on_balls = no_diffuse & specular
+    assert on_balls.mean() > 0.05
+    # but for a ball's edge where a path began on the wall beside it and found no
+    # light (the render's), or where the pass's rays found the wall
+    assert np.mean(np.all(layers[layer][on_balls] == 0, axis=-1)) > 0.9
+    assert np.all(layers["diffuse_direct"][layers["diffuse_direct.albedo"] == 0] == 0)
 
 
 def test_same_job_and_frame_give_the_same_bytes(tmp_path):
