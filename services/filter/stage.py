@@ -137,13 +137,15 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
     frame t comes twice (`WindowPacker`): as window[0], the centres, with valid 0 so
     that none of its pixels is a candidate, and again as the candidates of frame t."""
     centre = frames[t]
-    from_pass = centre.render.emission_from_primary_pass(component)
-    if from_pass is not None:
+    with_pass = centre.render.emission_with_primary_pass(component)
+    if with_pass is not None:
         # The emitter seen directly is exact but for which part of a pixel it covers,
-        # and the primary pass has 16 samples of that where the render has a few: its
-        # mean is the better estimate than any weighing of the render's own (README,
-        # "bench tradeoff": studio's light panel, flicker at 1 spp 0.147 -> 0.097).
-        return from_pass.astype(np.float32), [f"{t}:primary pass"], 0
+        # and the primary pass has 16 samples of that where the render has a few: the
+        # mean of all of them is a better estimate than any weighing of the render's
+        # own (README, "bench tradeoff": at 1 spp the flicker of studio 0.147 -> 0.097,
+        # of cornell-glass 0.245 -> 0.074; at 8 spp of cornell-glass, 0.0464 with
+        # NL-means, 0.0527 with the pass alone, 0.0415 with both).
+        return with_pass.astype(np.float32), [f"{t}:primary pass"], 0
     value, variance = centre.render.filtered_signal(component)
     described = [f"{t}"]
     motions = []
@@ -286,7 +288,7 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
         # The second set only where a component that keeps its features exact has
         # anything to filter in the window (a component of zeros needs no features).
         exact = [c for c in centre.components if keeps_exact_features(c, centre)
-                 and centre.emission_from_primary_pass(c) is None
+                 and centre.emission_with_primary_pass(c) is None
                  and any(np.any(render.filtered_signal(c)[0]) for render in renders.values())]
         frame_sets = {spread: prepared_frames(renders, t, feature_names, params, spread)
                       for spread in ([True, False] if exact else [True])}

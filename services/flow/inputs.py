@@ -96,13 +96,17 @@ class RenderFrame:
         primary = self.layers.get("primary_albedo")
         return own if primary is None else np.where(primary > 0, primary, own)
 
-    def emission_from_primary_pass(self, component: str) -> np.ndarray | None:
-        """An emission component's `primary_emission`, the emitters seen directly from
-        more primary rays than a render of few spp has (render/stage.PRIMARY_PASS_SPP),
-        or None where the frame holds none or the component is no emission."""
-        if component not in self.emission_components:
+    def emission_with_primary_pass(self, component: str) -> np.ndarray | None:
+        """An emission component from the render's samples and the primary pass's
+        (`primary_emission`, render/stage.PRIMARY_PASS_SPP) together: the mean of
+        both, weighed by their samples, since each is an unbiased estimate of the same
+        emitter seen directly. None where the frame holds no pass or the component is
+        no emission."""
+        from_pass = self.layers.get("primary_emission")
+        pass_spp = int(self.attributes.get("primary_pass_spp", 0))
+        if component not in self.emission_components or from_pass is None or pass_spp < 1:
             return None
-        return self.layers.get("primary_emission")
+        return (pass_spp * from_pass + self.spp * self.layers[component]) / np.float32(pass_spp + self.spp)
 
     def filtered_signal(self, component: str) -> tuple[np.ndarray, np.ndarray]:
         """What the flow and the filter work on: the irradiance of a diffuse

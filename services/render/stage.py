@@ -64,10 +64,12 @@ ALBEDO_FLOOR = 1e-3
 #   the render's own): cornell-glass 0.0112 -> 0.0099 and 0.00547 -> 0.00506, studio
 #   0.052 -> 0.037 and 0.0153 -> 0.0125; a 64-spp pass gained 1-7% more for 3.6x its
 #   time.
-# - `primary_emission`, the emitters seen directly (the `EL` paths), which the filter
-#   takes for the emission components (filter/stage.py). Only where no surface can be
-#   seen through (LobeTable.seen_through): behind a mask the pass, which stops at the
-#   first surface, would miss the emitter the render's paths reach.
+# - `primary_emission`, the emitters seen directly (the `EL` paths), which with the
+#   render's own samples of them makes the emission components (filter/stage.py).
+#   Only where no surface can be seen through (LobeTable.seen_through): behind a mask
+#   the pass, which stops at the first surface, would miss the emitter the render's
+#   paths reach.
+# The header's `primary_pass_spp` says how many rays a pixel the pass traced.
 PRIMARY_PASS_SPP = 16
 SCENE_CACHE_SIZE = 2
 # Motion is averaged over a few jittered samples per pixel, like any other layer.
@@ -299,6 +301,8 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
         "emission_components": ",".join(c for c in analysis.emission_components if c in written),
         "analysis": json.dumps(analysis.to_dict()),
     }
+    if PRIMARY_EMISSION in layers or PRIMARY_ALBEDO in layers:
+        attributes["primary_pass_spp"] = PRIMARY_PASS_SPP
     path = layout.render(t)
     write_exr(path, layers, attributes)
     # The noisy preview as soon as the frame is rendered, not only once it is filtered

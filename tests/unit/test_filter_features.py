@@ -140,13 +140,15 @@ def test_at_one_spp_a_mirrored_scatter_is_smoothed_and_the_lamp_stays_within_its
     assert mirrored[core].std() < 0.25 * frame.layers[mirror][..., 0][core].std()
 
 
-def test_the_emitter_seen_directly_is_taken_from_the_primary_pass_where_the_frame_has_one():
-    """Below 16 spp the render adds the lamp as 16 primary rays a pixel saw it: that is
-    the emission, unweighed, and the lamp's outline needs no second feature set."""
+def test_the_emitter_seen_directly_is_the_mean_of_the_renders_samples_and_the_primary_pass():
+    """Below 16 spp the render adds the lamp as 16 primary rays a pixel saw it: with
+    the render's own sample, the mean of the 17 is the emission, unweighed, and the
+    lamp's outline needs no second feature set."""
     frame, box = lamp_and_its_mirror_image("reflection")
     from_pass = np.repeat(np.where(box(8, 24), 17.0, 0.0)[..., None], 3, -1).astype(np.float32)
     frame.layers["primary_emission"] = from_pass
+    frame.attributes["primary_pass_spp"] = "16"
     inputs = FilterInputs(0, {0: frame}, {"prev": None, "next": None}, 0, 0, 0.0)
     filtered, attributes, _ = filter_inputs(inputs, JobSpec(frames="0:1", spp=1, resolution=(48, 48)))
-    np.testing.assert_array_equal(filtered["emission"], from_pass)
+    np.testing.assert_allclose(filtered["emission"], (16 * from_pass + frame.layers["emission"]) / 17, rtol=1e-6)
     assert attributes["filter.emission.window"] == "0:primary pass" and attributes["filter.emission.radius"] == "0"

@@ -94,7 +94,7 @@ def test_below_16_spp_the_frame_holds_the_lamp_seen_directly_from_16_rays_a_pixe
     front of the lamp), which the pass, stopping at the first surface, cannot."""
     job = make_job(tmp_path, lamp_scene(tmp_path), spp=2, frames="0:1")
     layers, attributes = read_exr(render_frame(job.layout, job.spec, 0))
-    assert attributes["emission_components"] == "emission"
+    assert attributes["emission_components"] == "emission" and attributes["primary_pass_spp"] == "16"
     emission, from_pass = layers["emission"], layers["primary_emission"]
     assert from_pass.max() == np.float32(8)
     lit = emission.min(axis=-1) == 8  # both of the pixel's samples saw the lamp
