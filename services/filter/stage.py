@@ -4,7 +4,8 @@ then summed (DESIGN.md, "Stages and their data"; seed-notes §1, §4).
 Diffuse components are filtered on their irradiance (smooth lighting, where the
 patch distance can average a lot) and multiplied by the albedo of frame t
 afterwards (its `primary_albedo` where the render holds one), so texture detail is
-never blurred. Writes `filtered/TTTT.exr` (`color`
+never blurred. Below 16 spp the emitters seen directly are the mean of the render's
+samples and its primary pass's, not filtered. Writes `filtered/TTTT.exr` (`color`
 and each filtered component under its own name), `preview/TTTT.png` and the noisy
 input's `preview/TTTT-noisy.png`. Statistics (non-finite inputs replaced, the
 window) go into the EXR attributes under `filter.`; the timings go to the task log
