@@ -254,7 +254,7 @@ def test_the_primary_pass_sees_what_the_paths_first_vertex_sees(name, hide_emitt
         # pixel by pixel, but for which part of an edge pixel each one's samples saw
         assert np.abs(ours - theirs).mean() <= 0.15 * theirs.mean() + 1e-6
     assert (emission.max() == 0) == hide_emitters
-    if SCENES[name][0]["type"] in ("dielectric", "roughconductor") and name != "glossy-above-threshold":
+    if name in ("glass", "glossy-below-threshold"):  # a small box with no lobe classed D
         assert np.mean(np.all(albedo == 0, axis=-1)) > 0.04  # the small box
 
 
