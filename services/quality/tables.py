@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
+from importlib import metadata
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,10 +20,60 @@ class BenchmarkOutput:
     markdown: str
 
 
-def machine_description() -> dict:
-    import os
+# What a benchmark's figures depend on besides the code: the libraries that run its
+# kernels (DIS and the refinement change between OpenCV releases, numba's LLVM between
+# numba's) and the renderer's.
+BENCHMARKED_LIBRARIES = ("numpy", "numba", "llvmlite", "opencv-contrib-python-headless", "mitsuba", "drjit",
+                         "pyoidn", "OpenEXR")
 
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "python": platform.python_version()}
+
+def cpu_description(cpuinfo: str, llvm_cpu: str) -> dict:
+    """The CPU as /proc/cpuinfo and LLVM name it. A virtual machine's model name is
+    often the vendor's family alone ("AMD EPYC"); family and model numbers and LLVM's
+    name for the core (`znver1`, `znver5`, `skylake-avx512`) tell the generation: two
+    machines that both called themselves "AMD EPYC", a Zen 1 and a Zen 5, filtered the
+    1280x720 cornell-glass frame in 9.5 s and 2.1 s (README)."""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if not line.strip():
+            break  # the first processor's block is enough: they are alike
+        fields.setdefault(key.strip(), value.strip())
+    flags = set(fields.get("flags", "").split())
+    vector = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "AVX" if "avx" in flags else "SSE"
+    return {"model_name": fields.get("model name", platform.processor() or platform.machine()),
+            "family": fields.get("cpu family"), "model": fields.get("model"), "llvm_cpu": llvm_cpu,
+            "vector": vector}
+
+
+def library_versions() -> dict[str, str | None]:
+    versions = {}
+    for name in BENCHMARKED_LIBRARIES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def machine_description() -> dict:
+    import llvmlite.binding as llvm
+
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:  # not Linux
+        cpuinfo = ""
+    return {"cpu": cpu_description(cpuinfo, llvm.get_host_cpu_name()), "cores": os.cpu_count(),
+            "python": platform.python_version(), "libraries": library_versions()}
+
+
+def machine_line(machine: dict) -> str:
+    """One line for a benchmark's notes: the CPU and the libraries its figures came from."""
+    cpu = machine["cpu"]
+    numbers = f"family {cpu['family']} model {cpu['model']}, " if cpu["family"] else ""
+    libraries = ", ".join(f"{name} {version}" for name, version in machine["libraries"].items() if version)
+    return (f"Machine: {cpu['model_name']} ({cpu['llvm_cpu']}, {numbers}{cpu['vector']}), {machine['cores']} cores, "
+            f"Python {machine['python']}; {libraries}.")
 
 
 def markdown_table(rows: list[dict], columns: list[str] | None = None) -> str:
@@ -57,9 +109,11 @@ def write_benchmark(out: Path, name: str, result: dict, rows: list[dict], title:
     """Write `bench-NAME.json` (result + machine) and `bench-NAME.md` (title, table, notes)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    payload = {**result, "machine": machine_description()}
+    machine = machine_description()
+    payload = {**result, "machine": machine}
     json_path, md_path = out / f"bench-{name}.json", out / f"bench-{name}.md"
     write_bytes_atomic(json_path, json.dumps(_json_safe(payload), indent=2, allow_nan=False).encode())
-    markdown = f"# {title}\n\n{markdown_table(rows, columns)}" + (f"\n{notes}\n" if notes else "")
+    markdown = (f"# {title}\n\n{markdown_table(rows, columns)}" + (f"\n{notes}\n" if notes else "")
+                + f"\n{machine_line(machine)}\n")
     write_bytes_atomic(md_path, markdown.encode())
     return BenchmarkOutput(json_path, md_path, markdown)

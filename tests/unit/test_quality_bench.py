@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from pathfarm.cli import app
 from services.quality.bench import run_filter_benchmark, run_flow_benchmark
-from services.quality.tables import write_benchmark
+from services.quality.tables import cpu_description, write_benchmark
 
 
 def test_flow_benchmark_writes_times_and_endpoint_errors(tmp_path):
@@ -78,6 +78,23 @@ def test_benchmark_json_holds_no_nan(tmp_path):
     assert "NaN" not in text and "Infinity" not in text
     data = json.loads(text)
     assert data["spp"] is None and data["rows"] == [{"x": None}, {"x": 1.5}]
+
+
+def test_benchmark_files_name_the_machine_and_libraries(tmp_path):
+    written = write_benchmark(tmp_path, "machine", {}, [{"x": 1}], "t")
+    machine = json.loads(written.json_path.read_text())["machine"]
+    assert machine["cores"] >= 1 and machine["cpu"]["llvm_cpu"]
+    assert machine["libraries"]["numba"] and machine["libraries"]["opencv-contrib-python-headless"]
+    assert f"numba {machine['libraries']['numba']}" in written.markdown
+
+
+def test_cpu_description_reads_the_first_processor():
+    cpuinfo = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 23\nmodel\t\t: 1\n"
+               "model name\t: AMD EPYC\nflags\t\t: fpu sse2 avx avx2 fma\n\n"
+               "processor\t: 1\ncpu family\t: 99\nflags\t\t: avx512f\n")
+    assert cpu_description(cpuinfo, "znver1") == {"model_name": "AMD EPYC", "family": "23", "model": "1",
+                                                 "llvm_cpu": "znver1", "vector": "AVX2"}
+    assert cpu_description("flags : avx512f avx2\n", "x")["vector"] == "AVX-512"
 
 
 def test_filter_benchmark_on_a_rendered_scene(tmp_path):
