@@ -8,9 +8,9 @@ PY    := $(VENV)/bin/python
 # python3 makes no venv without it.
 APT_PACKAGES := libllvm19 libatomic1 libtbb12 redis-server openimageio-tools ffmpeg chromium debootstrap ca-certificates \
                 docker-compose python3-venv
-STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)
 
-.PHONY: setup system-packages demo test bench clean
+.PHONY: setup system-packages demo test bench clean lock
 
 # warm-up compiles the flow and filter kernels into numba's cache (a minute the first
 # time, seconds once cached), so that the first job, test or demo does not.
@@ -26,10 +26,10 @@ system-packages:
 	  apt-get update -qq && apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip --version >/dev/null 2>&1 || python3 -m venv --clear $(VENV)  # a venv made without ensurepip has no pip
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
 	rm -f $(VENV)/.installed-*
 	touch $@
 
@@ -41,6 +41,14 @@ test: setup
 
 bench: setup
 	$(VENV)/bin/pathfarm bench render --out out/bench
+
+# A fresh resolve of pyproject.toml's ranges, in a throwaway venv, becomes the new pins.
+lock:
+	rm -rf .venv-lock && python3 -m venv .venv-lock
+	.venv-lock/bin/pip install -q --upgrade pip && .venv-lock/bin/pip install -q -e '.[test]'
+	{ sed -n '/^#/p' constraints.txt; .venv-lock/bin/pip list --format=freeze --exclude-editable \
+	  | grep -v -i -E '^(pip|setuptools|wheel)=='; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt && rm -rf .venv-lock
 
 clean:
 	rm -rf out .pytest_cache

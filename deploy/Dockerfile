@@ -35,16 +35,16 @@ ENV VIRTUAL_ENV=/opt/venv \
     NUMBA_CACHE_DIR=/var/lib/pathfarm/numba-cache
 RUN [ -x /opt/venv/bin/python ] || python3 -m venv /opt/venv
 
-# Dependencies from pyproject.toml alone, before any source is copied, so that editing
-# the code reuses this (slow) layer. The finalize stage's ffmpeg is imageio-ffmpeg's
+# Dependencies from pyproject.toml alone, at constraints.txt's versions, before any
+# source is copied, so that editing the code reuses this (slow) layer. The finalize stage's ffmpeg is imageio-ffmpeg's
 # static build (libx264 inside, only libc needed), put on PATH: one wheel, where
 # Debian's ffmpeg is a hundred library packages and debootstrap would have to fetch them.
-COPY pyproject.toml deploy/image-requirements.txt /src/
+COPY pyproject.toml constraints.txt deploy/image-requirements.txt /src/
 RUN python -c "import tomllib; p = tomllib.load(open('/src/pyproject.toml', 'rb')); \
 print('\n'.join(p['project']['dependencies'] + p['build-system']['requires'] + ['wheel']))" \
       > /tmp/requirements.txt \
  && cat /src/image-requirements.txt >> /tmp/requirements.txt \
- && pip install --no-cache-dir -r /tmp/requirements.txt \
+ && pip install --no-cache-dir -r /tmp/requirements.txt -c /src/constraints.txt \
  && ln -sf "$(python -c 'import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())')" /opt/venv/bin/ffmpeg \
  && ffmpeg -hide_banner -encoders | grep -q libx264
 COPY deploy/redis.conf /etc/pathfarm/redis.conf

@@ -39,7 +39,7 @@ print("\n".join(sorted(project["project"]["dependencies"]) + sorted(project["bui
                 + ["wheel"] + image_only))'
 }
 
-deps_hash=$( (requirements; echo "$OS_IMAGE") | sha1sum | cut -c1-12)
+deps_hash=$( (requirements; cat constraints.txt; echo "$OS_IMAGE") | sha1sum | cut -c1-12)
 BASE_IMAGE=pathfarm/base:deps-$deps_hash
 
 if docker image inspect "$BASE_IMAGE" >/dev/null 2>&1; then
@@ -71,18 +71,12 @@ fi
 # (python_full_version < "3.11.3", say) must be judged for bookworm's CPython 3.11.2,
 # which `pip download --python-version` does not do. That throwaway container uses the
 # host's network and the host's CA bundle (mounted, never copied into an image); the
-# versions are pinned to the host's tested venv where there is one. pip keeps the
+# versions are those of constraints.txt, which `make setup` installs too. pip keeps the
 # files it already has, so a second run downloads only what changed.
 log "downloading wheels into $WHEELHOUSE"
 mkdir -p "$WHEELHOUSE"
 requirements > "$WHEELHOUSE/requirements.txt"
-if [ -x .venv/bin/pip ]; then
-  # pip, setuptools and wheel in a venv are whatever made it, not what was tested.
-  .venv/bin/pip list --format=freeze --exclude-editable | grep -v -i -E '^(pip|setuptools|wheel)==' \
-    > "$WHEELHOUSE/constraints.txt"
-else
-  : > "$WHEELHOUSE/constraints.txt"
-fi
+grep -v '^#' constraints.txt > "$WHEELHOUSE/constraints.txt"
 docker run --rm --network host \
   -v "$PWD/$WHEELHOUSE:/wheelhouse" \
   -v "${HOST_CA_BUNDLE:-/etc/ssl/certs/ca-certificates.crt}:/etc/ssl/certs/host-ca.crt:ro" \
