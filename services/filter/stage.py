@@ -4,12 +4,12 @@ then summed (DESIGN.md, "Stages and their data"; seed-notes §1, §4).
 Diffuse components are filtered on their irradiance (smooth lighting, where the
 patch distance can average a lot) and multiplied by the albedo of frame t
 afterwards (its `primary_albedo` where the render holds one), so texture detail is
-never blurred. Below 16 spp the emitters seen directly are the mean of the render's
-samples and its primary pass's, not filtered. Writes `filtered/TTTT.exr` (`color`
-and each filtered component under its own name), `preview/TTTT.png` and the noisy
-input's `preview/TTTT-noisy.png`. Statistics (non-finite inputs replaced, the
-window) go into the EXR attributes under `filter.`; the timings go to the task log
-only, so that the same inputs give the same bytes.
+never blurred. The emitters seen directly are the mean of the render's samples and
+its primary pass's, not filtered (where nothing can be seen through). Writes
+`filtered/TTTT.exr` (`color` and each filtered component under its own name),
+`preview/TTTT.png` and the noisy input's `preview/TTTT-noisy.png`. Statistics
+(non-finite inputs replaced, the window) go into the EXR attributes under `filter.`;
+the timings go to the task log only, so that the same inputs give the same bytes.
 """
 from __future__ import annotations
 
@@ -141,11 +141,13 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
     with_pass = centre.render.emission_with_primary_pass(component)
     if with_pass is not None:
         # The emitter seen directly is exact but for which part of a pixel it covers,
-        # and the primary pass has 16 samples of that where the render has a few: the
-        # mean of all of them is a better estimate than any weighing of the render's
-        # own (README, "bench tradeoff": at 1 spp the flicker of studio 0.147 -> 0.097,
-        # of cornell-glass 0.245 -> 0.074; at 8 spp of cornell-glass, 0.0464 with
-        # NL-means, 0.0527 with the pass alone, 0.0415 with both).
+        # and the primary pass has 16 samples of that where the render has a few, as
+        # many again from 16 spp on: the mean of all of them is a better estimate than
+        # any weighing of the render's own (README, "bench tradeoff": at 1 spp the
+        # flicker of studio 0.147 -> 0.097, of cornell-glass 0.245 -> 0.074; at 8 spp
+        # of cornell-glass, 0.0464 with NL-means, 0.0527 with the pass alone, 0.0415
+        # with both; at 16-256 spp, 320x240 and 160x120, NL-means took 0.7-1.8x off
+        # the lamp's edge, the mean 1.2-3.1x).
         return with_pass.astype(np.float32), [f"{t}:primary pass"], 0
     value, variance = centre.render.filtered_signal(component)
     described = [f"{t}"]

@@ -98,7 +98,7 @@ class RenderFrame:
 
     def emission_with_primary_pass(self, component: str) -> np.ndarray | None:
         """An emission component from the render's samples and the primary pass's
-        (`primary_emission`, render/stage.PRIMARY_PASS_SPP) together: the mean of
+        (`primary_emission`, render/stage.primary_pass_spp) together: the mean of
         both, weighed by their samples, since each is an unbiased estimate of the same
         emitter seen directly. None where the frame holds no pass or the component is
         no emission."""

@@ -5,8 +5,8 @@ reloads nor recompiles between a job's frames), moved to frame t in place, analy
 once ("what does this scene require?") and rendered by the FSM integrator. The
 integrator's AOVs are sample means and second moments; here they become the frame's
 layers: components, their variance of the mean, albedo × irradiance for the diffuse
-components, and the features; below PRIMARY_PASS_SPP, also the primary albedo and
-the emitter seen directly, from a pass of primary rays alone.
+components, and the features; and the emitter seen directly (below PRIMARY_PASS_SPP
+also the primary albedo), from a pass of primary rays alone.
 """
 from __future__ import annotations
 
@@ -53,19 +53,22 @@ log = logging.getLogger(__name__)
 # and times that the lent light was a firefly (24x18, 2 spp: 4.3 where the
 # reference is 0).
 ALBEDO_FLOOR = 1e-3
-# Below this many samples a pixel, the frame also holds what a pass of this many
-# primary rays finds (integrator.PrimaryPassIntegrator), about 1/20 of a path's cost
-# a sample:
-# - `primary_albedo`, which the filter multiplies the diffuse components' filtered
-#   irradiance back by. The render's own albedo is its few samples' mean: at a
+# The frame also holds what a pass of primary rays finds (integrator.PrimaryPassIntegrator),
+# about 1/20 of a path's cost a sample, of this many rays a pixel or of the render's
+# spp where that is more (`primary_pass_spp`):
+# - below this many spp, `primary_albedo`, which the filter multiplies the diffuse
+#   components' filtered irradiance back by. The render's own albedo is its few samples' mean: at a
 #   texture's edge (a checkered floor) one sample's albedo is one square's or the
 #   other's, and multiplied back it gave that noise back, a new pattern every frame.
 #   bench tradeoff, relMSE at 1 and 4 spp (320x240, against the filter multiplying by
 #   the render's own): cornell-glass 0.0112 -> 0.0099 and 0.00547 -> 0.00506, studio
 #   0.052 -> 0.037 and 0.0153 -> 0.0125; a 64-spp pass gained 1-7% more for 3.6x its
-#   time.
-# - `primary_emission`, the emitters seen directly (the `EL` paths), which with the
-#   render's own samples of them makes the emission components (filter/stage.py).
+#   time. From this many spp on, the render's own is as many samples' mean as the
+#   pass's would be.
+# - at every spp, `primary_emission`, the emitters seen directly (the `EL` paths),
+#   which with the render's own samples of them makes the emission components
+#   (filter/stage.py): with as many samples again, half the variance of the lamp's
+#   edge, without the bias NL-means gave it from 16 spp on (README, "bench tradeoff").
 #   Only where no surface can be seen through (LobeTable.seen_through): behind a mask
 #   the pass, which stops at the first surface, would miss the emitter the render's
 #   paths reach.
@@ -226,15 +229,20 @@ def primary_pass(prepared: PreparedScene, spp: int, seed: int) -> tuple[np.ndarr
     return bounded_albedo(albedo), np.ascontiguousarray(emission, np.float32)
 
 
-def primary_layers(prepared: PreparedScene, written: list[str], seed: int) -> dict[str, np.ndarray]:
+def primary_pass_spp(spp: int) -> int:
+    """The primary pass's rays a pixel for a render of `spp`."""
+    return max(PRIMARY_PASS_SPP, spp)
+
+
+def primary_layers(prepared: PreparedScene, written: list[str], spp: int, seed: int) -> dict[str, np.ndarray]:
     """`primary_albedo` and `primary_emission` (PRIMARY_PASS_SPP says when), where
     the frame has a component that takes them."""
-    diffuse = any(c in prepared.analysis.diffuse_components for c in written)
+    diffuse = spp < PRIMARY_PASS_SPP and any(c in prepared.analysis.diffuse_components for c in written)
     emission = (any(c in prepared.analysis.emission_components for c in written)
                 and not prepared.plan.lobes.seen_through)
     if not (diffuse or emission):
         return {}
-    albedo, emitted = primary_pass(prepared, PRIMARY_PASS_SPP, seed)
+    albedo, emitted = primary_pass(prepared, primary_pass_spp(spp), seed)
     return {name: layer for name, layer, wanted in ((PRIMARY_ALBEDO, albedo, diffuse),
                                                     (PRIMARY_EMISSION, emitted, emission)) if wanted}
 
@@ -287,8 +295,7 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
     skip_zero = set() if analysis.residual_nonzero else {"residual"}
     layers, written = frame_layers(aovs, prepared.plan, spec.spp, skip_zero)
     layers.update(frame_motion(prepared, spec, t, written, frame_seed(layout.root.name, t, "motion")))
-    if spec.spp < PRIMARY_PASS_SPP:
-        layers.update(primary_layers(prepared, written, frame_seed(layout.root.name, t, "primary")))
+    layers.update(primary_layers(prepared, written, spec.spp, frame_seed(layout.root.name, t, "primary")))
     attributes = {
         "frame": t,
         "spp": spec.spp,
@@ -302,7 +309,7 @@ def render_frame(layout: JobLayout, spec: JobSpec, t: int) -> Path:
         "analysis": json.dumps(analysis.to_dict()),
     }
     if PRIMARY_EMISSION in layers or PRIMARY_ALBEDO in layers:
-        attributes["primary_pass_spp"] = PRIMARY_PASS_SPP
+        attributes["primary_pass_spp"] = primary_pass_spp(spec.spp)
     path = layout.render(t)
     write_exr(path, layers, attributes)
     # The noisy preview as soon as the frame is rendered, not only once it is filtered

@@ -88,10 +88,11 @@ def lamp_scene(tmp_path, leaf: str = "") -> str:
     return str(path)
 
 
-def test_below_16_spp_the_frame_holds_the_lamp_seen_directly_from_16_rays_a_pixel(tmp_path):
+def test_the_frame_holds_the_lamp_seen_directly_from_16_rays_a_pixel_or_the_renders_spp(tmp_path):
     """`primary_emission` is the lamp as the `emission` component sees it, from the
-    primary pass; not where a surface may be seen through (a mask, half opaque, in
-    front of the lamp), which the pass, stopping at the first surface, cannot."""
+    primary pass of 16 rays a pixel, or of the render's spp from 16 on; not where a
+    surface may be seen through (a mask, half opaque, in front of the lamp), which the
+    pass, stopping at the first surface, cannot."""
     job = make_job(tmp_path, lamp_scene(tmp_path), spp=2, frames="0:1")
     layers, attributes = read_exr(render_frame(job.layout, job.spec, 0))
     assert attributes["emission_components"] == "emission" and attributes["primary_pass_spp"] == "16"
@@ -101,6 +102,10 @@ def test_below_16_spp_the_frame_holds_the_lamp_seen_directly_from_16_rays_a_pixe
     inside = lit & np.roll(lit, 1, 0) & np.roll(lit, -1, 0) & np.roll(lit, 1, 1) & np.roll(lit, -1, 1)
     assert inside.sum() > 20 and np.all(from_pass[inside] == 8)
     assert abs(from_pass.sum() - emission.sum()) < 0.1 * emission.sum()
+    many = make_job(tmp_path, lamp_scene(tmp_path), name="many-job", spp=32, frames="0:1")
+    layers, attributes = read_exr(render_frame(many.layout, many.spec, 0))
+    assert attributes["primary_pass_spp"] == "32" and "primary_albedo" not in layers
+    assert abs(layers["primary_emission"].sum() - layers["emission"].sum()) < 0.05 * layers["emission"].sum()
     leaf = """<shape type="rectangle"><transform name="to_world"><scale value="2"/></transform>
     <bsdf type="mask"><float name="opacity" value="0.5"/><bsdf type="diffuse"/></bsdf></shape>"""
     (tmp_path / "masked").mkdir()
