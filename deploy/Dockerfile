@@ -36,9 +36,10 @@ ENV VIRTUAL_ENV=/opt/venv \
 RUN [ -x /opt/venv/bin/python ] || python3 -m venv /opt/venv
 
 # Dependencies from pyproject.toml alone, at constraints.txt's versions, before any
-# source is copied, so that editing the code reuses this (slow) layer. The finalize stage's ffmpeg is imageio-ffmpeg's
-# static build (libx264 inside, only libc needed), put on PATH: one wheel, where
-# Debian's ffmpeg is a hundred library packages and debootstrap would have to fetch them.
+# source is copied, so that editing the code reuses this (slow) layer. The finalize
+# stage's ffmpeg is imageio-ffmpeg's static build (libx264 inside, only libc needed),
+# put on PATH: one wheel, where Debian's ffmpeg is a hundred library packages and
+# debootstrap would have to fetch them.
 COPY pyproject.toml constraints.txt deploy/image-requirements.txt /src/
 RUN python -c "import tomllib; p = tomllib.load(open('/src/pyproject.toml', 'rb')); \
 print('\n'.join(p['project']['dependencies'] + p['build-system']['requires'] + ['wheel']))" \

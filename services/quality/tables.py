@@ -6,8 +6,8 @@ import json
 import math
 import os
 import platform
-from importlib import metadata
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 from services.store.atomic import write_bytes_atomic

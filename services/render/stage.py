@@ -53,13 +53,15 @@ log = logging.getLogger(__name__)
 # and times that the lent light was a firefly (24x18, 2 spp: 4.3 where the
 # reference is 0).
 ALBEDO_FLOOR = 1e-3
-# The frame also holds what a pass of primary rays finds (integrator.PrimaryPassIntegrator),
-# about 1/20 of a path's cost a sample, of this many rays a pixel or of the render's
-# spp where that is more (`primary_pass_spp`):
+# The frame also holds what a pass of primary rays finds
+# (integrator.PrimaryPassIntegrator; 6% of the render's time at 16-256 spp, 320x240),
+# of this many rays a pixel or of the render's spp where that is more
+# (`primary_pass_spp`):
 # - below this many spp, `primary_albedo`, which the filter multiplies the diffuse
-#   components' filtered irradiance back by. The render's own albedo is its few samples' mean: at a
-#   texture's edge (a checkered floor) one sample's albedo is one square's or the
-#   other's, and multiplied back it gave that noise back, a new pattern every frame.
+#   components' filtered irradiance back by. The render's own albedo is its few
+#   samples' mean: at a texture's edge (a checkered floor) one sample's albedo is one
+#   square's or the other's, and multiplied back it gave that noise back, a new
+#   pattern every frame.
 #   bench tradeoff, relMSE at 1 and 4 spp (320x240, against the filter multiplying by
 #   the render's own): cornell-glass 0.0112 -> 0.0099 and 0.00547 -> 0.00506, studio
 #   0.052 -> 0.037 and 0.0153 -> 0.0125; a 64-spp pass gained 1-7% more for 3.6x its
@@ -68,7 +70,8 @@ ALBEDO_FLOOR = 1e-3
 # - at every spp, `primary_emission`, the emitters seen directly (the `EL` paths),
 #   which with the render's own samples of them makes the emission components
 #   (filter/stage.py): with as many samples again, half the variance of the lamp's
-#   edge, without the bias NL-means gave it from 16 spp on (README, "bench tradeoff").
+#   edge, where NL-means took only 0.7-1.8x off it from 16 spp on (README, "bench
+#   tradeoff").
 #   Only where no surface can be seen through (LobeTable.seen_through): behind a mask
 #   the pass, which stops at the first surface, would miss the emitter the render's
 #   paths reach.
