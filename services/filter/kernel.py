@@ -55,10 +55,9 @@ running sums start at another row).
 from __future__ import annotations
 
 import numpy as np
-from llvmlite import ir
 from numba import njit, prange
-from numba.core import types
-from numba.extending import intrinsic
+
+from services.float32_math import exp_neg
 
 # Δ² and Φ² above this are "no resemblance at all"; the cap keeps inf and NaN (from
 # absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
@@ -75,49 +74,9 @@ _DISTANCE_CAP = np.float32(1e4)
 _TILE_ROWS = 32
 _TILE_COLUMNS = 320
 
-_LN2_HI = np.float32(0.693145751953125)  # ln 2 split in two (Cody and Waite) so that
-_LN2_LO = np.float32(1.428606765330187e-06)  # d − k ln 2 is exact in float32
-_INV_LN2 = np.float32(1.4426950408889634)
-_EXP_LIMIT = np.float32(87.0)  # exp(−87) ≈ 1.6e-38, the smallest normal float32
-
-
-@intrinsic
-def _float32_from_bits(typingctx, bits):
-    """The int32 `bits` read as a float32: a bit cast, which LLVM vectorises (a view of
-    an int32 array as float32, the alternative, costs a store and a load per pixel)."""
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], ir.FloatType())
-    return types.float32(types.int32), codegen
-
-
-# fastmath={"contract"} throughout: a multiply and the add that takes its product
-# may be one fused multiply-add (one rounding instead of two; every result within
-# float32 rounding of the unfused one). Nothing else of fast-math: the caps below
-# rely on comparisons with NaN and Inf being false, which "nnan"/"ninf" would let
-# LLVM drop. The kernel of one dense 1280x720 component took 10% less time with it.
-@njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
-def exp_neg(d):
-    """exp(−d) for d ≥ 0 to float32 precision (< 2e-7 relative), 0 for d ≥ 87 (below
-    the smallest normal float32). Numba has no vector exp without SVML, and a scalar
-    exp per pixel and offset was most of the filter's time; this vectorises. Range
-    reduction d = k ln 2 − r with k the nearest integer, |r| ≤ ln 2 / 2; exp(r) by its
-    Taylor series to r⁷ (error < 1e-8), evaluated by Estrin's scheme, whose chain of
-    dependent operations is three multiply-adds long where Horner's is seven (the
-    vectorised loop waited on that chain); 2^−k written straight into a float's
-    exponent bits."""
-    limited = d < _EXP_LIMIT
-    d = min(max(d, np.float32(0.0)), _EXP_LIMIT)
-    k = np.floor(d * _INV_LN2 + np.float32(0.5))
-    r = (k * _LN2_HI - d) + k * _LN2_LO
-    r2 = r * r
-    p01 = np.float32(1.0) + r
-    p23 = np.float32(1.0 / 2.0) + np.float32(1.0 / 6.0) * r
-    p45 = np.float32(1.0 / 24.0) + np.float32(1.0 / 120.0) * r
-    p67 = np.float32(1.0 / 720.0) + np.float32(1.0 / 5040.0) * r
-    p = (p01 + p23 * r2) + (p45 + p67 * r2) * (r2 * r2)
-    return p * _float32_from_bits((np.int32(127) - np.int32(k)) << np.int32(23)) if limited else np.float32(0.0)
-
-
+# fastmath={"contract"} throughout (as in services/float32_math.py): fused multiply-adds,
+# nothing else of fast-math, since the caps below rely on comparisons with NaN and Inf
+# being false. The kernel of one dense 1280x720 component took 10% less time with it.
 @njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
 def _delta2(u_p, u_q, var_p, var_q, floor_pq, k_c2, eps):
     """Δ_i²(p,q) of one channel, capped both ways (NaN fails the tests and goes to the

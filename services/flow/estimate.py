@@ -32,6 +32,8 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
+from services.float32_math import log_positive
+
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)  # Rec. 709
 DEFAULT_SMOOTHNESS = 0.75
 CAUSTIC_SMOOTHNESS = 0.25
@@ -83,10 +85,39 @@ class FlowResult:
     presmooth_sigma: float  # Gaussian sigma (px) applied against sampling noise
 
 
-def luminance(image: np.ndarray) -> np.ndarray:
-    # cv2.transform: one pass, ~25% faster than numpy's matmul over the channel axis.
-    lum = cv2.transform(np.ascontiguousarray(np.asarray(image, np.float32)[..., :3]), LUMINANCE[None, :])
-    return np.maximum(lum, 0.0, out=lum)
+@njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
+def _luminance_and_sum(image):
+    """Rec. 709 luminance of an (H, W, ≥3) float32 image, negatives and NaN as 0, and
+    its sum in float64 (a float32 sum of 1e30s overflows), in one pass."""
+    height, width = image.shape[0], image.shape[1]
+    lum = np.empty((height, width), np.float32)
+    row_sums = np.empty(height, np.float64)
+    for y in prange(height):
+        row = lum[y]
+        for x in range(width):
+            value = (LUMINANCE[0] * image[y, x, 0] + LUMINANCE[1] * image[y, x, 1]) + LUMINANCE[2] * image[y, x, 2]
+            row[x] = value if value > 0 else np.float32(0.0)
+        # four running sums: one would wait on each add's latency (no reassociation here)
+        s0 = s1 = s2 = s3 = 0.0
+        for x in range(0, width - 3, 4):
+            s0 += row[x]
+            s1 += row[x + 1]
+            s2 += row[x + 2]
+            s3 += row[x + 3]
+        for x in range(width - width % 4, width):
+            s0 += row[x]
+        row_sums[y] = (s0 + s1) + (s2 + s3)
+    return lum, row_sums.sum()
+
+
+@njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
+def _to_log_grey(lum, offset, lo, scale):
+    """(log(lum + offset) − lo) · scale, in place."""
+    for y in prange(lum.shape[0]):
+        row = lum[y]
+        for x in range(lum.shape[1]):
+            row[x] = (log_positive(row[x] + offset) - lo) * scale
+    return lum
 
 
 # Fireflies the log's offset ignores however small the frame (see log_grey).
@@ -99,21 +130,31 @@ def _sample_step(size: int) -> int:
     return max(1, size >> 15)
 
 
-def _ranked(sample: np.ndarray, fractions: tuple[float, ...]) -> list[float]:
-    """Order statistics by nearest rank. A full sort of 2^16 values (SIMD) is ~5x
-    faster here than np.percentile's or np.median's partition."""
+def _ranked(sample: np.ndarray, ranks: tuple[int, ...]) -> list[float]:
+    """Order statistics of the given ranks. A full sort of 2^16 values (SIMD) is ~5x
+    faster here than np.percentile's or np.median's partition, and faster than one
+    np.partition with three ranks."""
     ordered = np.sort(sample)
-    return [float(ordered[int(round(f * (ordered.size - 1)))]) for f in fractions]
+    return [float(ordered[rank]) for rank in ranks]
+
+
+def _nearest_rank(fraction: float, size: int) -> int:
+    return int(round(fraction * (size - 1)))
 
 
 def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
              var_t: np.ndarray | None = None, var_t1: np.ndarray | None = None
              ) -> tuple[np.ndarray, np.ndarray, float]:
     """Both frames as float32 grey on a common 0..255 scale of log luminance, and the
-    median per-pixel noise of that grey (in grey levels) from the variance layers."""
-    lum_t, lum_t1 = luminance(image_t), luminance(image_t1)
-    # summed in float64: a float32 sum of 1e30s overflows
-    mean = (float(np.mean(lum_t, dtype=np.float64)) + float(np.mean(lum_t1, dtype=np.float64))) / 2
+    median per-pixel noise of that grey (in grey levels) from the variance layers.
+    Two numba passes a frame (luminance with its sum; log and scale) with a vector log:
+    1.3 ms a 512x512 pair on two Zen 3 cores, where numpy's passes took 2.5."""
+    for image in (image_t, image_t1):
+        if image.ndim != 3 or image.shape[-1] < 3:
+            raise ValueError(f"flow needs (height, width, ≥3) colour images, got shape {image.shape}")
+    (lum_t, sum_t), (lum_t1, sum_t1) = (_luminance_and_sum(np.ascontiguousarray(image, np.float32))
+                                        for image in (image_t, image_t1))
+    mean = (sum_t / lum_t.size + sum_t1 / lum_t1.size) / 2
     step = _sample_step(lum_t.size)
     # The offset keeps log finite at black pixels and stops the noise of near-black
     # pixels from dominating: 0.1% of the mean is below anything visible. At most 0.1%
@@ -121,31 +162,30 @@ def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
     # frame) lifted the offset above every other pixel, flattened the grey and gave
     # zero flow, consistent everywhere. The rank also stays OUTLIER_SAMPLES below the
     # top: in a small frame the 99.99th percentile is the second brightest sample, so
-    # two fireflies (one per frame) still flattened it. Added in place (the luminance
-    # arrays are ours; float32 stays float32 with a Python float).
+    # two fireflies (one per frame) still flattened it. The grey's range, the 0.1th to
+    # 99.9th percentile of log(L + offset), is the log of those of L, log being
+    # increasing: one sort of the sampled luminance gives all three.
     sample = np.concatenate([lum_t.ravel()[::step], lum_t1.ravel()[::step]])
-    rank = max(min(int(0.9999 * (sample.size - 1)), sample.size - 1 - OUTLIER_SAMPLES), 0)
-    peak = float(np.partition(sample, rank)[rank])
-    offset = 1e-3 * min(mean, peak) + 1e-12
-    lifted_t, lifted_t1 = np.add(lum_t, offset, out=lum_t), np.add(lum_t1, offset, out=lum_t1)
-    log_t, log_t1 = np.log(lifted_t), np.log(lifted_t1)
-    lo, hi = _ranked(np.concatenate([log_t.ravel()[::step], log_t1.ravel()[::step]]), (0.001, 0.999))
+    peak_rank = max(min(int(0.9999 * (sample.size - 1)), sample.size - 1 - OUTLIER_SAMPLES), 0)
+    peak, lum_lo, lum_hi = _ranked(sample, (peak_rank, _nearest_rank(0.001, sample.size),
+                                            _nearest_rank(0.999, sample.size)))
+    offset = np.float32(1e-3 * min(mean, peak) + 1e-12)
+    lo, hi = (math.log(float(np.float32(lum + offset))) for lum in (lum_lo, lum_hi))
     if not hi - lo > 1e-6:
-        return np.zeros_like(log_t), np.zeros_like(log_t1), 0.0
+        return np.zeros_like(lum_t), np.zeros_like(lum_t1), 0.0
     scale = 255.0 / (hi - lo)
-    # (log - lo) * scale, in place in the log arrays.
-    grey_t = np.multiply(np.subtract(log_t, lo, out=log_t), scale, out=log_t)
-    grey_t1 = np.multiply(np.subtract(log_t1, lo, out=log_t1), scale, out=log_t1)
     noise = 0.0
     if var_t is not None and var_t1 is not None:
         # d log(L + o) = dL / (L + o); var L = Σ w_i² var_i for independent channels.
         # Only the sampled pixels enter the median, so only they are converted.
-        sigma = []
-        for var, lifted in ((var_t, lifted_t), (var_t1, lifted_t1)):
+        sampled_sigma = []
+        for var, lum in ((var_t, lum_t), (var_t1, lum_t1)):
             var = np.asarray(var, np.float32)
             picked = var.reshape(-1, var.shape[-1])[::step, :3]
-            sigma.append(np.sqrt(np.maximum(picked, 0) @ (LUMINANCE ** 2)) / lifted.ravel()[::step])
-        noise = _ranked(np.concatenate(sigma), (0.5,))[0] * scale
+            sampled_sigma.append(np.sqrt(np.maximum(picked, 0) @ (LUMINANCE ** 2)) / (lum.ravel()[::step] + offset))
+        sampled_sigma = np.concatenate(sampled_sigma)
+        noise = _ranked(sampled_sigma, (_nearest_rank(0.5, sampled_sigma.size),))[0] * scale
+    grey_t, grey_t1 = (_to_log_grey(lum, offset, np.float32(lo), np.float32(scale)) for lum in (lum_t, lum_t1))
     return grey_t, grey_t1, noise
 
 

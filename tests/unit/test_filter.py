@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from numba import njit
 
 from services.filter import NLMeansParams, WindowFrame, filter_frame, joint_nlmeans
-from services.filter.kernel import exp_neg
 from services.filter.nlmeans import feature_gradient_norm
 from services.flow import flow_pair
 from services.flow.warp import warp, warp_with_variance
@@ -218,24 +216,6 @@ def test_output_variance_is_that_of_a_weighted_mean():
     # A flat image: all 9 weights are 1 inside, so Var = 0.04 / 9 there.
     np.testing.assert_allclose(variance[5:-5, 5:-5], 0.04 / 9, rtol=1e-5)
     assert window  # the helper stays exercised
-
-
-@njit(error_model="numpy")
-def _exp_neg(distance):
-    out = np.empty_like(distance)
-    for x in range(distance.shape[0]):
-        out[x] = exp_neg(distance[x])
-    return out
-
-
-def test_negative_exponential_is_exact_to_float32():
-    distance = np.linspace(0, 100, 200001).astype(np.float32)
-    out = _exp_neg(distance)
-    reference = np.exp(-distance.astype(np.float64))
-    normal = distance < 87
-    assert np.max(np.abs(out[normal] - reference[normal]) / reference[normal]) < 1e-6
-    assert np.all(out[~normal] == 0)
-    assert out[0] == 1.0
 
 
 def test_warp_by_whole_and_half_pixels():
