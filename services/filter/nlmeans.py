@@ -34,14 +34,14 @@ class NLMeansParams:
     # not (behind glass and in mirrors a pixel's paths reach different surfaces), and
     # there the features, compared pixel to pixel without a patch to average their
     # noise, kept each pixel to the few candidates whose paths went the same way. On
-    # cornell-glass (README, "bench tradeoff"), of s = 0 (the paper's), 1, 2, 3, 5, 10,
+    # cornell-glass (docs/MEASUREMENTS.md), of s = 0 (the paper's), 1, 2, 3, 5, 10,
     # 30 and 1000, 10 came within 1% of the lowest relMSE at every spp measured at
     # 320x240 and 640x360; the flicker fell as s grew, but from 30 on the relMSE rose.
     feature_variance_scale: float = 10.0
     # β in Δ²'s denominator, ε + k_c² max(Var_i[p] + Var_i[q], β (V̄[p] + V̄[q])), V̄ the
     # pooled variance's local mean (kernel.py): pairs far less noisy than their
     # surroundings are no longer scored as alike within large noise. On cornell-glass
-    # against β = 0 (README, "bench tradeoff", the same renders), from 2 spp on: at
+    # against β = 0 (docs/MEASUREMENTS.md, the same renders), from 2 spp on: at
     # 640x360 the flicker 1-6% lower (8, 32, 64 spp: 0.0192 -> 0.0186, 0.0107 -> 0.0101,
     # 0.0089 -> 0.0084, now below OIDN's) and the relMSE 2-4% lower; at 320x240 the
     # flicker 2-27% lower and the relMSE 0.4-3% lower but at 16 and 32 spp (2% and 0.3%
@@ -72,7 +72,7 @@ class NLMeansParams:
         frame's r. With r = 5 they had 242 candidates: on cornell-glass, whose flicker
         is measured over frames 0-2, those end frames were worse than the spatial
         filter alone at 1-4 spp, and r = 7 took 5-21% off the flicker at 1-16 spp at
-        640x360 (README, "bench tradeoff")."""
+        640x360 (docs/MEASUREMENTS.md)."""
         if frames >= 3:
             return self.radius
         if frames <= 1:

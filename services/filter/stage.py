@@ -143,7 +143,7 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # The emitter seen directly is exact but for which part of a pixel it covers,
         # and the primary pass has 16 samples of that where the render has a few, as
         # many again from 16 spp on: the mean of all of them is a better estimate than
-        # any weighing of the render's own (README, "bench tradeoff": at 1 spp the
+        # any weighing of the render's own (docs/MEASUREMENTS.md: at 1 spp the
         # flicker of studio 0.147 -> 0.097, of cornell-glass 0.245 -> 0.074; at 8 spp
         # of cornell-glass, 0.0464 with NL-means, 0.0527 with the pass alone, 0.0415
         # with both; at 16-256 spp, 320x240 and 160x120, NL-means took 0.7-1.8x off
@@ -194,7 +194,7 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         # where they went instead (at the edge of the lamp's highlight in the metal
         # ball, the ceiling beside the lamp). Compared, they matched that surface and
         # kept the hole dark, a new hole every frame: by colour alone, at 640x360 the
-        # flicker fell 6% at 2 spp and the relMSE 4% at 1 (README, "bench tradeoff").
+        # flicker fell 6% at 2 spp and the relMSE 4% at 1 (docs/MEASUREMENTS.md).
         #
         # At 1 spp the residual's centres near a hole go by colour alone as well: where
         # the lamp is seen through the balls, each pixel's one path hit it or missed,

@@ -26,7 +26,7 @@ So the filter uses two variances, as RKZ12/RMZ13 smooth theirs:
   bright side's relative noise. Scaled back by a bright pixel's brightness², it put
   the pooled variance inside the metal ball's highlight at 113 where the pixels'
   own were 5-50; every candidate of a hole's window then matched it, the dark
-  ceiling's too (README, "bench tradeoff"). Where the
+  ceiling's too (docs/MEASUREMENTS.md). Where the
   3x3 median is 0 because the component is a scatter of samples among zeros, "far
   brighter" is measured from the scatter's level instead (`_scatter_level`): its
   hits are its noise. Pixels darker than that are never weighed down: a zero
@@ -40,8 +40,8 @@ So the filter uses two variances, as RKZ12/RMZ13 smooth theirs:
 
 Fireflies of the neighbouring frames are replaced by their median before the warp
 (`without_fireflies`). The energy of the rejected fireflies is lost: a bias, darker
-by a few percent where caustic fireflies carry real light (README, "bench
-tradeoff"). Putting it back as a smooth gain (the noisy image's local mean over the
+by a few percent where caustic fireflies carry real light (docs/MEASUREMENTS.md).
+Putting it back as a smooth gain (the noisy image's local mean over the
 filtered one's) measured worse.
 
 The pooling is separable (rows, then columns), an approximation of the 2D bilateral

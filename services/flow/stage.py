@@ -47,7 +47,7 @@ def render_start(component: str, frame_t: RenderFrame, frame_t1: RenderFrame
     passed the forward-backward test, so the filter had frame t alone for the rest.
     From the render's motion 98% pass; at 640x360 the indirect irradiance's flicker
     fell 2.9x at 1 spp and 1.6x at 16, the frame's flicker by 8-19% at 1-16 spp
-    (README, "bench tradeoff"). Choosing per pixel between this and DIS's flow, by
+    (docs/MEASUREMENTS.md). Choosing per pixel between this and DIS's flow, by
     which warps the grey image closer, was no better than DIS's start alone. Not for the
     residual, which has no motion of its own from the render."""
     if not frame_t.is_diffuse(component):

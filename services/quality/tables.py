@@ -32,7 +32,7 @@ def cpu_description(cpuinfo: str, llvm_cpu: str) -> dict:
     often the vendor's family alone ("AMD EPYC"); family and model numbers and LLVM's
     name for the core (`znver1`, `znver5`, `skylake-avx512`) tell the generation: two
     machines that both called themselves "AMD EPYC", a Zen 1 and a Zen 5, filtered the
-    1280x720 cornell-glass frame in 9.5 s and 2.1 s (README)."""
+    1280x720 cornell-glass frame in 9.5 s and 2.1 s (docs/MEASUREMENTS.md)."""
     fields: dict[str, str] = {}
     for line in cpuinfo.splitlines():
         key, _, value = line.partition(":")

@@ -47,7 +47,7 @@ log = logging.getLogger(__name__)
 # finite. The filter multiplies its filtered irradiance back by this albedo: with 1
 # where a pixel's component is 0, it showed the light the neighbours lent the pixel
 # (studio at 16 spp: 0.62 beside the glass ball where the reference is 0, half of the
-# indirect light's error; README, "bench tradeoff"). Above 1 it holds 1: Mitsuba's
+# indirect light's error; docs/MEASUREMENTS.md). Above 1 it holds 1: Mitsuba's
 # diffuse reflectance of a glossy lobe is its value at normal incidence times π, up
 # to 66 on cornell-glass's rough metal ball (when every primary hit had an albedo),
 # and times that the lent light was a firefly (24x18, 2 spp: 4.3 where the
@@ -70,8 +70,8 @@ ALBEDO_FLOOR = 1e-3
 # - at every spp, `primary_emission`, the emitters seen directly (the `EL` paths),
 #   which with the render's own samples of them makes the emission components
 #   (filter/stage.py): with as many samples again, half the variance of the lamp's
-#   edge, where NL-means took only 0.7-1.8x off it from 16 spp on (README, "bench
-#   tradeoff").
+#   edge, where NL-means took only 0.7-1.8x off it from 16 spp on
+#   (docs/MEASUREMENTS.md).
 #   Only where no surface can be seen through (LobeTable.seen_through): behind a mask
 #   the pass, which stops at the first surface, would miss the emitter the render's
 #   paths reach.
