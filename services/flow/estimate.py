@@ -148,7 +148,8 @@ def log_grey(image_t: np.ndarray, image_t1: np.ndarray,
     """Both frames as float32 grey on a common 0..255 scale of log luminance, and the
     median per-pixel noise of that grey (in grey levels) from the variance layers.
     Two numba passes a frame (luminance with its sum; log and scale) with a vector log:
-    1.3 ms a 512x512 pair on two Zen 3 cores, where numpy's passes took 2.5."""
+    1.3 ms a 512x512 pair on two Zen 3 cores, where numpy's passes took 2.5; on a Zen 5
+    with AVX-512 about 1 ms either way (numpy's on one core)."""
     for image in (image_t, image_t1):
         if image.ndim != 3 or image.shape[-1] < 3:
             raise ValueError(f"flow needs (height, width, ≥3) colour images, got shape {image.shape}")
