@@ -7,20 +7,20 @@ from numba import njit
 from services.float32_math import exp_neg, log_positive
 
 
-@njit(error_model="numpy")
-def _exp_neg(distance):
-    out = np.empty_like(distance)
-    for x in range(distance.shape[0]):
-        out[x] = exp_neg(distance[x])
-    return out
+def _over_array(scalar_function):
+    """A compiled loop applying a numba scalar function to each element, as the
+    kernels that use it do."""
+    @njit(error_model="numpy")
+    def apply(values):
+        out = np.empty_like(values)
+        for x in range(values.shape[0]):
+            out[x] = scalar_function(values[x])
+        return out
+    return apply
 
 
-@njit(error_model="numpy")
-def _log_positive(values):
-    out = np.empty_like(values)
-    for x in range(values.shape[0]):
-        out[x] = log_positive(values[x])
-    return out
+_exp_neg = _over_array(exp_neg)
+_log_positive = _over_array(log_positive)
 
 
 def test_negative_exponential_is_exact_to_float32():
