@@ -54,6 +54,8 @@ running sums start at another row).
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from numba import njit, prange
 
@@ -63,16 +65,62 @@ from services.float32_math import exp_neg
 # absurd inputs whose squares overflow float32) out of the sums. exp(−1e4) is 0.
 _DISTANCE_CAP = np.float32(1e4)
 # Tiles of 32 rows: Δ² is computed for the 2f rows of patch above and below the
-# tile as well, 38% more than the tile's pixels at 16 rows and 19% at 32, and 92
-# tiles still share out evenly between the threads (12 tiles of 64 rows left one of
-# two cores half idle at 720 rows: 2.0 s against 1.45 s). On an AMD EPYC (Zen 3,
-# AVX2, 512 KB L2 a core), one dense 1280x720 component (3 frames, 4 features):
-# 32 x 320 0.79-0.80 s, 16 x 320 0.88-0.95 s, 32 x 160 0.87-0.98 s, 48 x 320
-# 0.84-0.93 s. On an AVX-512 Xeon 16 x 96 to 48 x 256 measured within 15% of
-# 16 x 320; full-width tiles, whose copies (6 MB) overflow L2, took 1.5x the CPU
-# time when the loops ran per row.
+# tile as well, 38% more than the tile's pixels at 16 rows and 19% at 32, and a
+# 720-row frame's 23 rows of tiles still share out evenly between the threads (12
+# tiles of 64 rows left one of two cores half idle: 2.0 s against 1.45 s).
 _TILE_ROWS = 32
-_TILE_COLUMNS = 320
+# Tile widths, the widest first (see widest_fitting_tile). One dense 1280x720 component
+# (3 frames, 4 features) on 2 cores: on an AMD EPYC Zen 3 (AVX2, 512 KB L2 a core)
+# 32 x 320 0.79-0.80 s, 16 x 320 0.88-0.95 s, 32 x 160 0.87-0.98 s, 48 x 320
+# 0.84-0.93 s; on an AVX-512 Xeon 16 x 96 to 48 x 256 within 15% of 16 x 320; on an
+# AMD EPYC Zen 5 (AVX-512, 1 MB L2 a core) 32 x 320 0.73-0.83 s, 32 x 160 0.60-0.72 s,
+# 24 x 128 0.54-0.64 s, 32 x 96 0.79 s, 64 x 160 1.41 s (best of 5, interleaved).
+# Full-width tiles, whose copies (6 MB) overflow L2, took 1.5x the CPU time when the
+# loops ran per row.
+TILE_WIDTHS = (320, 160)
+# What the Φ² pass reads and writes for each offset, in planes of the tile: both
+# frames' features (8 each) and their variances (4 each), the centres' norms (4),
+# the patch distance, the weights and the candidates' validity.
+_PASS_PLANES = 31
+
+
+def widest_fitting_tile(level2_bytes: int, pad: int) -> int:
+    """The tile's width for a core with `level2_bytes` of L2 cache: the widest of
+    TILE_WIDTHS whose Φ² pass (_PASS_PLANES float32 planes of _TILE_ROWS rows, each the
+    width and the pad on both sides) fits in it, so that the pass over the next offset
+    finds its planes there; the widest where none fits (or the size is unknown, 0):
+    then every width streams from L3, and the widest has the least halo. With r = 5
+    and f = 3 that is 320 on the Zen 1 and Zen 3 EPYCs (512 KB of L2) and on the Xeon
+    (2 MB, which holds the pass at 320 but not at 640: 60-70% slower there), and 160
+    on the Zen 5 (1 MB), where it took a dense component's kernel 18-24% faster, to
+    the same bits (each pixel's sums run over the same rows at any width)."""
+    for columns in TILE_WIDTHS:
+        if _PASS_PLANES * _TILE_ROWS * (columns + 2 * pad) * 4 <= level2_bytes:
+            return columns
+    return TILE_WIDTHS[0]
+
+
+_SIZE_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30}
+
+
+def host_level2_bytes(cache_folder: Path = Path("/sys/devices/system/cpu/cpu0/cache")) -> int:
+    """One core's L2 cache as Linux describes it (`index*/level`, `type`, `size` such
+    as "1024K"); 0 where it does not (Python's os.sysconf has no name for it)."""
+    for index in sorted(cache_folder.glob("index*")):
+        try:
+            level, kind, size = ((index / name).read_text().strip() for name in ("level", "type", "size"))
+        except OSError:
+            continue
+        number, unit = size.rstrip("KMG"), size[len(size.rstrip("KMG")):]
+        if level == "2" and kind in ("Unified", "Data") and number.isdigit() and unit in _SIZE_UNITS:
+            return int(number) * _SIZE_UNITS[unit]
+    return 0
+
+
+# Read once at import. The tile width made from it is a run-time argument of the
+# kernel, not a constant compiled into it: numba's cache (and the image's warm-up)
+# would carry one host's width to every other.
+HOST_LEVEL2_BYTES = host_level2_bytes()
 
 # fastmath={"contract"} throughout (as in services/float32_math.py): fused multiply-adds,
 # nothing else of fast-math, since the caps below rely on comparisons with NaN and Inf
@@ -170,7 +218,7 @@ def _nonzero_bounds(values, variances, with_variances, y_begin, y_end, x_begin, 
 # the filter's: two components are filtered at once, from two threads (stage.py).
 @njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
 def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, feature_variances, group_start,
-                         inv_feature_norm, height, width, pad, r, f, k_c, epsilon, want_variance):
+                         inv_feature_norm, height, width, pad, r, f, k_c, epsilon, want_variance, tile_columns):
     frames, channels = values.shape[0], values.shape[1]
     slots = _feature_slots(group_start)
     # Empty slots give Φ² = 0, which changes no weight: with none filled, the Φ² pass is skipped.
@@ -182,12 +230,12 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
     out = np.zeros((height, width, channels), np.float32)
     out_variance = np.zeros((height, width, channels) if want_variance else (1, 1, channels), np.float32)
     tiles_y = (height + _TILE_ROWS - 1) // _TILE_ROWS
-    tiles_x = (width + _TILE_COLUMNS - 1) // _TILE_COLUMNS
+    tiles_x = (width + tile_columns - 1) // tile_columns
     for tile in prange(tiles_y * tiles_x):
         y_begin = (tile // tiles_x) * _TILE_ROWS
-        x_begin = (tile % tiles_x) * _TILE_COLUMNS
+        x_begin = (tile % tiles_x) * tile_columns
         rows = min(_TILE_ROWS, height - y_begin)
-        cols = min(_TILE_COLUMNS, width - x_begin)
+        cols = min(tile_columns, width - x_begin)
         # The tile narrowed to the pixels within r of a non-zero candidate: elsewhere
         # every candidate is 0, and so is the weighted mean, exactly (out stays 0). A
         # sparse component (the lamps, the glass, the metal) then costs its own extent.

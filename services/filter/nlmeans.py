@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from services.filter.kernel import joint_nlmeans_kernel
+from services.filter.kernel import HOST_LEVEL2_BYTES, joint_nlmeans_kernel, widest_fitting_tile
 from services.store.exr import FLOAT32_MAX
 
 
@@ -215,15 +215,20 @@ def local_variance_floor(window: PackedWindow, patch: int, variance_floor: float
 
 
 def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, epsilon: float,
-                  want_variance: bool = False, variance_floor: float = 0.0) -> tuple[np.ndarray, np.ndarray | None]:
+                  want_variance: bool = False, variance_floor: float = 0.0,
+                  tile_columns: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Filter a packed window's frame t: (filtered (H, W, C), its variance or None);
-    `variance_floor`: β of kernel.py (0: Δ² as RMZ13 has it)."""
+    `variance_floor`: β of kernel.py (0: Δ² as RMZ13 has it); `tile_columns`: the
+    kernel's tile width, by default the one for this host's L2 cache (the result is
+    the same either way)."""
+    if tile_columns is None:
+        tile_columns = widest_fitting_tile(HOST_LEVEL2_BYTES, window.pad)
     out, out_variance = joint_nlmeans_kernel(window.values, window.variances,
                                              local_variance_floor(window, patch, variance_floor),
                                              window.valid, window.features,
                                              window.feature_variances, window.group_start, window.inv_feature_norm,
                                              window.height, window.width, window.pad, radius, patch,
-                                             np.float32(k_c), np.float32(epsilon), want_variance)
+                                             np.float32(k_c), np.float32(epsilon), want_variance, tile_columns)
     return out, (out_variance if want_variance else None)
 
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from services.filter import NLMeansParams, WindowFrame, filter_frame, joint_nlmeans
-from services.filter.nlmeans import feature_gradient_norm
+from services.filter.kernel import TILE_WIDTHS, host_level2_bytes, widest_fitting_tile
+from services.filter.nlmeans import feature_gradient_norm, filter_packed, pack_window
 from services.flow import flow_pair
 from services.flow.warp import warp, warp_with_variance
 from services.pipeline.spec import FilterSpec, JobSpec
@@ -170,8 +171,8 @@ def test_a_feature_difference_within_its_own_noise_does_not_keep_pixels_apart():
 
 def test_sparse_component_matches_the_equations_where_tiles_are_skipped():
     """A component that is 0 but for a blob in the top rows, and a neighbour whose
-    motion is valid only there: the kernel skips the lower tiles (16 rows each) for
-    both reasons and must still agree with the equations everywhere."""
+    motion is valid only there: the kernel skips the lower tile (of 32 rows) for both
+    reasons and must still agree with the equations everywhere."""
     rng = np.random.default_rng(7)
     window = random_window(rng, 40, 12, 2)
     for frame in window:
@@ -205,6 +206,40 @@ def test_a_blob_is_filtered_as_the_equations_say_and_nothing_beyond_its_reach():
     whole_tile, variance = joint_nlmeans(window, r, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo"], want_variance=True)
     np.testing.assert_allclose(whole_tile, filtered, rtol=1e-5, atol=1e-7)
     assert np.all(variance[~reach] > 0)
+
+
+def test_the_tile_width_is_the_widest_whose_feature_pass_fits_in_l2():
+    pad = NLMeansParams().radius + NLMeansParams().patch
+    assert widest_fitting_tile(2 << 20, pad) == 320  # a 2 MB L2
+    assert widest_fitting_tile(1 << 20, pad) == 160  # the Zen 5's 1 MB
+    assert widest_fitting_tile(512 << 10, pad) == 320  # none fits: the least halo
+    assert widest_fitting_tile(0, pad) == 320  # unknown
+
+
+def test_the_level2_cache_is_read_as_linux_describes_it(tmp_path):
+    for index, (level, kind, size) in enumerate([("1", "Data", "48K"), ("1", "Instruction", "32K"),
+                                                 ("2", "Unified", "1024K"), ("3", "Unified", "32768K")]):
+        folder = tmp_path / f"index{index}"
+        folder.mkdir()
+        for name, text in (("level", level), ("type", kind), ("size", size)):
+            (folder / name).write_text(text + "\n")
+    assert host_level2_bytes(tmp_path) == 1 << 20
+    (tmp_path / "index2" / "size").write_text("a lot\n")
+    assert host_level2_bytes(tmp_path) == 0
+    assert host_level2_bytes(tmp_path / "missing") == 0
+
+
+def test_every_tile_width_gives_the_same_pixels():
+    """The tile width is chosen by the host's cache; the result must not depend on it,
+    to the bit, across tile edges and with some candidates invalid."""
+    rng = np.random.default_rng(5)
+    window = random_window(rng, 40, 2 * max(TILE_WIDTHS) + 17, 3)
+    packed = pack_window(window, 3, 0.6, 0.001, ["albedo", "depth"])
+    results = [filter_packed(packed, 2, 1, 0.45, 1e-10, want_variance=True, tile_columns=columns)
+               for columns in TILE_WIDTHS]
+    for filtered, variance in results[1:]:
+        np.testing.assert_array_equal(filtered, results[0][0])
+        np.testing.assert_array_equal(variance, results[0][1])
 
 
 def test_output_variance_is_that_of_a_weighted_mean():
