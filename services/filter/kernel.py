@@ -46,11 +46,12 @@ motion is unknown or occluded, so such q contribute nothing; a `scale_floor` pla
 frame holds β V̄ (`nlmeans.local_variance_floor`).
 
 Components are sparse in real scenes (emission is the lamps, transmission the glass,
-reflection the metal), so a tile is narrowed to the pixels within r of a non-zero
-candidate, and not filtered at all where there is none, and a frame none of whose
+reflection the metal), so a tile is narrowed to the rows within r of a non-zero
+candidate anywhere in its band of tiles, and to the columns within r of one in the
+tile, and not filtered at all where there is none, and a frame none of whose
 candidates may contribute to a tile is skipped for it: the pixels left out are 0
 exactly, as filtering makes them, and the rest the same to float32 rounding (their
-running sums start at another row).
+running sums start at another row), the same bits at every tile width.
 """
 from __future__ import annotations
 
@@ -192,29 +193,36 @@ def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_be
     return slotted, slotted_variances
 
 
-@njit(cache=True)
-def _nonzero_bounds(values, variances, with_variances, y_begin, y_end, x_begin, x_end):
-    """(first row, last row, first column, last column) of the block [y_begin, y_end) x
-    [x_begin, x_end) of every frame and channel holding a non-zero value (or, with
-    `with_variances`, variance), relative to the block; (0, −1, 0, −1) where none does."""
-    first_row, last_row, first_column, last_column = y_end - y_begin, -1, x_end - x_begin, -1
-    for s in range(values.shape[0]):
-        for c in range(values.shape[1]):
-            for y in range(y_begin, y_end):
-                for x in range(x_begin, x_end):
-                    if values[s, c, y, x] != 0 or (with_variances and variances[s, c, y, x] != 0):
-                        first_row = min(first_row, y - y_begin)
-                        last_row = max(last_row, y - y_begin)
-                        first_column = min(first_column, x - x_begin)
-                        last_column = max(last_column, x - x_begin)
-    if last_row < 0:
-        return 0, -1, 0, -1
-    return first_row, last_row, first_column, last_column
+@njit(parallel=True, nogil=True, cache=True)
+def _band_extents(values, variances, with_variances, height, pad):
+    """Where each band of _TILE_ROWS rows of the image has something to filter: in the
+    block of its rows and their halo (`pad` rows above and below, every column of the
+    padded frames), the first and last row holding a non-zero value (or, with
+    `with_variances`, variance) in any frame and channel, relative to the block ((n, −1)
+    where none does); and, for each column, whether it holds one."""
+    bands = (height + _TILE_ROWS - 1) // _TILE_ROWS
+    padded_width = values.shape[3]
+    rows = np.empty((bands, 2), np.int64)
+    columns = np.zeros((bands, padded_width), np.bool_)
+    for band in prange(bands):
+        y_begin = band * _TILE_ROWS
+        y_end = min(y_begin + _TILE_ROWS, height) + 2 * pad
+        first_row, last_row = y_end - y_begin, -1
+        for s in range(values.shape[0]):
+            for c in range(values.shape[1]):
+                for y in range(y_begin, y_end):
+                    for x in range(padded_width):
+                        if values[s, c, y, x] != 0 or (with_variances and variances[s, c, y, x] != 0):
+                            first_row = min(first_row, y - y_begin)
+                            last_row = max(last_row, y - y_begin)
+                            columns[band, x] = True
+        rows[band, 0], rows[band, 1] = first_row, last_row
+    return rows, columns
 
 
 # error_model="numpy": Python's error model checks every division for zero, which
-# stops LLVM from vectorising the inner loops (4x slower); here a zero denominator
-# cannot occur (ε > 0, the centre weight is 1). nogil, as every parallel function of
+# stops LLVM from vectorising the inner loops (4x slower); here ε > 0, and the one
+# division by a sum of weights is guarded (below). nogil, as every parallel function of
 # the filter's: two components are filtered at once, from two threads (stage.py).
 @njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
 def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, feature_variances, group_start,
@@ -231,6 +239,11 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
     out_variance = np.zeros((height, width, channels) if want_variance else (1, 1, channels), np.float32)
     tiles_y = (height + _TILE_ROWS - 1) // _TILE_ROWS
     tiles_x = (width + tile_columns - 1) // tile_columns
+    # The rows are narrowed by band, over the whole width, and not by tile: where the
+    # running sums down a tile start must not depend on its width (kernel.py's tile
+    # width comes from the host's L2 cache), or the same frame filtered on two hosts
+    # differs in its last bits wherever a band's components are sparse.
+    band_rows, band_columns = _band_extents(values, variances, want_variance, height, pad)
     for tile in prange(tiles_y * tiles_x):
         y_begin = (tile // tiles_x) * _TILE_ROWS
         x_begin = (tile % tiles_x) * tile_columns
@@ -241,9 +254,14 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
         # sparse component (the lamps, the glass, the metal) then costs its own extent.
         # Pixel (y, x) of the tile has its candidates at (y + pad + dy, x + pad + dx) of
         # the block that starts at (y_begin, x_begin).
-        first_row, last_row, first_column, last_column = _nonzero_bounds(
-            values, variances, want_variance, y_begin, y_begin + rows + 2 * pad, x_begin, x_begin + cols + 2 * pad)
-        if last_row < 0:
+        band = tile // tiles_x
+        first_row, last_row = band_rows[band, 0], band_rows[band, 1]
+        first_column, last_column = cols + 2 * pad, -1
+        for x in range(cols + 2 * pad):
+            if band_columns[band, x_begin + x]:
+                first_column = min(first_column, x)
+                last_column = x
+        if last_row < 0 or last_column < 0:
             continue
         skip_rows = max(0, first_row - pad - r)
         skip_columns = max(0, first_column - pad - r)
@@ -421,10 +439,18 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
         for ly in range(rows):
             for x in range(cols):
                 i = ly * pitch + x
-                # The centre pixel has weight 1 (d_c² ≤ 0, Φ² ≤ 0), so this is ≥ 1.
+                # Where the centre is a candidate of its own (as in every window the
+                # stage makes) its weight is 1 (d_c² ≤ 0, Φ² ≤ 0) and this is ≥ 1; where
+                # it is not and no candidate may contribute, the pixel stays as it is.
                 norm_x = denominator[i]
                 for c in range(channels):
-                    out[y_begin + ly, x_begin + x, c] = numerator[c, i] / norm_x
-                    if want_variance:
-                        out_variance[y_begin + ly, x_begin + x, c] = numerator_var[c, i] / (norm_x * norm_x)
+                    if norm_x > 0:
+                        out[y_begin + ly, x_begin + x, c] = numerator[c, i] / norm_x
+                        if want_variance:
+                            out_variance[y_begin + ly, x_begin + x, c] = numerator_var[c, i] / (norm_x * norm_x)
+                    else:
+                        out[y_begin + ly, x_begin + x, c] = values[0, c, y_begin + ly + pad, x_begin + x + pad]
+                        if want_variance:
+                            out_variance[y_begin + ly, x_begin + x, c] = variances[0, c, y_begin + ly + pad,
+                                                                                   x_begin + x + pad]
     return out, out_variance
