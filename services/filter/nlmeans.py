@@ -52,8 +52,12 @@ class NLMeansParams:
     def __post_init__(self):
         for name in ("radius", "spatial_radius", "patch", "feature_radius", "feature_patch"):
             value = getattr(self, name)
-            if not isinstance(value, int) or value < 0 or value > 64:
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0 or value > 64:
                 raise ValueError(f"NL-means {name} must be an integer in 0..64, got {value!r}")
+        for name in ("k_c", "k_f", "tau", "epsilon", "feature_k_c", "variance_floor", "feature_variance_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"NL-means {name} must be a number, got {value!r}")
         for name in ("k_c", "k_f", "tau", "epsilon", "feature_k_c"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
@@ -69,7 +73,7 @@ class NLMeansParams:
         candidates) and one frame r = 10 (441). Two frames, at a job's first and last
         frame or where a component's motion is known one way only, get the smallest r
         with at least the three frames' candidates (r = 7: 450), at most the one
-        frame's r. With r = 5 they had 242 candidates: on cornell-glass, whose flicker
+        frame's r (but never below the three frames'). With r = 5 they had 242 candidates: on cornell-glass, whose flicker
         is measured over frames 0-2, those end frames were worse than the spatial
         filter alone at 1-4 spp, and r = 7 took 5-21% off the flicker at 1-16 spp at
         640x360 (docs/MEASUREMENTS.md)."""
@@ -221,6 +225,9 @@ def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, eps
     `variance_floor`: β of kernel.py (0: Δ² as RMZ13 has it); `tile_columns`: the
     kernel's tile width, by default the one for this host's L2 cache (the result is
     the same either way)."""
+    if radius < 0 or patch < 0 or window.pad < radius + patch:
+        raise ValueError(f"a window padded by {window.pad} pixels holds radius + patch up to {window.pad}, got radius "
+                         f"{radius} and patch {patch}")
     if tile_columns is None:
         tile_columns = widest_fitting_tile(HOST_LEVEL2_BYTES, window.pad)
     out, out_variance = joint_nlmeans_kernel(window.values, window.variances,
@@ -232,10 +239,37 @@ def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, eps
     return out, (out_variance if want_variance else None)
 
 
+def _check_window(window: list[WindowFrame], feature_names: list[str]) -> None:
+    """Raise ValueError naming the frame and the array whose shape does not fit the
+    window's: the packing writes each into buffers sized from frame t's."""
+    if not window:
+        raise ValueError("a window needs frame t at least")
+    value = window[0].value
+    if value.ndim != 3 or value.shape[-1] < 1:
+        raise ValueError(f"frame t's values must be (height, width, channels), got shape {value.shape}")
+    expected = {"value": value.shape, "variance": value.shape, "valid": value.shape[:2]}
+    for name in feature_names:
+        feature = window[0].features.get(name)
+        if feature is None or feature.ndim != 3 or feature.shape[:2] != value.shape[:2] or feature.shape[-1] not in (1, 3):
+            raise ValueError(f"frame t's feature {name!r} must be ({value.shape[0]}, {value.shape[1]}, 1 or 3), got "
+                             f"{None if feature is None else feature.shape}")
+        expected[f"feature {name!r}"] = feature.shape
+        expected[f"variance of feature {name!r}"] = feature.shape
+    for s, frame in enumerate(window):
+        arrays = {"value": frame.value, "variance": frame.variance, "valid": frame.valid,
+                  **{f"feature {n!r}": frame.features.get(n) for n in feature_names},
+                  **{f"variance of feature {n!r}": frame.feature_variances.get(n) for n in feature_names}}
+        for what, array in arrays.items():
+            shape = None if array is None else np.shape(array)
+            if shape != expected[what]:
+                raise ValueError(f"window frame {s}: {what} of shape {shape} does not fit frame t's {expected[what]}")
+
+
 def pack_window(window: list[WindowFrame], pad: int, k_f: float, tau: float,
                 feature_names: list[str] | None = None,
                 feature_variance_scale: float = NLMeansParams.feature_variance_scale) -> PackedWindow:
     """WindowFrames (window[0] frame t) in the kernel's layout, padded by `pad`."""
+    _check_window(window, feature_names or [])
     centre = window[0]
     height, width = centre.value.shape[:2]
     values = _planar_padded([[frame.value] for frame in window], pad)

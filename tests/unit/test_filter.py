@@ -242,6 +242,69 @@ def test_every_tile_width_gives_the_same_pixels():
         np.testing.assert_array_equal(variance, results[0][1])
 
 
+def test_a_sparse_component_gives_the_same_pixels_at_every_tile_width():
+    """Two blobs in one band of tiles, at different rows, the second in a tile of its
+    own at the narrower width: where each tile's rows were narrowed by its own blobs,
+    the running sums around the second started at another row at each width, and 24
+    pixels differed in their last bits."""
+    rng = np.random.default_rng(3)
+    window = random_window(rng, 40, 2 * max(TILE_WIDTHS) + 17, 3)
+    for frame in window:
+        frame.value[:] = 0
+        frame.value[5:8, 100:110] = 1 + rng.normal(0, 0.1, (3, 10, 3))
+        frame.value[20:25, 200:210] = 1 + rng.normal(0, 0.1, (5, 10, 3))
+    packed = pack_window(window, 3, 0.6, 0.001, ["albedo", "depth"])
+    results = [filter_packed(packed, 2, 1, 0.45, 1e-10, tile_columns=columns)[0] for columns in TILE_WIDTHS]
+    assert np.count_nonzero(results[0][20:25, 200:210]) > 0
+    for filtered in results[1:]:
+        np.testing.assert_array_equal(filtered, results[0])
+
+
+def _frame(height=8, width=8, channels=3, variance_channels=None, features=None):
+    ones = lambda *shape: np.ones(shape, np.float32)
+    features = features or {}
+    return WindowFrame(ones(height, width, channels), ones(height, width, variance_channels or channels) / 100,
+                       ones(height, width), features, {n: np.zeros_like(f) for n, f in features.items()})
+
+
+@pytest.mark.parametrize("window,names,message", [
+    ([_frame(), _frame(16, 16)], [], "window frame 1: value of shape (16, 16, 3) does not fit frame t's (8, 8, 3)"),
+    ([_frame(), _frame(channels=1)], [], "window frame 1: value of shape (8, 8, 1)"),
+    ([_frame(variance_channels=1)], [], "window frame 0: variance of shape (8, 8, 1)"),
+    ([_frame(features={"albedo": np.ones((8, 8, 2), np.float32)})], ["albedo"],
+     "frame t's feature 'albedo' must be (8, 8, 1 or 3), got (8, 8, 2)"),
+    ([_frame(features={"depth": np.ones((8, 8, 1), np.float32)}), _frame()], ["depth"],
+     "window frame 1: feature 'depth' of shape None"),
+])
+def test_a_window_that_does_not_fit_frame_t_is_refused_by_name(window, names, message):
+    """The packing writes every frame into buffers sized from frame t's: a frame of
+    another size or channel count overran them (the heap corrupted) or left planes
+    uninitialised."""
+    with pytest.raises(ValueError) as error:
+        joint_nlmeans(window, 1, 1, 0.45, 0.6, 0.001, 1e-10, names)
+    assert message in str(error.value)
+
+
+def test_a_pad_narrower_than_the_window_is_refused():
+    packed = pack_window([_frame()], 2, 0.6, 0.001)
+    with pytest.raises(ValueError, match="padded by 2 pixels .* radius 5 and patch 3"):
+        filter_packed(packed, 5, 3, 0.45, 1e-10)
+
+
+def test_a_centre_with_no_candidate_at_all_stays_as_it_is():
+    """Frame t's own pixel is no candidate where its valid is 0; with no other
+    candidate either, the sum of weights is 0, which gave NaN."""
+    rng = np.random.default_rng(0)
+    frame = WindowFrame(rng.uniform(0, 1, (8, 8, 3)).astype(np.float32), np.full((8, 8, 3), 1e-4, np.float32),
+                        np.ones((8, 8), np.float32), {}, {})
+    frame.valid[4, 4] = 0
+    disagreeing = WindowFrame(frame.value + 50, frame.variance, np.ones((8, 8), np.float32), {}, {})
+    filtered, variance = joint_nlmeans([frame, disagreeing], 1, 1, 0.45, 0.6, 0.001, 1e-10, want_variance=True)
+    assert np.isfinite(filtered).all() and np.isfinite(variance).all()
+    np.testing.assert_array_equal(filtered[4, 4], frame.value[4, 4])
+    np.testing.assert_array_equal(variance[4, 4], frame.variance[4, 4])
+
+
 def test_output_variance_is_that_of_a_weighted_mean():
     rng = np.random.default_rng(1)
     window = random_window(rng, 24, 24, 1)
@@ -265,6 +328,11 @@ def test_warp_by_whole_and_half_pixels():
     np.testing.assert_allclose(value[:, :-1, 0], image[:, :-1, 0] + 0.5)
     # Two independent pixels averaged with weights 1/2: variance 1/4 + 1/4.
     np.testing.assert_allclose(variance[:, :-1, 0], 0.5)
+
+
+def test_a_motion_of_another_size_is_refused():
+    with pytest.raises(ValueError, match=r"a motion of shape \(2, 2, 2\) cannot warp an image of shape \(4, 4, 1\)"):
+        warp(np.ones((4, 4), np.float32), np.zeros((2, 2, 2), np.float32))
 
 
 def test_invalid_neighbours_contribute_nothing():
@@ -317,7 +385,7 @@ def test_feature_layouts_the_kernel_has_no_slot_for_are_refused():
     window = random_window(rng, 6, 7, 1)
     window[0].features["uv"] = rng.uniform(0, 1, (6, 7, 2)).astype(np.float32)
     window[0].feature_variances["uv"] = np.zeros((6, 7, 2), np.float32)
-    with pytest.raises(ValueError, match="two 3-channel and two 1-channel"):
+    with pytest.raises(ValueError, match=r"feature 'uv' must be \(6, 7, 1 or 3\)"):
         joint_nlmeans(window, 1, 1, 0.45, 0.6, 0.001, 1e-10, ["albedo", "uv"])
 
 
