@@ -277,6 +277,9 @@ def consistency_mask(flow_ab: np.ndarray, flow_ba: np.ndarray) -> np.ndarray:
     background and far more at low spp, so it is left out.)"""
     flow_ab = np.ascontiguousarray(flow_ab, np.float32)
     flow_ba = np.ascontiguousarray(flow_ba, np.float32)
+    if flow_ab.shape != flow_ba.shape or flow_ab.ndim != 3 or flow_ab.shape[2] != 2:
+        raise ValueError(f"the round trip needs two flows of one shape (height, width, 2), got {flow_ab.shape} and "
+                         f"{flow_ba.shape}")
     # The bilinear taps need two pixels a side; a replicated edge samples the same values.
     short = [(0, max(0, 2 - n)) for n in flow_ba.shape[:2]]
     if short[0][1] or short[1][1]:

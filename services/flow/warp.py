@@ -80,8 +80,11 @@ def _as_hwc(array: np.ndarray) -> np.ndarray:
 
 
 def warp(image: np.ndarray, motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(image(p + motion(p)) as (H, W, C), inside mask (H, W))."""
+    """(image(p + motion(p)) as (H, W, C), inside mask (H, W)); `motion` (H, W, ≥2)."""
     image = _as_hwc(image)
+    if motion.ndim != 3 or motion.shape[:2] != image.shape[:2] or motion.shape[2] < 2:
+        raise ValueError(f"a motion of shape {motion.shape} cannot warp an image of shape {image.shape}: it needs "
+                         f"({image.shape[0]}, {image.shape[1]}, 2)")
     warped, _, inside = _warp(image, image[:1, :1, :1], np.ascontiguousarray(motion, np.float32), False)
     return warped, inside
 

@@ -274,3 +274,8 @@ def test_irradiance_flow_starts_from_the_render_motion_where_lighting_has_no_tex
     truth = np.broadcast_to(motion, (height, width, 2))
     assert endpoint_error(layers["diffuse_direct.flow_fwd"], truth, 8) < 0.2
     assert layers["diffuse_direct.flow_fwd_valid"].mean() > 0.9
+
+
+def test_the_round_trip_of_flows_of_two_sizes_is_refused():
+    with pytest.raises(ValueError, match=r"two flows of one shape .* \(4, 4, 2\) and \(2, 2, 2\)"):
+        consistency_mask(np.zeros((4, 4, 2), np.float32), np.zeros((2, 2, 2), np.float32))
