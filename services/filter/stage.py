@@ -38,12 +38,12 @@ log = logging.getLogger(__name__)
 
 
 # Magnitudes past this are clamped to it, and counted: the kernel's weighted sums add
-# up to (2 · 10 + 1)² candidates in float32, and a block of 3e38 (finite, but near the
+# up to 450 candidates in float32 (two frames of r = 7, NLMeansParams.radius_for), and a block of 3e38 (finite, but near the
 # largest float32) summed to inf, which the file then held as black.
 VALUE_LIMIT = np.float32(1e30)
 # A variance is a square: a firefly of 1e16 at 4 spp has one of 2.5e31, which clamped
 # at VALUE_LIMIT made it look exact enough to keep (it came out 3.5e15, and one of 1e18
-# as it was). This still keeps the weighted sums of (2 · 10 + 1)² variances finite.
+# as it was). This still keeps the weighted sums of 450 variances finite.
 VARIANCE_LIMIT = np.float32(1e35)
 # A feature's noise floor and its gradient are squares of its differences, which must
 # stay finite in float32: a normal of -Inf, replaced by -VALUE_LIMIT, squared to inf.
@@ -83,10 +83,15 @@ def _read_render(path: Path, counts: Counter) -> RenderFrame:
     return RenderFrame.from_layers(_sanitized(layers, counts), attributes, path)
 
 
-def _read_flow(path: Path, counts: Counter) -> dict[str, np.ndarray]:
+def _read_flow(path: Path, counts: Counter, shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    """The flow file's layers, refused unless of the renders' size `shape` (the warps
+    read them at every pixel of frame t)."""
     if not path.exists():
         raise FileNotFoundError(f"filter input {path} does not exist (its flow stage has not run)")
     layers, _ = read_exr(path)
+    for name, layer in layers.items():
+        if layer.shape[:2] != shape:
+            raise ValueError(f"{path} does not match the renders: layer {name} is {layer.shape[:2]}, the renders {shape}")
     return _sanitized(layers, counts)
 
 
@@ -249,7 +254,7 @@ def read_filter_inputs(layout: JobLayout, spec: JobSpec, t: int) -> FilterInputs
     flows: dict[str, dict[str, np.ndarray] | None] = {"prev": None, "next": None}
     for direction, s, flow_t in (("prev", t - 1, t - 1), ("next", t + 1, t)):
         if s in renders:
-            flows[direction] = _read_flow(layout.flow(flow_t), counts)
+            flows[direction] = _read_flow(layout.flow(flow_t), counts, centre.shape)
     return FilterInputs(t, renders, flows, counts["nonfinite"], counts["clamped"], time.perf_counter() - started)
 
 
@@ -333,14 +338,21 @@ def filter_inputs(inputs: FilterInputs, spec: JobSpec, params: NLMeansParams = N
     return layers, attributes, seconds
 
 
+def write_filtered(layout: JobLayout, inputs: FilterInputs, layers: dict[str, np.ndarray],
+                   attributes: dict[str, str]) -> Path:
+    """`filtered/TTTT.exr` (`color` first, then the components) and both previews of
+    frame `inputs.t`; returns the EXR's path."""
+    t = inputs.t
+    out = layout.filtered(t)
+    write_exr(out, {"color": layers["color"], **{n: a for n, a in layers.items() if n != "color"}}, attributes)
+    write_png(layout.preview(t), layers["color"])
+    write_png(layout.noisy_preview(t), inputs.renders[t].layers["color"])
+    return out
+
+
 def filter_frame(layout: JobLayout, spec: JobSpec, t: int, params: NLMeansParams = NLMeansParams()) -> Path:
     """Filter frame t of the job; returns the path of `filtered/TTTT.exr`."""
     inputs = read_filter_inputs(layout, spec, t)
     layers, attributes, seconds = filter_inputs(inputs, spec, params)
-    out = layout.filtered(t)
-    color = layers.pop("color")
     log.info("filter %d: %s", t, ", ".join(f"{part} {s:.4f} s" for part, s in seconds.items()))
-    write_exr(out, {"color": color, **layers}, attributes)
-    write_png(layout.preview(t), color)
-    write_png(layout.noisy_preview(t), inputs.renders[t].layers["color"])
-    return out
+    return write_filtered(layout, inputs, layers, attributes)

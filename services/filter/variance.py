@@ -377,8 +377,9 @@ def centre_variance(variance: np.ndarray, pooled: np.ndarray, out: np.ndarray | 
 
 def without_fireflies(value: np.ndarray, pooled: np.ndarray, kappa: float = NEIGHBOUR_FIREFLY_SIGMAS,
                       brightness: Brightness | None = None) -> np.ndarray:
-    """A neighbouring frame's signal, fireflies replaced by their 3x3 median: pixels
-    whose brightness lies more than κ pooled standard deviations above it. Frame t's
+    """A neighbouring frame's signal, fireflies scaled down to the brightness of their
+    3x3 median (their colour kept): pixels whose brightness lies more than κ pooled
+    standard deviations above it. Frame t's
     kernel would give such a pixel no weight as a candidate (Δ² ≈ κ²/(2 k_c²) ≈ 250
     there, d_c² ≈ 5 over the patch), but only while it stays one pixel: the bilinear
     warp to frame t splits it over up to four pixels, a fraction of it each, which

@@ -339,3 +339,15 @@ def test_values_near_the_largest_float_are_clamped_and_counted_not_summed_to_inf
         assert np.isfinite(block).all() and block.min() > 1e29
         assert int(attributes["filter.clamped_inputs"]) >= 2 * 64 * 3
         assert attributes["filter.nonfinite_inputs"] == "0"
+
+
+def test_a_flow_file_of_another_size_is_refused_by_name(tmp_path):
+    """The warps read the flow at every pixel of frame t: a stale flow file of another
+    size was read past its end, with no error."""
+    layout, _ = run_job(tmp_path, [contract_frame(12, 16, seed=1, t=t) for t in range(3)])
+    (tmp_path / "small").mkdir()
+    small, _ = run_job(tmp_path / "small", [contract_frame(6, 8, seed=1, t=t) for t in range(3)])
+    layout.flow(1).write_bytes(small.flow(1).read_bytes())
+    spec = JobSpec(frames="0:3", spp=1)
+    with pytest.raises(ValueError, match=r"flow/0001\.exr does not match the renders: .* \(6, 8\), the renders \(12, 16\)"):
+        filter_frame(layout, spec, 1)
