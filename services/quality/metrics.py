@@ -51,23 +51,33 @@ def rel_mse(x: np.ndarray, reference: np.ndarray) -> float:
 
 
 def reference_rel_mse(half_a: np.ndarray, half_b: np.ndarray, samples_a: int, samples_b: int,
-                      reference: np.ndarray) -> float:
+                      reference: np.ndarray) -> tuple[float, float]:
     """The reference's own expected relMSE against the noise-free image, from two
-    independent halves of its samples (their means, and how many samples each)."""
+    independent halves of its samples (their means, and how many samples each), and
+    the standard error of that estimate: the spread of its per-pixel terms over the
+    root of their count, the pixels' noise being independent (a box filter)."""
     if samples_a < 1 or samples_b < 1:
         raise ValueError(f"each half of the reference needs samples, got {samples_a} and {samples_b}")
     half_a, reference = _checked(half_a, reference)
     half_b, _ = _checked(half_b, reference)
     variance = (half_a - half_b) ** 2 * (samples_a * samples_b / (samples_a + samples_b) ** 2)
-    return float(np.mean(variance / (reference ** 2 + REL_MSE_EPSILON)))
+    terms = variance / (reference ** 2 + REL_MSE_EPSILON)
+    return float(np.mean(terms)), float(np.std(terms) / math.sqrt(terms.size))
 
 
-def against_truth(measured: float, reference_error: float) -> float:
+# A relMSE less the reference's own is resolved only this many standard errors of
+# that estimate above 0: closer, the difference is mostly the estimate's own noise,
+# and the equal-error spp read from it any size at all.
+RESOLVED_STANDARD_ERRORS = 2.0
+
+
+def against_truth(measured: float, reference_error: float, standard_error: float = 0.0) -> float:
     """A relMSE measured against the reference, less the reference's own: the
-    estimate against the noise-free image; nan where the reference's noise is as large
-    as the measured error, which it then cannot resolve."""
+    estimate against the noise-free image; nan where what is left is within
+    RESOLVED_STANDARD_ERRORS of the reference's `standard_error` of 0, which the
+    reference then cannot resolve."""
     corrected = measured - reference_error
-    return corrected if corrected > 0 else math.nan
+    return corrected if corrected > max(0.0, RESOLVED_STANDARD_ERRORS * standard_error) else math.nan
 
 
 def component_rel_mse(x: np.ndarray, reference: np.ndarray, color_reference: np.ndarray) -> float:

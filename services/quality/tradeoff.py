@@ -64,6 +64,15 @@ class TradeoffConfig:
             raise ValueError(f"the reference needs at least 16x the largest spp, got {self.reference_factor}x")
         if self.frames < 2:
             raise ValueError("the temporal error needs at least 2 frames")
+        if self.pass_spp < 1:
+            raise ValueError(f"the reference's passes need at least 1 spp each, got {self.pass_spp}")
+        # Checked now, not when the job of the largest spp is made, after the reference
+        # and every smaller spp have been rendered.
+        from services.settings import get_settings
+
+        limits = get_settings().limits
+        for spp in (max(self.spps), self.reference_pass_spp):
+            JobSpec(frames=f"0:{self.frames}", spp=spp, resolution=(self.width, self.height)).check_limits(limits)
 
     @property
     def reference_spp(self) -> int:
@@ -122,11 +131,12 @@ def _render_all(job, progress) -> float:
     return (time.perf_counter() - started) / len(job.spec.frame_range)
 
 
-def render_reference(root: Path, config: TradeoffConfig, progress) -> tuple[list[dict[str, np.ndarray]], float]:
+def render_reference(root: Path, config: TradeoffConfig, progress
+                     ) -> tuple[list[dict[str, np.ndarray]], float, float]:
     """The reference of every frame, its colour and each component (name -> (H, W,
-    3)): the spp-weighted mean of passes rendered with their own seeds; and its own
-    relMSE, from its even and odd passes (the mean over the frames). Passes already
-    on disk (an earlier run) are reused."""
+    3)): the spp-weighted mean of passes rendered with their own seeds; its own
+    relMSE, from its even and odd passes (the mean over the frames), and the standard
+    error of that. Passes already on disk (an earlier run) are reused."""
     remaining, index = config.reference_spp, 0
     total: list[dict[str, np.ndarray]] = [{} for _ in range(config.frames)]  # components, spp-weighted
     halves: list[list[np.ndarray]] = [[0.0, 0.0] for _ in range(config.frames)]  # colour of the even, odd passes
@@ -152,16 +162,18 @@ def render_reference(root: Path, config: TradeoffConfig, progress) -> tuple[list
         frame["color"] = even + odd
     reference = [{name: (layer / config.reference_spp).astype(np.float32) for name, layer in frame.items()}
                  for frame in total]
-    own_error = float(np.mean([reference_rel_mse(even / half_spp[0], odd / half_spp[1], *half_spp, frame["color"])
-                               for (even, odd), frame in zip(halves, reference)]))
-    return reference, own_error
+    own = [reference_rel_mse(even / half_spp[0], odd / half_spp[1], *half_spp, frame["color"])
+           for (even, odd), frame in zip(halves, reference)]
+    errors, standard_errors = zip(*own)
+    # the mean over independent frames: its standard error is theirs in quadrature over their count
+    return reference, float(np.mean(errors)), math.sqrt(sum(e * e for e in standard_errors)) / len(own)
 
 
 def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[dict[str, np.ndarray]],
                 progress) -> SppResult:
     """Render, flow and filter one spp; time every stage; score every method, and the
     noisy and filtered components against the reference's."""
-    from services.filter.stage import filter_frame, filter_inputs, read_filter_inputs
+    from services.filter.stage import filter_inputs, read_filter_inputs, write_filtered
     from services.flow.stage import flow_pair
 
     result = SppResult(spp)
@@ -178,13 +190,19 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
     timings = {"filter_s": 0.0, "spatial_s": 0.0, "oidn_s": 0.0, "oidn_aux_s": 0.0}
     shares: dict[str, dict[str, list[float]]] = {}
     for t, frame_reference in zip(frames, reference):
+        # Every method's time is its computation on frames already in memory, as
+        # OIDN's is: the filter's reading of its window and writing of its file are
+        # the farm's, not the method's (three renders and two flows read, an EXR and
+        # two PNGs written).
+        inputs = read_filter_inputs(layout, job.spec, t)
         started = time.perf_counter()
-        filter_frame(layout, job.spec, t)
+        filtered, attributes, _ = filter_inputs(inputs, job.spec)
         timings["filter_s"] += time.perf_counter() - started
-        filtered = read_exr(layout.filtered(t))[0]
+        write_filtered(layout, inputs, filtered, attributes)
         outputs["nlmeans"].append(filtered["color"])
+        spatial_inputs = read_filter_inputs(layout, spatial_spec, t)
         started = time.perf_counter()
-        spatial_layers, _, _ = filter_inputs(read_filter_inputs(layout, spatial_spec, t), spatial_spec)
+        spatial_layers, _, _ = filter_inputs(spatial_inputs, spatial_spec)
         timings["spatial_s"] += time.perf_counter() - started
         outputs["nlmeans_spatial"].append(spatial_layers["color"])
         noisy = read_exr(layout.render(t))[0]
@@ -211,17 +229,22 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
 
 
 def _equal_error(spps: list[int], noisy: list[float], target: float) -> EqualError:
-    if math.isnan(target) or any(math.isnan(e) for e in noisy):
+    """Fitted through the noisy curve's positive errors only: an unresolved one (nan)
+    or an exact one (0, a black frame) is no point of a 1/spp curve. nan where fewer
+    than two spp remain, or where the target is not a positive error."""
+    points = [(spp, error) for spp, error in zip(spps, noisy) if error > 0]
+    if not (target > 0 and len({spp for spp, _ in points}) >= 2):
         return EqualError(math.nan, True, math.nan)
-    return equal_error_spp(spps, noisy, target)
+    return equal_error_spp(*zip(*points), target)
 
 
-def add_equal_error(results: list[SppResult], reference_error: float) -> None:
+def add_equal_error(results: list[SppResult], reference_error: float, reference_standard_error: float = 0.0) -> None:
     """Each method's equal-error spp, from its relMSE against the noise-free image
     (the reference's own relMSE, `reference_error`, taken off) and as measured; nan
-    where the reference cannot resolve the error."""
+    where the reference cannot resolve the error (metrics.against_truth)."""
     for r in results:
-        r.relmse_vs_truth = {m: against_truth(e, reference_error) for m, e in r.relmse.items()}
+        r.relmse_vs_truth = {m: against_truth(e, reference_error, reference_standard_error)
+                             for m, e in r.relmse.items()}
     spps = [r.spp for r in results]
     if len(set(spps)) < 2:
         return
@@ -283,17 +306,28 @@ def _component_rows(results: list[SppResult]) -> list[dict]:
                               for c, e in r.components.items()}} for r in results]
 
 
+def _times(error: float, smaller: float) -> float:
+    """How many times `smaller` an error is: inf where that is 0 and it is not, nan
+    where both are (a black frame)."""
+    return error / smaller if smaller > 0 else (math.inf if error > 0 else math.nan)
+
+
 def _verdicts(results: list[SppResult], reference_error: float) -> list[str]:
     """Issue 4's targets as measured, each with the spp where it holds."""
     lines = []
     at16 = next((r for r in results if r.spp == 16), None)
     if at16 is not None:
-        gain = at16.relmse["noisy"] / at16.relmse["nlmeans"]
+        gain = _times(at16.relmse["noisy"], at16.relmse["nlmeans"])
         lines.append(f"- 16 spp: filtered relMSE {gain:.1f}x below the noisy input (target 8x: "
                      f"{'met' if gain >= 8 else 'NOT met'}).")
     if all(math.isnan(r.equal_error_spp["nlmeans"]) for r in results):
-        lines.append("- equal-error ratio: undefined, the noisy input's relMSE does not fall with spp here "
-                     "(too few pixels or too noisy a reference to measure it).")
+        noisy_points = sum(r.relmse_vs_truth["noisy"] > 0 for r in results)
+        if noisy_points >= 2 and all(math.isnan(r.relmse_vs_truth["nlmeans"]) for r in results):
+            why = ("the filtered error is within the reference's own noise at every spp (a reference of more spp, "
+                   "--reference-factor, resolves it)")
+        else:
+            why = "the noisy input's relMSE does not fall with spp here (too few pixels, or a black frame)"
+        lines.append(f"- equal-error ratio: undefined, {why}.")
         return lines + _temporal_verdict(results)
     ratio = lambda r: r.equal_error_spp["nlmeans"] / r.spp
     met = [r.spp for r in results if ratio(r) >= 10]
@@ -306,8 +340,8 @@ def _verdicts(results: list[SppResult], reference_error: float) -> list[str]:
                  + " (* extrapolated beyond the measured spp), against the noise-free image.")
     top = results[-1]
     lines.append(f"- the reference's own relMSE, {reference_error:.2g} (from the difference of its even and odd "
-                 f"passes), is {100 * reference_error / top.relmse['nlmeans']:.0f}% of the filtered relMSE at "
-                 f"{top.spp} spp and {100 * reference_error / top.relmse['noisy']:.0f}% of the noisy one's; the "
+                 f"passes), is {100 * _times(reference_error, top.relmse['nlmeans']):.0f}% of the filtered relMSE at "
+                 f"{top.spp} spp and {100 * _times(reference_error, top.relmse['noisy']):.0f}% of the noisy one's; the "
                  "ratios above take it off every relMSE (\"unresolved\": the filtered error is within it). "
                  "As measured, with it left in: " + ", ".join(
                      f"{r.spp}: {r.measured_equal_error_spp['nlmeans'] / r.spp:.1f}x" for r in results) + ".")
@@ -335,25 +369,26 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
     root = out / "tradeoff-jobs"
     started = time.perf_counter()
     warm_up(root)
-    reference, reference_error = render_reference(root, config, progress)
+    reference, reference_error, reference_standard_error = render_reference(root, config, progress)
     results = [measure_spp(root, config, spp, reference, progress) for spp in sorted(config.spps)]
-    add_equal_error(results, reference_error)
+    add_equal_error(results, reference_error, reference_standard_error)
     plots = _plots(out, results, reference_error)
     rows = [_row(r) for r in results]
     verdicts = _verdicts(results, reference_error)
     notes = "\n".join([
         f"Scene {config.scene}, {config.width}x{config.height}, frames 0-{config.frames - 1}; reference "
         f"{config.reference_spp} spp ({config.reference_factor}x the largest), its own relMSE "
-        f"{reference_error:.2g}. relMSE is the mean over the frames, as measured; the temporal error is the relMSE "
+        f"{reference_error:.2g} (standard error {reference_standard_error:.1g}). relMSE is the mean over the frames, as measured; the temporal error is the relMSE "
         "of frame-to-frame differences; eq_spp_x is the equal-error spp over the spp used, against the noise-free "
         "image (the reference's own relMSE taken off every relMSE), and as measured. Times are seconds per "
-        "frame (flow: the pairs' total over the frames).",
+        "frame (flow: the pairs' total over the frames, with its files; every filter's: its computation alone, "
+        "on frames in memory).",
         "", *verdicts, "", "Plots: " + ", ".join(p.name for p in plots),
         "", "Where the error is, by component: each component's share of the colour's relMSE (its squared error "
         "over the colour reference's square, metrics.component_rel_mse), noisy -> filtered, and how much the "
         "filter takes off it.", "", markdown_table(_component_rows(results))])
     payload = {"config": {**asdict(config), "reference_spp": config.reference_spp},
-               "reference_relmse": reference_error,
+               "reference_relmse": reference_error, "reference_relmse_standard_error": reference_standard_error,
                "results": [asdict(r) for r in results], "plots": [p.name for p in plots],
                "verdicts": verdicts, "wall_s": time.perf_counter() - started}
     return write_benchmark(out, "tradeoff", payload, rows, "Speed/accuracy trade", notes=notes)
@@ -363,4 +398,4 @@ def spps_up_to(max_spp: int) -> tuple[int, ...]:
     """1, 2, 4, ... up to max_spp."""
     if max_spp < 1:
         raise ValueError(f"max spp must be at least 1, got {max_spp}")
-    return tuple(2 ** k for k in range(int(math.log2(max_spp)) + 1))
+    return tuple(2 ** k for k in range(max_spp.bit_length()))

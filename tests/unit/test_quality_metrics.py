@@ -56,9 +56,10 @@ def test_the_reference_own_error_from_its_halves_and_taken_off():
     half_b = truth + 0.1 * rng.standard_normal(truth.shape)
     reference = (3 * half_a + half_b) / 4
     x = truth + 0.1 * rng.standard_normal(truth.shape) / np.sqrt(2)
-    own = reference_rel_mse(half_a, half_b, 3, 1, reference)
+    own, standard_error = reference_rel_mse(half_a, half_b, 3, 1, reference)
     # Var(ref) = σ²/4 per pixel, against the weights 1 / (ref² + 0.01)
     assert own == pytest.approx(np.mean(0.0025 / (reference ** 2 + 1e-2)), rel=0.02)
+    assert 0 < standard_error < own / 100
     measured = rel_mse(x, reference)
     # x's error against the truth, in the relMSE's weights (which the reference sets)
     against_the_truth = np.mean((x - truth) ** 2 / (reference ** 2 + 1e-2))
@@ -66,10 +67,27 @@ def test_the_reference_own_error_from_its_halves_and_taken_off():
     assert against_truth(measured, own) == pytest.approx(against_the_truth, rel=0.02)
 
 
+def test_the_reference_error_s_standard_error_is_its_spread_over_renders():
+    """Forty references of the same truth, each from two halves of 2 and 2 samples:
+    their estimates of their own relMSE spread as the standard error each reports."""
+    rng = np.random.default_rng(11)
+    truth = rng.uniform(0.5, 2.0, (40, 50, 3))
+    estimates, standard_errors = [], []
+    for _ in range(40):
+        half_a, half_b = (truth + 0.1 * rng.standard_normal(truth.shape) / np.sqrt(2) for _ in range(2))
+        own, standard_error = reference_rel_mse(half_a, half_b, 2, 2, (half_a + half_b) / 2)
+        estimates.append(own)
+        standard_errors.append(standard_error)
+    assert np.std(estimates) == pytest.approx(np.mean(standard_errors), rel=0.3)
+
+
 def test_an_error_within_the_reference_noise_is_unresolved():
     assert math.isnan(against_truth(1e-4, 2e-4))
     assert math.isnan(against_truth(1e-4, 1e-4))
     assert against_truth(3e-4, 1e-4) == pytest.approx(2e-4)
+    # within two standard errors of the reference's estimate: its noise, not a result
+    assert math.isnan(against_truth(1.1e-4, 1e-4, standard_error=1e-5))
+    assert against_truth(1.3e-4, 1e-4, standard_error=1e-5) == pytest.approx(3e-5)
     with pytest.raises(ValueError, match="each half of the reference needs samples"):
         reference_rel_mse(np.ones((2, 2, 3)), np.ones((2, 2, 3)), 0, 4, np.ones((2, 2, 3)))
 

@@ -66,3 +66,36 @@ def test_the_reference_has_two_halves_at_least():
     assert (odd.reference_pass_spp, odd.reference_passes) == (17, 2)
     with pytest.raises(ValueError, match="at two spp or more"):
         TradeoffConfig(spps=(1,))
+
+
+def test_a_filtered_error_within_the_reference_noise_everywhere_is_named_so():
+    """The noisy curve falls as 1/spp; the filter's error is the reference's own noise
+    and no more, at every spp: that, and not the noisy curve, is why no ratio is read."""
+    own = 1e-3
+    results = [result(spp, 1 / spp + own, 0.9 * own, 0.1, 0.2) for spp in (4, 8, 16)]
+    add_equal_error(results, reference_error=own)
+    lines = _verdicts(results, reference_error=own)
+    assert lines[1].startswith("- equal-error ratio: undefined, the filtered error is within the reference's own noise")
+
+
+def test_a_black_frame_scores_without_dividing_by_zero():
+    results = [result(spp, 0.0, 0.0, 0.0, 0.0) for spp in (1, 2, 4, 8, 16)]
+    add_equal_error(results, reference_error=0.0)
+    assert all(math.isnan(r.equal_error_spp["nlmeans"]) for r in results)
+    lines = _verdicts(results, reference_error=0.0)
+    assert lines[0] == "- 16 spp: filtered relMSE nanx below the noisy input (target 8x: NOT met)."
+    assert "the noisy input's relMSE does not fall with spp here" in lines[1]
+
+
+def test_one_unresolved_noisy_point_leaves_the_others_to_fit():
+    results = [result(spp, 1 / spp, 1 / spp / 12, 0.1, 0.2) for spp in (4, 16, 64)]
+    results[2].relmse["noisy"] = math.nan
+    add_equal_error(results, reference_error=0.0)
+    assert [r.equal_error_spp["nlmeans"] / r.spp for r in results[:2]] == pytest.approx([12, 12], rel=1e-6)
+
+
+def test_a_largest_spp_over_the_limit_is_refused_before_anything_renders():
+    with pytest.raises(ValueError, match="spp 131072 is over the limit of 65536"):
+        TradeoffConfig(spps=tuple(2 ** k for k in range(18)))
+    with pytest.raises(ValueError, match="at least 1 spp each"):
+        TradeoffConfig(pass_spp=0)
