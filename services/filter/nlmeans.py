@@ -73,10 +73,10 @@ class NLMeansParams:
         candidates) and one frame r = 10 (441). Two frames, at a job's first and last
         frame or where a component's motion is known one way only, get the smallest r
         with at least the three frames' candidates (r = 7: 450), at most the one
-        frame's r (but never below the three frames'). With r = 5 they had 242 candidates: on cornell-glass, whose flicker
-        is measured over frames 0-2, those end frames were worse than the spatial
-        filter alone at 1-4 spp, and r = 7 took 5-21% off the flicker at 1-16 spp at
-        640x360 (docs/MEASUREMENTS.md)."""
+        frame's r (but never below the three frames'). With r = 5 they had 242
+        candidates: on cornell-glass, whose flicker is measured over frames 0-2, those
+        end frames were worse than the spatial filter alone at 1-4 spp, and r = 7 took
+        5-21% off the flicker at 1-16 spp at 640x360 (docs/MEASUREMENTS.md)."""
         if frames >= 3:
             return self.radius
         if frames <= 1:
@@ -250,7 +250,8 @@ def _check_window(window: list[WindowFrame], feature_names: list[str]) -> None:
     expected = {"value": value.shape, "variance": value.shape, "valid": value.shape[:2]}
     for name in feature_names:
         feature = window[0].features.get(name)
-        if feature is None or feature.ndim != 3 or feature.shape[:2] != value.shape[:2] or feature.shape[-1] not in (1, 3):
+        if (feature is None or feature.ndim != 3 or feature.shape[:2] != value.shape[:2]
+                or feature.shape[-1] not in (1, 3)):
             raise ValueError(f"frame t's feature {name!r} must be ({value.shape[0]}, {value.shape[1]}, 1 or 3), got "
                              f"{None if feature is None else feature.shape}")
         expected[f"feature {name!r}"] = feature.shape

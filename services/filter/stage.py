@@ -38,8 +38,9 @@ log = logging.getLogger(__name__)
 
 
 # Magnitudes past this are clamped to it, and counted: the kernel's weighted sums add
-# up to 450 candidates in float32 (two frames of r = 7, NLMeansParams.radius_for), and a block of 3e38 (finite, but near the
-# largest float32) summed to inf, which the file then held as black.
+# up to 450 candidates in float32 (two frames of r = 7, NLMeansParams.radius_for), and
+# a block of 3e38 (finite, but near the largest float32) summed to inf, which the file
+# then held as black.
 VALUE_LIMIT = np.float32(1e30)
 # A variance is a square: a firefly of 1e16 at 4 spp has one of 2.5e31, which clamped
 # at VALUE_LIMIT made it look exact enough to keep (it came out 3.5e15, and one of 1e18
@@ -91,7 +92,8 @@ def _read_flow(path: Path, counts: Counter, shape: tuple[int, int]) -> dict[str,
     layers, _ = read_exr(path)
     for name, layer in layers.items():
         if layer.shape[:2] != shape:
-            raise ValueError(f"{path} does not match the renders: layer {name} is {layer.shape[:2]}, the renders {shape}")
+            raise ValueError(f"{path} does not match the renders: layer {name} is {layer.shape[:2]}, "
+                             f"the renders {shape}")
     return _sanitized(layers, counts)
 
 
