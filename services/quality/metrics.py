@@ -112,6 +112,20 @@ class EqualError:
     slope: float  # of the fitted log relMSE against log spp; -1 for an ideal Monte Carlo curve
 
 
+def noisy_curve_fit(spp: Sequence[float], noisy_error: Sequence[float]) -> tuple[float, float]:
+    """(slope, intercept) of log relMSE against log spp, by least squares: −1 for an
+    ideal Monte Carlo curve."""
+    if len(spp) != len(noisy_error) or len(spp) < 2:
+        raise ValueError("the noisy-error curve needs at least two (spp, relMSE) points")
+    if not (all(e > 0 for e in noisy_error) and all(s > 0 for s in spp)):
+        raise ValueError("spp and errors must be positive")
+    log_spp = np.log(np.asarray(spp, np.float64))
+    if np.ptp(log_spp) == 0:
+        raise ValueError("the noisy-error curve needs at least two different spp")
+    slope, intercept = np.polyfit(log_spp, np.log(np.asarray(noisy_error, np.float64)), 1)
+    return float(slope), float(intercept)
+
+
 def equal_error_spp(spp: Sequence[float], noisy_error: Sequence[float], target_error: float) -> EqualError:
     """The spp at which plain path tracing reaches `target_error`, from its measured
     curve (spp -> relMSE of the noisy input). The curve is fitted by least squares as
@@ -120,15 +134,9 @@ def equal_error_spp(spp: Sequence[float], noisy_error: Sequence[float], target_e
     neighbours whose own relMSE is noisy (one firefly more or less). A curve that
     does not fall (b > −0.1, ten times flatter than Monte Carlo) has no equal-error
     spp: nan."""
-    if len(spp) != len(noisy_error) or len(spp) < 2:
-        raise ValueError("the noisy-error curve needs at least two (spp, relMSE) points")
-    if not (target_error > 0 and all(e > 0 for e in noisy_error) and all(s > 0 for s in spp)):
+    slope, intercept = noisy_curve_fit(spp, noisy_error)
+    if not target_error > 0:
         raise ValueError("spp and errors must be positive")
-    log_spp = np.log(np.asarray(spp, np.float64))
-    log_err = np.log(np.asarray(noisy_error, np.float64))
-    if np.ptp(log_spp) == 0:
-        raise ValueError("the noisy-error curve needs at least two different spp")
-    slope, intercept = np.polyfit(log_spp, log_err, 1)
     if slope > -0.1:
         return EqualError(math.nan, True, float(slope))
     found = math.exp((math.log(target_error) - intercept) / slope)

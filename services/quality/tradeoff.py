@@ -29,8 +29,8 @@ import numpy as np
 
 from services.pipeline.spec import FilterSpec, JobSpec
 from services.pipeline.warmup import run_stages_on_tiny_job
-from services.quality.metrics import (EqualError, against_truth, component_rel_mse, equal_error_spp, reference_rel_mse,
-                                      rel_mse, temporal_error)
+from services.quality.metrics import (EqualError, against_truth, component_rel_mse, equal_error_spp, noisy_curve_fit,
+                                      reference_rel_mse, rel_mse, temporal_error)
 from services.quality.peers import oidn_denoise
 from services.quality.tables import BenchmarkOutput, markdown_table, write_benchmark
 from services.store.exr import read_exr
@@ -228,14 +228,27 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
     return result
 
 
-def _equal_error(spps: list[int], noisy: list[float], target: float) -> EqualError:
-    """Fitted through the noisy curve's positive errors only: an unresolved one (nan)
-    or an exact one (0, a black frame) is no point of a 1/spp curve. nan where fewer
-    than two spp remain, or where the target is not a positive error."""
+def _fitted_points(spps: list[int], noisy: list[float]) -> list[tuple[int, float]] | None:
+    """The noisy curve's positive errors: an unresolved one (nan) or an exact one (0,
+    a black frame) is no point of a 1/spp curve; None where fewer than two spp remain."""
     points = [(spp, error) for spp, error in zip(spps, noisy) if error > 0]
-    if not (target > 0 and len({spp for spp, _ in points}) >= 2):
+    return points if len({spp for spp, _ in points}) >= 2 else None
+
+
+def _equal_error(spps: list[int], noisy: list[float], target: float) -> EqualError:
+    """nan where the noisy curve has too few points or the target is not a positive error."""
+    points = _fitted_points(spps, noisy)
+    if points is None or not target > 0:
         return EqualError(math.nan, True, math.nan)
     return equal_error_spp(*zip(*points), target)
+
+
+def noisy_slope(results: list[SppResult]) -> float:
+    """The slope of the noisy input's relMSE against spp in log-log, against the
+    noise-free image (−1 for a Monte Carlo mean, as the equal-error spp assume); nan
+    where it has too few points."""
+    points = _fitted_points([r.spp for r in results], [r.relmse_vs_truth["noisy"] for r in results])
+    return math.nan if points is None else noisy_curve_fit(*zip(*points))[0]
 
 
 def add_equal_error(results: list[SppResult], reference_error: float, reference_standard_error: float = 0.0) -> None:
@@ -312,8 +325,9 @@ def _times(error: float, smaller: float) -> float:
     return error / smaller if smaller > 0 else (math.inf if error > 0 else math.nan)
 
 
-def _verdicts(results: list[SppResult], reference_error: float) -> list[str]:
-    """Issue 4's targets as measured, each with the spp where it holds."""
+def _verdicts(results: list[SppResult], reference_error: float, slope: float = math.nan) -> list[str]:
+    """Issue 4's targets as measured, each with the spp where it holds; `slope`, the
+    noisy curve's (noisy_slope), where known."""
     lines = []
     at16 = next((r for r in results if r.spp == 16), None)
     if at16 is not None:
@@ -337,7 +351,9 @@ def _verdicts(results: list[SppResult], reference_error: float) -> list[str]:
                  f"{'met there' if met else 'NOT met'}; best {ratio(best):.1f}x at {best.spp} spp); " + ", ".join(
                      (f"{r.spp}: {ratio(r):.1f}x" + ("*" if r.equal_error_extrapolated["nlmeans"] else ""))
                      if not math.isnan(ratio(r)) else f"{r.spp}: unresolved" for r in results)
-                 + " (* extrapolated beyond the measured spp), against the noise-free image.")
+                 + " (* extrapolated beyond the measured spp), against the noise-free image"
+                 + ("." if math.isnan(slope) else f"; the noisy input's relMSE falls as spp^{slope:.2f} "
+                                                  "(a Monte Carlo mean's: spp^-1)."))
     top = results[-1]
     lines.append(f"- the reference's own relMSE, {reference_error:.2g} (from the difference of its even and odd "
                  f"passes), is {100 * _times(reference_error, top.relmse['nlmeans']):.0f}% of the filtered relMSE at "
@@ -372,9 +388,10 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
     reference, reference_error, reference_standard_error = render_reference(root, config, progress)
     results = [measure_spp(root, config, spp, reference, progress) for spp in sorted(config.spps)]
     add_equal_error(results, reference_error, reference_standard_error)
+    slope = noisy_slope(results)
     plots = _plots(out, results, reference_error)
     rows = [_row(r) for r in results]
-    verdicts = _verdicts(results, reference_error)
+    verdicts = _verdicts(results, reference_error, slope)
     notes = "\n".join([
         f"Scene {config.scene}, {config.width}x{config.height}, frames 0-{config.frames - 1}; reference "
         f"{config.reference_spp} spp ({config.reference_factor}x the largest), its own relMSE "
@@ -389,6 +406,7 @@ def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
         "filter takes off it.", "", markdown_table(_component_rows(results))])
     payload = {"config": {**asdict(config), "reference_spp": config.reference_spp},
                "reference_relmse": reference_error, "reference_relmse_standard_error": reference_standard_error,
+               "noisy_slope": slope,
                "results": [asdict(r) for r in results], "plots": [p.name for p in plots],
                "verdicts": verdicts, "wall_s": time.perf_counter() - started}
     return write_benchmark(out, "tradeoff", payload, rows, "Speed/accuracy trade", notes=notes)

@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from services.quality.tradeoff import SppResult, TradeoffConfig, _verdicts, add_equal_error
+from services.quality.tradeoff import SppResult, TradeoffConfig, _verdicts, add_equal_error, noisy_slope
 
 
 def result(spp: int, noisy: float, filtered: float, flicker: float, oidn_flicker: float) -> SppResult:
@@ -99,3 +99,15 @@ def test_a_largest_spp_over_the_limit_is_refused_before_anything_renders():
         TradeoffConfig(spps=tuple(2 ** k for k in range(18)))
     with pytest.raises(ValueError, match="at least 1 spp each"):
         TradeoffConfig(pass_spp=0)
+
+
+def test_the_noisy_curve_s_slope_is_reported():
+    """The equal-error spp assume plain path tracing's error falls as 1/spp; the
+    verdict gives the slope the noisy input measured, which says whether it did."""
+    results = [result(spp, 2 / spp ** 0.8, 1 / spp / 20, 0.1, 0.2) for spp in (4, 16, 64)]
+    add_equal_error(results, reference_error=0.0)
+    slope = noisy_slope(results)
+    assert slope == pytest.approx(-0.8)
+    assert _verdicts(results, reference_error=0.0, slope=slope)[1].endswith(
+        "; the noisy input's relMSE falls as spp^-0.80 (a Monte Carlo mean's: spp^-1).")
+    assert math.isnan(noisy_slope(results[:1]))
