@@ -205,7 +205,7 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
         spatial_layers, _, _ = filter_inputs(spatial_inputs, spatial_spec)
         timings["spatial_s"] += time.perf_counter() - started
         outputs["nlmeans_spatial"].append(spatial_layers["color"])
-        noisy = read_exr(layout.render(t))[0]
+        noisy = inputs.renders[t].layers  # the render as read for the filter (finite renders: as written)
         outputs["noisy"].append(noisy["color"])
         for component in frame_reference.keys() - {"color"}:
             for method, layers in (("noisy", noisy), ("nlmeans", filtered)):
