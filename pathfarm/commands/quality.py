@@ -9,7 +9,8 @@ import typer
 
 
 def bench_flow(
-    size: int = typer.Option(512, "--size", min=16, help="width and height of the synthetic pair"),
+    # no min here: run_flow_benchmark names the least size, set by the endpoint error's border
+    size: int = typer.Option(512, "--size", help="width and height of the synthetic pair"),
     repeats: int = typer.Option(15, "--repeats", min=1, help="warm repeats; the best is reported"),
     scene: str = typer.Option(None, "--scene",
                               help="also the flow stage on frames 0-1 of this SCENE (builtin:NAME, .xml or .zip)"),

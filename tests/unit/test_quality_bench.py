@@ -58,8 +58,9 @@ def test_bench_commands_are_registered(tmp_path):
     outcome = runner.invoke(app, ["bench", "tradeoff", "--reference-factor", "4", "--out", str(tmp_path)])
     assert outcome.exit_code != 0
     # bad options are named, not tracebacks, and write nothing
-    outcome = runner.invoke(app, ["bench", "flow", "--size", "32", "--repeats", "1", "--out", str(tmp_path / "small")])
-    assert outcome.exit_code == 2 and "use a size of at least 33" in outcome.output
+    for size in ("32", "16", "0"):
+        outcome = runner.invoke(app, ["bench", "flow", "--size", size, "--repeats", "1", "--out", str(tmp_path / "small")])
+        assert outcome.exit_code == 2 and "use a size of at least 33" in outcome.output, outcome.output
     assert not (tmp_path / "small" / "bench-flow.json").exists()
     (tmp_path / "a-file").write_text("x")
     for command in (["flow", "--size", "64", "--repeats", "1"], ["filter", "--width", "8", "--height", "6"],
