@@ -7,7 +7,7 @@ temporal error (flicker) of each; and the equal-error spp of each (the spp at wh
 plain path tracing matches it). Writes bench-tradeoff.json, a markdown table and
 two plots (error against spp, error against time per frame).
 
-Every run is a real job folder under OUT/tradeoff-jobs, made by the job intake and
+Every run is a real job folder under OUT/tradeoff-jobs (`jobs_folder`), made by the job intake and
 rendered by the render stage, so the seeds differ between the reference passes and
 the noisy inputs (seed = hash(job, frame)). The reference is the spp-weighted mean of
 passes of at most `pass_spp` each (one pass of 4096 spp would not fit in memory),
@@ -20,6 +20,7 @@ from the relMSEs as measured.
 from __future__ import annotations
 
 import math
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -113,12 +114,19 @@ class SppResult:
                                 "oidn_aux": self.oidn_aux_s}[method]
 
 
-def _job(root: Path, name: str, config: TradeoffConfig, spp: int, temporal: bool = True):
+def jobs_folder(out: Path, config: TradeoffConfig) -> Path:
+    """Where a run keeps its job folders: one folder per scene, size and frame count,
+    so that a run with another of them in the same OUT renders its own instead of
+    stopping at a job of another spec."""
+    scene = re.sub(r"[^A-Za-z0-9.]+", "-", config.scene).strip("-")
+    return Path(out) / "tradeoff-jobs" / f"{scene}-{config.width}x{config.height}-{config.frames}-frames"
+
+
+def _job(folder: Path, job_id: str, config: TradeoffConfig, spp: int):
     from services.pipeline.jobs import create_job
 
-    spec = JobSpec(frames=f"0:{config.frames}", spp=spp, resolution=(config.width, config.height),
-                   filter=FilterSpec(temporal=temporal))
-    return create_job(spec, config.scene, root=root / name, job_id=name)
+    spec = JobSpec(frames=f"0:{config.frames}", spp=spp, resolution=(config.width, config.height))
+    return create_job(spec, config.scene, root=folder, job_id=job_id)
 
 
 def _render_all(job, progress) -> float:
@@ -143,7 +151,10 @@ def render_reference(root: Path, config: TradeoffConfig, progress
     half_spp = [0, 0]
     while remaining > 0:
         spp = min(config.reference_pass_spp, remaining)
-        job = _job(root, f"reference-{index:03d}", config, spp)
+        # The folder names the pass's spp, which its job id (and with it its seeds)
+        # does not: runs of another --max-spp or --reference-factor make passes of
+        # other spp, and reuse those of the same.
+        job = _job(root / f"reference-{spp}spp-{index:03d}", f"reference-{index:03d}", config, spp)
         for t in job.spec.frame_range:
             if not job.layout.render(t).is_file():
                 from services.render.stage import render_frame
@@ -177,7 +188,7 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
     from services.flow.stage import flow_pair
 
     result = SppResult(spp)
-    job = _job(root, f"spp-{spp:05d}", config, spp)
+    job = _job(root / f"spp-{spp:05d}", f"spp-{spp:05d}", config, spp)
     layout: JobLayout = job.layout
     frames = list(job.spec.frame_range)
     result.render_s = _render_all(job, progress)
@@ -382,7 +393,7 @@ def warm_up(root: Path) -> None:
 def run_tradeoff(out: Path, config: TradeoffConfig = TradeoffConfig(),
                  progress: Callable[[str], None] = lambda message: None) -> BenchmarkOutput:
     out = Path(out)
-    root = out / "tradeoff-jobs"
+    root = jobs_folder(out, config)
     started = time.perf_counter()
     warm_up(root)
     reference, reference_error, reference_standard_error = render_reference(root, config, progress)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 
-from services.quality.tradeoff import METHODS, TradeoffConfig, run_tradeoff
+from services.quality.tradeoff import METHODS, TradeoffConfig, jobs_folder, run_tradeoff
 from services.store.png import read_png
 
 
@@ -47,5 +47,19 @@ def test_tradeoff_on_a_tiny_cornell_glass(tmp_path):
         image = read_png(tmp_path / name)
         assert image.shape[0] > 100 and image.shape[1] > 100
     # The job folders are real jobs: the filtered frames and previews exist.
-    assert (tmp_path / "tradeoff-jobs" / "spp-00004" / "filtered" / "0002.exr").exists()
-    assert (tmp_path / "tradeoff-jobs" / "spp-00004" / "preview" / "0000.png").exists()
+    jobs = jobs_folder(tmp_path, config)
+    assert (jobs / "spp-00004" / "filtered" / "0002.exr").exists()
+    assert (jobs / "spp-00004" / "preview" / "0000.png").exists()
+    # Run again in the same folder with a smaller max spp: its reference, 32 spp in two
+    # passes of 16, is rendered beside the first's two passes of 32, not refused as
+    # another spec of the same job; and another size gets folders of its own.
+    smaller = TradeoffConfig(scene="builtin:cornell-glass", spps=(1, 2), reference_factor=16, frames=3,
+                             width=24, height=18)
+    rerun = json.loads(run_tradeoff(tmp_path, smaller).json_path.read_text())
+    assert rerun["config"]["reference_spp"] == 32
+    assert sorted(p.name for p in jobs.glob("reference-*")) == [
+        "reference-16spp-000", "reference-16spp-001", "reference-32spp-000", "reference-32spp-001"]
+    resized = TradeoffConfig(scene="builtin:cornell-glass", spps=(1, 2), reference_factor=16, frames=2,
+                             width=16, height=12)
+    run_tradeoff(tmp_path, resized)
+    assert (jobs_folder(tmp_path, resized) / "spp-00002" / "filtered" / "0001.exr").exists()
