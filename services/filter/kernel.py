@@ -34,7 +34,8 @@ Since exp is decreasing, min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²)
 The patch distance is a box filter of the per-pixel distance Δ² for one offset
 (q − p fixed), computed for a tile at a time so the tile stays in cache: sums
 running down the tile, which is safe because every Δ² is capped (so no huge value
-swamps the small ones it passes), and direct sums of 2f+1 taps across it.
+swamps the small ones it passes), and direct sums of 2f+1 taps across it. Three
+neighbouring offsets of a window row go through each pass together (_OFFSET_GROUP).
 
 Features: up to two of three channels and two of one (albedo, normal, depth,
 visibility), each in a fixed slot so that Φ² is one pass (`_feature_slots`).
@@ -79,10 +80,21 @@ _TILE_ROWS = 32
 # Full-width tiles, whose copies (6 MB) overflow L2, took 1.5x the CPU time when the
 # loops ran per row.
 TILE_WIDTHS = (320, 160)
-# What the Φ² pass reads and writes for each offset, in planes of the tile: both
+# The candidates at offsets (dx, dx + 1, dx + 2) of a window row are weighed in the same
+# passes: p's planes are read once for the three and the sums written once, and the
+# second and third candidates' planes are the first's one and two elements on, in cache
+# lines just read, where one offset at a time streamed every plane from L2 for each.
+# Each pixel still adds its candidates in the same order: the same bits. On an AMD EPYC
+# Zen 5 (AVX-512) the Φ² loop of the 3-channel features took 0.73 ns a pixel and offset
+# alone, 0.42 in pairs, 0.35 in threes; in fours LLVM no longer unrolls the group and
+# leaves the loop scalar (2.2 ns). The kernel of one dense 1280x720 component (3 frames,
+# 4 features), runs interleaved, medians: 0.53-0.64 -> 0.36-0.44 s on 2 threads (two
+# sets of 10-16 runs, the host faster in the second), 1.01-1.09 -> 0.68-0.82 s on one.
+_OFFSET_GROUP = 3
+# What the Φ² pass reads and writes for each offset group, in planes of the tile: both
 # frames' features (8 each) and their variances (4 each), the centres' norms (4),
-# the patch distance, the weights and the candidates' validity.
-_PASS_PLANES = 31
+# the patch distances and the weights of an offset group, and the candidates' validity.
+_PASS_PLANES = 29 + 2 * _OFFSET_GROUP
 
 
 def widest_fitting_tile(level2_bytes: int, pad: int) -> int:
@@ -136,13 +148,65 @@ def _delta2(u_p, u_q, var_p, var_q, floor_pq, k_c2, eps):
     return max(-_DISTANCE_CAP, d) if d < _DISTANCE_CAP else _DISTANCE_CAP
 
 
+@njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
+def _patch_sums(delta2, vertical, distance, rows, pitch, span, n, f):
+    """distance <- the sums of delta2 over the (2f+1)² patch around each of the tile's
+    pixels: down the tile first, into `vertical`, as running sums (a loop-carried sum
+    from row to row, so one loop per row), safe because every Δ² is capped, so no huge
+    value can swamp the small ones it passes; then across, by direct sums of 2f + 1
+    taps."""
+    row = vertical[0:span]
+    row[:] = delta2[0:span]
+    for k in range(1, 2 * f + 1):
+        below = delta2[k * pitch:k * pitch + span]
+        for x in range(span):
+            row[x] += below[x]
+    for ly in range(1, rows):
+        row = vertical[ly * pitch:ly * pitch + span]
+        above = vertical[(ly - 1) * pitch:(ly - 1) * pitch + span]
+        leaving = delta2[(ly - 1) * pitch:(ly - 1) * pitch + span]
+        entering = delta2[(ly + 2 * f) * pitch:(ly + 2 * f) * pitch + span]
+        for x in range(span):
+            row[x] = above[x] + (entering[x] - leaving[x])
+    if f == 3:  # the paper's patch, its seven taps in one vectorised pass
+        for i in range(n):
+            distance[i] = (vertical[i] + vertical[i + 1] + vertical[i + 2] + vertical[i + 3]
+                           + vertical[i + 4] + vertical[i + 5] + vertical[i + 6])
+    else:
+        distance[:n] = 0.0
+        for k in range(2 * f + 1):
+            box = vertical[k:k + n]
+            for i in range(n):
+                distance[i] += box[i]
+
+
+@njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
+def _phi2_vector(x_p, y_p, z_p, var_p, norm_p, x_q, y_q, z_q, var_q):
+    """Φ_j² of a 3-channel feature, capped above (NaN goes to the cap)."""
+    dx, dy, dz = x_p - x_q, y_p - y_q, z_p - z_q
+    phi2 = (dx * dx + dy * dy + dz * dz - (var_p + min(var_p, var_q))) * norm_p
+    return phi2 if phi2 < _DISTANCE_CAP else _DISTANCE_CAP
+
+
+@njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
+def _phi2_scalar(x_p, var_p, norm_p, x_q, var_q):
+    """Φ_j² of a 1-channel feature, capped above (NaN goes to the cap)."""
+    dx = x_p - x_q
+    phi2 = (dx * dx - (var_p + min(var_p, var_q))) * norm_p
+    return phi2 if phi2 < _DISTANCE_CAP else _DISTANCE_CAP
+
+
 @njit(inline="always", cache=True)
 def _tile_planes(planes, y_begin, x_begin, rows, columns):
-    """planes[:, y_begin:+rows, x_begin:+columns] copied out as (P, rows · columns):
-    each plane of the tile one contiguous run, so that a loop over the whole tile is
-    one loop and not one per row."""
-    return planes[:, y_begin:y_begin + rows, x_begin:x_begin + columns].copy().reshape(
-        (planes.shape[0], rows * columns))
+    """planes[:, y_begin:+rows, x_begin:+columns] copied out as (P, rows · columns +
+    _OFFSET_GROUP − 1): each plane of the tile one contiguous run, so that a loop over
+    the whole tile is one loop and not one per row, and zeros after it, which the
+    members of a group past the window read (see the offset loop)."""
+    copied = np.zeros((planes.shape[0], rows * columns + _OFFSET_GROUP - 1), np.float32)
+    for plane in range(planes.shape[0]):
+        for y in range(rows):
+            copied[plane, y * columns:(y + 1) * columns] = planes[plane, y_begin + y, x_begin:x_begin + columns]
+    return copied
 
 
 # The feature distance is computed in one pass for a fixed set of slots: two features
@@ -179,8 +243,8 @@ def _feature_slots(group_start):
 def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_begin, rows, columns):
     """A frame's features and their variances in the tile, by slot: (_SLOT_PLANES, n)
     and (_SLOTS, n), zeros where a slot is empty."""
-    slotted = np.zeros((_SLOT_PLANES, rows * columns), np.float32)
-    slotted_variances = np.zeros((_SLOTS, rows * columns), np.float32)
+    slotted = np.zeros((_SLOT_PLANES, rows * columns + _OFFSET_GROUP - 1), np.float32)
+    slotted_variances = np.zeros((_SLOTS, rows * columns + _OFFSET_GROUP - 1), np.float32)
     for slot in range(_SLOTS):
         j = slots[slot]
         if j < 0:
@@ -303,13 +367,15 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
         # the tile's pixels: from (pad, pad) on, cols columns in each of `rows` rows
         pixel_start = pad * pitch + pad
         pixel_count = (rows - 1) * pitch + cols
-        delta2 = np.empty((rows + 2 * f) * pitch, np.float32)  # Σ_i Δ_i²(p, q) per pixel
-        vertical = np.empty(rows * pitch, np.float32)  # its sums over 2f + 1 rows
+        # per member of an offset group: Σ_i Δ_i²(p, q) per pixel, the patch distance, the weight
+        delta2 = np.empty((_OFFSET_GROUP, (rows + 2 * f) * pitch), np.float32)
+        vertical = np.empty(rows * pitch, np.float32)  # sums over 2f + 1 rows (_patch_sums)
         numerator = np.zeros((channels, pixel_count), np.float32)
         numerator_var = np.zeros((channels, pixel_count) if want_variance else (channels, 1), np.float32)
         denominator = np.zeros(pixel_count, np.float32)
-        distance = np.empty(pixel_count, np.float32)
-        w = np.empty(pixel_count, np.float32)
+        distance = np.empty((_OFFSET_GROUP, pixel_count), np.float32)
+        w = np.empty((_OFFSET_GROUP, pixel_count), np.float32)
+        in_window = np.empty(_OFFSET_GROUP, np.float32)  # 1 for a group's members inside the window, 0 past it
         for s in range(frames):
             q_valid = _tile_planes(valid[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
             if not np.any(q_valid):
@@ -320,122 +386,115 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
             q_features, q_feature_variances = _slotted_tile(features[s], feature_variances[s], group_start, slots,
                                                             y_begin, x_begin, copy_rows, pitch)
             for dy in range(-r, r + 1):
-                for dx in range(-r, r + 1):
+                # The offsets of a row of the window in groups of _OFFSET_GROUP, (dx, dx + 1,
+                # ...): every pass reads p's planes and writes the sums once for the group,
+                # and each member's candidates are the first's one element on, in the
+                # cache lines just read (see _OFFSET_GROUP). Where 2r + 1 is not a multiple
+                # of the group, the last group runs past the window and its members there
+                # are weighed 0 (their reads stay inside the copies, made longer for that).
+                for dx in range(-r, r + 1, _OFFSET_GROUP):
+                    for k in range(_OFFSET_GROUP):
+                        in_window[k] = 1.0 if dx + k <= r else 0.0
                     shift = dy * pitch + dx
                     # Δ² for every pixel pair (p + n, q + n) the tile's patches touch.
                     p0, q0, n = delta_start, delta_start + shift, delta_count
+                    q_end = q0 + n + _OFFSET_GROUP - 1
+                    fl_p, fl_q = p_floor[p0:p0 + n], q_floor[q0:q_end]
                     if channels == 3:  # colour, the three channels in one pass
-                        a_p, a_q = p_values[0, p0:p0 + n], q_values[0, q0:q0 + n]
-                        b_p, b_q = p_values[1, p0:p0 + n], q_values[1, q0:q0 + n]
-                        c_p, c_q = p_values[2, p0:p0 + n], q_values[2, q0:q0 + n]
-                        va_p, va_q = p_variances[0, p0:p0 + n], q_variances[0, q0:q0 + n]
-                        vb_p, vb_q = p_variances[1, p0:p0 + n], q_variances[1, q0:q0 + n]
-                        vc_p, vc_q = p_variances[2, p0:p0 + n], q_variances[2, q0:q0 + n]
-                        fl_p, fl_q = p_floor[p0:p0 + n], q_floor[q0:q0 + n]
+                        a_p, a_q = p_values[0, p0:p0 + n], q_values[0, q0:q_end]
+                        b_p, b_q = p_values[1, p0:p0 + n], q_values[1, q0:q_end]
+                        c_p, c_q = p_values[2, p0:p0 + n], q_values[2, q0:q_end]
+                        va_p, va_q = p_variances[0, p0:p0 + n], q_variances[0, q0:q_end]
+                        vb_p, vb_q = p_variances[1, p0:p0 + n], q_variances[1, q0:q_end]
+                        vc_p, vc_q = p_variances[2, p0:p0 + n], q_variances[2, q0:q_end]
                         for i in range(n):
-                            floor_pq = fl_p[i] + fl_q[i]
-                            delta2[i] = (_delta2(a_p[i], a_q[i], va_p[i], va_q[i], floor_pq, k_c2, eps)
-                                         + _delta2(b_p[i], b_q[i], vb_p[i], vb_q[i], floor_pq, k_c2, eps)
-                                         + _delta2(c_p[i], c_q[i], vc_p[i], vc_q[i], floor_pq, k_c2, eps))
+                            for k in range(_OFFSET_GROUP):
+                                floor_pq = fl_p[i] + fl_q[i + k]
+                                delta2[k, i] = (
+                                    _delta2(a_p[i], a_q[i + k], va_p[i], va_q[i + k], floor_pq, k_c2, eps)
+                                    + _delta2(b_p[i], b_q[i + k], vb_p[i], vb_q[i + k], floor_pq, k_c2, eps)
+                                    + _delta2(c_p[i], c_q[i + k], vc_p[i], vc_q[i + k], floor_pq, k_c2, eps))
                     else:
-                        delta2[:n] = 0.0
-                        fl_p, fl_q = p_floor[p0:p0 + n], q_floor[q0:q0 + n]
+                        delta2[:, :n] = 0.0
                         for c in range(channels):
-                            u_p, u_q = p_values[c, p0:p0 + n], q_values[c, q0:q0 + n]
-                            var_p, var_q = p_variances[c, p0:p0 + n], q_variances[c, q0:q0 + n]
+                            u_p, u_q = p_values[c, p0:p0 + n], q_values[c, q0:q_end]
+                            var_p, var_q = p_variances[c, p0:p0 + n], q_variances[c, q0:q_end]
                             for i in range(n):
-                                delta2[i] += _delta2(u_p[i], u_q[i], var_p[i], var_q[i], fl_p[i] + fl_q[i],
-                                                     k_c2, eps)
-                    # Vertical box sums, running down the tile (a loop-carried sum from
-                    # row to row, so one loop per row): safe because every Δ² is capped,
-                    # so no huge value can swamp the small ones it passes.
-                    row = vertical[0:span]
-                    row[:] = delta2[0:span]
-                    for k in range(1, 2 * f + 1):
-                        below = delta2[k * pitch:k * pitch + span]
-                        for x in range(span):
-                            row[x] += below[x]
-                    for ly in range(1, rows):
-                        row = vertical[ly * pitch:ly * pitch + span]
-                        above = vertical[(ly - 1) * pitch:(ly - 1) * pitch + span]
-                        leaving = delta2[(ly - 1) * pitch:(ly - 1) * pitch + span]
-                        entering = delta2[(ly + 2 * f) * pitch:(ly + 2 * f) * pitch + span]
-                        for x in range(span):
-                            row[x] = above[x] + (entering[x] - leaving[x])
+                                for k in range(_OFFSET_GROUP):
+                                    delta2[k, i] += _delta2(u_p[i], u_q[i + k], var_p[i], var_q[i + k],
+                                                            fl_p[i] + fl_q[i + k], k_c2, eps)
                     # From here on, one entry per pixel p of the tile.
                     p0, q0, n = pixel_start, pixel_start + shift, pixel_count
-                    # d_c² by the horizontal box sum (into `distance`)
-                    if f == 3:  # the paper's patch, its seven taps in one vectorised pass
-                        for i in range(n):
-                            distance[i] = (vertical[i] + vertical[i + 1] + vertical[i + 2] + vertical[i + 3]
-                                           + vertical[i + 4] + vertical[i + 5] + vertical[i + 6])
-                    else:
-                        distance[:n] = 0.0
-                        for k in range(2 * f + 1):
-                            box = vertical[k:k + n]
-                            for i in range(n):
-                                distance[i] += box[i]
-                    contributes = q_valid[q0:q0 + n]
+                    q_end = q0 + n + _OFFSET_GROUP - 1
+                    for k in range(_OFFSET_GROUP):
+                        _patch_sums(delta2[k], vertical, distance[k], rows, pitch, span, n, f)
+                    contributes = q_valid[q0:q_end]
                     if not compares_features:  # no feature in any slot (the features' own prefilter): w = w_c
                         for i in range(n):
-                            w[i] = exp_neg(max(np.float32(0.0), distance[i] * patch_norm)) * contributes[i]
+                            for k in range(_OFFSET_GROUP):
+                                w[k, i] = (exp_neg(max(np.float32(0.0), distance[k, i] * patch_norm))
+                                           * (contributes[i + k] * in_window[k]))
                     else:
                         # Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))]
                         #             · norm_j(p),
                         # Var_j the variance summed over the feature's channels (the expected
                         # noise in a squared vector difference), each capped at the cap;
                         # min(w_c, w_f) = exp(−max(max(0, d_c²), max_j Φ_j²)). Two loops,
-                        # the 3-channel slots (into w) and then the rest: in one, the 30
-                        # arrays it reads outnumbered the registers that hold their
-                        # addresses (4% slower).
-                        a_p, a_q = p_features[0, p0:p0 + n], q_features[0, q0:q0 + n]
-                        b_p, b_q = p_features[1, p0:p0 + n], q_features[1, q0:q0 + n]
-                        c_p, c_q = p_features[2, p0:p0 + n], q_features[2, q0:q0 + n]
-                        d_p, d_q = p_features[3, p0:p0 + n], q_features[3, q0:q0 + n]
-                        e_p, e_q = p_features[4, p0:p0 + n], q_features[4, q0:q0 + n]
-                        g_p, g_q = p_features[5, p0:p0 + n], q_features[5, q0:q0 + n]
-                        h_p, h_q = p_features[6, p0:p0 + n], q_features[6, q0:q0 + n]
-                        k_p, k_q = p_features[7, p0:p0 + n], q_features[7, q0:q0 + n]
-                        v0_p, v0_q = p_feature_variances[0, p0:p0 + n], q_feature_variances[0, q0:q0 + n]
-                        v1_p, v1_q = p_feature_variances[1, p0:p0 + n], q_feature_variances[1, q0:q0 + n]
-                        v2_p, v2_q = p_feature_variances[2, p0:p0 + n], q_feature_variances[2, q0:q0 + n]
-                        v3_p, v3_q = p_feature_variances[3, p0:p0 + n], q_feature_variances[3, q0:q0 + n]
+                        # the 3-channel slots (into w) and then the rest: in one, the arrays
+                        # it reads outnumbered the registers that hold their addresses (4%
+                        # slower).
+                        a_p, a_q = p_features[0, p0:p0 + n], q_features[0, q0:q_end]
+                        b_p, b_q = p_features[1, p0:p0 + n], q_features[1, q0:q_end]
+                        c_p, c_q = p_features[2, p0:p0 + n], q_features[2, q0:q_end]
+                        d_p, d_q = p_features[3, p0:p0 + n], q_features[3, q0:q_end]
+                        e_p, e_q = p_features[4, p0:p0 + n], q_features[4, q0:q_end]
+                        g_p, g_q = p_features[5, p0:p0 + n], q_features[5, q0:q_end]
+                        h_p, h_q = p_features[6, p0:p0 + n], q_features[6, q0:q_end]
+                        k_p, k_q = p_features[7, p0:p0 + n], q_features[7, q0:q_end]
+                        v0_p, v0_q = p_feature_variances[0, p0:p0 + n], q_feature_variances[0, q0:q_end]
+                        v1_p, v1_q = p_feature_variances[1, p0:p0 + n], q_feature_variances[1, q0:q_end]
+                        v2_p, v2_q = p_feature_variances[2, p0:p0 + n], q_feature_variances[2, q0:q_end]
+                        v3_p, v3_q = p_feature_variances[3, p0:p0 + n], q_feature_variances[3, q0:q_end]
                         norm_0, norm_1, norm_2, norm_3 = norms[0, 0:n], norms[1, 0:n], norms[2, 0:n], norms[3, 0:n]
                         for i in range(n):
-                            da, db, dc = a_p[i] - a_q[i], b_p[i] - b_q[i], c_p[i] - c_q[i]
-                            phi2_0 = (da * da + db * db + dc * dc - (v0_p[i] + min(v0_p[i], v0_q[i]))) * norm_0[i]
-                            da, db, dc = d_p[i] - d_q[i], e_p[i] - e_q[i], g_p[i] - g_q[i]
-                            phi2_1 = (da * da + db * db + dc * dc - (v1_p[i] + min(v1_p[i], v1_q[i]))) * norm_1[i]
-                            w[i] = max(phi2_0 if phi2_0 < cap else cap, phi2_1 if phi2_1 < cap else cap)
+                            for k in range(_OFFSET_GROUP):
+                                w[k, i] = max(_phi2_vector(a_p[i], b_p[i], c_p[i], v0_p[i], norm_0[i],
+                                                           a_q[i + k], b_q[i + k], c_q[i + k], v0_q[i + k]),
+                                              _phi2_vector(d_p[i], e_p[i], g_p[i], v1_p[i], norm_1[i],
+                                                           d_q[i + k], e_q[i + k], g_q[i + k], v1_q[i + k]))
                         for i in range(n):
-                            da = h_p[i] - h_q[i]
-                            phi2_2 = (da * da - (v2_p[i] + min(v2_p[i], v2_q[i]))) * norm_2[i]
-                            da = k_p[i] - k_q[i]
-                            phi2_3 = (da * da - (v3_p[i] + min(v3_p[i], v3_q[i]))) * norm_3[i]
-                            phi2 = max(w[i], max(phi2_2 if phi2_2 < cap else cap, phi2_3 if phi2_3 < cap else cap))
-                            # w = exp(−distance), 0 where the candidate may not contribute
-                            w[i] = exp_neg(max(max(np.float32(0.0), distance[i] * patch_norm), phi2)) * contributes[i]
+                            for k in range(_OFFSET_GROUP):
+                                phi2 = max(w[k, i],
+                                           max(_phi2_scalar(h_p[i], v2_p[i], norm_2[i], h_q[i + k], v2_q[i + k]),
+                                               _phi2_scalar(k_p[i], v3_p[i], norm_3[i], k_q[i + k], v3_q[i + k])))
+                                # w = exp(−distance), 0 where the candidate may not contribute
+                                w[k, i] = (exp_neg(max(max(np.float32(0.0), distance[k, i] * patch_norm), phi2))
+                                           * (contributes[i + k] * in_window[k]))
                     if channels == 3 and not want_variance:  # the common case, fused
-                        u_0, u_1, u_2 = q_values[0, q0:q0 + n], q_values[1, q0:q0 + n], q_values[2, q0:q0 + n]
+                        u_0, u_1, u_2 = q_values[0, q0:q_end], q_values[1, q0:q_end], q_values[2, q0:q_end]
                         acc_0, acc_1, acc_2 = numerator[0], numerator[1], numerator[2]
                         for i in range(n):
-                            denominator[i] += w[i]
-                            acc_0[i] += w[i] * u_0[i]
-                            acc_1[i] += w[i] * u_1[i]
-                            acc_2[i] += w[i] * u_2[i]
+                            for k in range(_OFFSET_GROUP):
+                                denominator[i] += w[k, i]
+                                acc_0[i] += w[k, i] * u_0[i + k]
+                                acc_1[i] += w[k, i] * u_1[i + k]
+                                acc_2[i] += w[k, i] * u_2[i + k]
                         continue
                     for i in range(n):
-                        denominator[i] += w[i]
+                        for k in range(_OFFSET_GROUP):
+                            denominator[i] += w[k, i]
                     for c in range(channels):
-                        u_q = q_values[c, q0:q0 + n]
+                        u_q = q_values[c, q0:q_end]
                         acc = numerator[c]
                         for i in range(n):
-                            acc[i] += w[i] * u_q[i]
+                            for k in range(_OFFSET_GROUP):
+                                acc[i] += w[k, i] * u_q[i + k]
                         if want_variance:
-                            var_q = q_variances[c, q0:q0 + n]
+                            var_q = q_variances[c, q0:q_end]
                             acc_var = numerator_var[c]
                             for i in range(n):
-                                acc_var[i] += w[i] * w[i] * var_q[i]
+                                for k in range(_OFFSET_GROUP):
+                                    acc_var[i] += w[k, i] * w[k, i] * var_q[i + k]
         for ly in range(rows):
             for x in range(cols):
                 i = ly * pitch + x
