@@ -122,11 +122,13 @@ def jobs_folder(out: Path, config: TradeoffConfig) -> Path:
     return Path(out) / "tradeoff-jobs" / f"{scene}-{config.width}x{config.height}-{config.frames}-frames"
 
 
-def _job(folder: Path, job_id: str, config: TradeoffConfig, spp: int):
+def _job(parent: Path, job_id: str, config: TradeoffConfig, spp: int):
+    """The job `job_id` in parent/job_id: the folder's name is the id, and the seeds
+    are made from it (render.stage.frame_seed)."""
     from services.pipeline.jobs import create_job
 
     spec = JobSpec(frames=f"0:{config.frames}", spp=spp, resolution=(config.width, config.height))
-    return create_job(spec, config.scene, root=folder, job_id=job_id)
+    return create_job(spec, config.scene, root=parent / job_id, job_id=job_id)
 
 
 def _render_all(job, progress) -> float:
@@ -151,10 +153,10 @@ def render_reference(root: Path, config: TradeoffConfig, progress
     half_spp = [0, 0]
     while remaining > 0:
         spp = min(config.reference_pass_spp, remaining)
-        # The folder names the pass's spp, which its job id (and with it its seeds)
-        # does not: runs of another --max-spp or --reference-factor make passes of
-        # other spp, and reuse those of the same.
-        job = _job(root / f"reference-{spp}spp-{index:03d}", f"reference-{index:03d}", config, spp)
+        # A folder of passes for each spp: runs of another --max-spp or --reference-factor
+        # make passes of other spp, and reuse those of the same. The pass's own folder
+        # keeps its name, from which the render stage makes its seeds.
+        job = _job(root / f"reference-{spp}spp", f"reference-{index:03d}", config, spp)
         for t in job.spec.frame_range:
             if not job.layout.render(t).is_file():
                 from services.render.stage import render_frame
@@ -188,7 +190,7 @@ def measure_spp(root: Path, config: TradeoffConfig, spp: int, reference: list[di
     from services.flow.stage import flow_pair
 
     result = SppResult(spp)
-    job = _job(root / f"spp-{spp:05d}", f"spp-{spp:05d}", config, spp)
+    job = _job(root, f"spp-{spp:05d}", config, spp)
     layout: JobLayout = job.layout
     frames = list(job.spec.frame_range)
     result.render_s = _render_all(job, progress)

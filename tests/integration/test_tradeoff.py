@@ -6,6 +6,9 @@ import json
 import math
 
 from services.quality.tradeoff import METHODS, TradeoffConfig, jobs_folder, run_tradeoff
+from services.render.stage import frame_seed
+from services.store.exr import read_exr
+from services.store.layout import JobLayout
 from services.store.png import read_png
 
 
@@ -57,8 +60,12 @@ def test_tradeoff_on_a_tiny_cornell_glass(tmp_path):
                              width=24, height=18)
     rerun = json.loads(run_tradeoff(tmp_path, smaller).json_path.read_text())
     assert rerun["config"]["reference_spp"] == 32
-    assert sorted(p.name for p in jobs.glob("reference-*")) == [
-        "reference-16spp-000", "reference-16spp-001", "reference-32spp-000", "reference-32spp-001"]
+    assert sorted(str(p.relative_to(jobs)) for p in jobs.glob("reference-*/reference-*")) == [
+        "reference-16spp/reference-000", "reference-16spp/reference-001",
+        "reference-32spp/reference-000", "reference-32spp/reference-001"]
+    # each pass's seeds are those of its job id, as they were before the passes had folders by spp
+    pass_attributes = read_exr(JobLayout(jobs / "reference-32spp" / "reference-001").render(2))[1]
+    assert pass_attributes["seed"] == str(frame_seed("reference-001", 2))
     resized = TradeoffConfig(scene="builtin:cornell-glass", spps=(1, 2), reference_factor=16, frames=2,
                              width=16, height=12)
     run_tradeoff(tmp_path, resized)
