@@ -101,7 +101,7 @@ def widest_fitting_tile(level2_bytes: int, pad: int) -> int:
     """The tile's width for a core with `level2_bytes` of L2 cache: the widest of
     TILE_WIDTHS whose Φ² pass (_PASS_PLANES float32 planes of _TILE_ROWS rows, each the
     width and the pad on both sides) fits in it, so that the pass over the next offset
-    finds its planes there; the widest where none fits (or the size is unknown, 0):
+    group finds its planes there; the widest where none fits (or the size is unknown, 0):
     then every width streams from L3, and the widest has the least halo. With r = 5
     and f = 3 that is 320 on the Zen 1 and Zen 3 EPYCs (512 KB of L2) and on the Xeon
     (2 MB, which holds the pass at 320 but not at 640: 60-70% slower there), and 160
@@ -183,23 +183,23 @@ def _patch_sums(delta2, vertical, distance, rows, pitch, span, n, f):
 @njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
 def _phi2_vector(x_p, y_p, z_p, var_p, norm_p, x_q, y_q, z_q, var_q):
     """Φ_j² of a 3-channel feature, capped above (NaN goes to the cap)."""
-    dx, dy, dz = x_p - x_q, y_p - y_q, z_p - z_q
-    phi2 = (dx * dx + dy * dy + dz * dz - (var_p + min(var_p, var_q))) * norm_p
+    d_x, d_y, d_z = x_p - x_q, y_p - y_q, z_p - z_q
+    phi2 = (d_x * d_x + d_y * d_y + d_z * d_z - (var_p + min(var_p, var_q))) * norm_p
     return phi2 if phi2 < _DISTANCE_CAP else _DISTANCE_CAP
 
 
 @njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
 def _phi2_scalar(x_p, var_p, norm_p, x_q, var_q):
     """Φ_j² of a 1-channel feature, capped above (NaN goes to the cap)."""
-    dx = x_p - x_q
-    phi2 = (dx * dx - (var_p + min(var_p, var_q))) * norm_p
+    d_x = x_p - x_q
+    phi2 = (d_x * d_x - (var_p + min(var_p, var_q))) * norm_p
     return phi2 if phi2 < _DISTANCE_CAP else _DISTANCE_CAP
 
 
 @njit(inline="always", cache=True)
 def _tile_planes(planes, y_begin, x_begin, rows, columns):
-    """planes[:, y_begin:+rows, x_begin:+columns] copied out as (P, rows · columns +
-    _OFFSET_GROUP − 1): each plane of the tile one contiguous run, so that a loop over
+    """planes[:, y_begin:+rows, x_begin:+columns] copied out in float32 as (P, rows ·
+    columns + _OFFSET_GROUP − 1): each plane of the tile one contiguous run, so that a loop over
     the whole tile is one loop and not one per row, and zeros after it, which the
     members of a group past the window read (see the offset loop)."""
     copied = np.zeros((planes.shape[0], rows * columns + _OFFSET_GROUP - 1), np.float32)
@@ -241,8 +241,9 @@ def _feature_slots(group_start):
 
 @njit(inline="always", cache=True)
 def _slotted_tile(features, feature_variances, group_start, slots, y_begin, x_begin, rows, columns):
-    """A frame's features and their variances in the tile, by slot: (_SLOT_PLANES, n)
-    and (_SLOTS, n), zeros where a slot is empty."""
+    """A frame's features and their variances in the tile, by slot: (_SLOT_PLANES, m)
+    and (_SLOTS, m), m = rows · columns + _OFFSET_GROUP − 1 as _tile_planes makes them,
+    zeros where a slot is empty."""
     slotted = np.zeros((_SLOT_PLANES, rows * columns + _OFFSET_GROUP - 1), np.float32)
     slotted_variances = np.zeros((_SLOTS, rows * columns + _OFFSET_GROUP - 1), np.float32)
     for slot in range(_SLOTS):
@@ -298,7 +299,6 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
     k_c2 = np.float32(k_c * k_c)
     eps = np.float32(epsilon)
     patch_norm = np.float32(1.0 / (channels * (2 * f + 1) ** 2))
-    cap = _DISTANCE_CAP
     out = np.zeros((height, width, channels), np.float32)
     out_variance = np.zeros((height, width, channels) if want_variance else (1, 1, channels), np.float32)
     tiles_y = (height + _TILE_ROWS - 1) // _TILE_ROWS
@@ -338,7 +338,7 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
         # The tile with its halo, every plane flattened with a row pitch of `pitch`: the
         # pixel (y, x) of the tile's padded copy is at y · pitch + x, and a candidate at
         # offset (dy, dx) is `shift` further on. Each step below is then one loop over
-        # the whole tile per offset; loops per row paid their set-up (slices, the
+        # the whole tile per offset group; loops per row paid their set-up (slices, the
         # vectoriser's checks) 16 times as often, a quarter of the kernel's time.
         # Positions in the pad columns between rows are computed too and never read.
         pitch = cols + 2 * pad
@@ -391,10 +391,12 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
                 # and each member's candidates are the first's one element on, in the
                 # cache lines just read (see _OFFSET_GROUP). Where 2r + 1 is not a multiple
                 # of the group, the last group runs past the window and its members there
-                # are weighed 0 (their reads stay inside the copies, made longer for that).
+                # are weighed 0 (their reads stay inside the copies, made longer for that):
+                # 0 exactly, and so no change to any sum, for the finite values the stage
+                # gives (clamped at 1e30); an Inf there would make 0 · Inf a NaN.
                 for dx in range(-r, r + 1, _OFFSET_GROUP):
-                    for k in range(_OFFSET_GROUP):
-                        in_window[k] = 1.0 if dx + k <= r else 0.0
+                    for member in range(_OFFSET_GROUP):
+                        in_window[member] = 1.0 if dx + member <= r else 0.0
                     shift = dy * pitch + dx
                     # Δ² for every pixel pair (p + n, q + n) the tile's patches touch.
                     p0, q0, n = delta_start, delta_start + shift, delta_count
@@ -408,32 +410,36 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
                         vb_p, vb_q = p_variances[1, p0:p0 + n], q_variances[1, q0:q_end]
                         vc_p, vc_q = p_variances[2, p0:p0 + n], q_variances[2, q0:q_end]
                         for i in range(n):
-                            for k in range(_OFFSET_GROUP):
-                                floor_pq = fl_p[i] + fl_q[i + k]
-                                delta2[k, i] = (
-                                    _delta2(a_p[i], a_q[i + k], va_p[i], va_q[i + k], floor_pq, k_c2, eps)
-                                    + _delta2(b_p[i], b_q[i + k], vb_p[i], vb_q[i + k], floor_pq, k_c2, eps)
-                                    + _delta2(c_p[i], c_q[i + k], vc_p[i], vc_q[i + k], floor_pq, k_c2, eps))
+                            for member in range(_OFFSET_GROUP):
+                                q = i + member  # the member's candidate
+                                floor_pq = fl_p[i] + fl_q[q]
+                                delta2[member, i] = (
+                                    _delta2(a_p[i], a_q[q], va_p[i], va_q[q], floor_pq, k_c2, eps)
+                                    + _delta2(b_p[i], b_q[q], vb_p[i], vb_q[q], floor_pq, k_c2, eps)
+                                    + _delta2(c_p[i], c_q[q], vc_p[i], vc_q[q], floor_pq, k_c2, eps))
                     else:
                         delta2[:, :n] = 0.0
                         for c in range(channels):
                             u_p, u_q = p_values[c, p0:p0 + n], q_values[c, q0:q_end]
                             var_p, var_q = p_variances[c, p0:p0 + n], q_variances[c, q0:q_end]
                             for i in range(n):
-                                for k in range(_OFFSET_GROUP):
-                                    delta2[k, i] += _delta2(u_p[i], u_q[i + k], var_p[i], var_q[i + k],
-                                                            fl_p[i] + fl_q[i + k], k_c2, eps)
+                                for member in range(_OFFSET_GROUP):
+                                    q = i + member
+                                    delta2[member, i] += _delta2(u_p[i], u_q[q], var_p[i], var_q[q],
+                                                            fl_p[i] + fl_q[q], k_c2, eps)
                     # From here on, one entry per pixel p of the tile.
                     p0, q0, n = pixel_start, pixel_start + shift, pixel_count
                     q_end = q0 + n + _OFFSET_GROUP - 1
-                    for k in range(_OFFSET_GROUP):
-                        _patch_sums(delta2[k], vertical, distance[k], rows, pitch, span, n, f)
+                    for member in range(_OFFSET_GROUP):
+                        q = i + member
+                        _patch_sums(delta2[member], vertical, distance[member], rows, pitch, span, n, f)
                     contributes = q_valid[q0:q_end]
                     if not compares_features:  # no feature in any slot (the features' own prefilter): w = w_c
                         for i in range(n):
-                            for k in range(_OFFSET_GROUP):
-                                w[k, i] = (exp_neg(max(np.float32(0.0), distance[k, i] * patch_norm))
-                                           * (contributes[i + k] * in_window[k]))
+                            for member in range(_OFFSET_GROUP):
+                                q = i + member
+                                w[member, i] = (exp_neg(max(np.float32(0.0), distance[member, i] * patch_norm))
+                                           * (contributes[q] * in_window[member]))
                     else:
                         # Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))]
                         #             · norm_j(p),
@@ -457,44 +463,49 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
                         v3_p, v3_q = p_feature_variances[3, p0:p0 + n], q_feature_variances[3, q0:q_end]
                         norm_0, norm_1, norm_2, norm_3 = norms[0, 0:n], norms[1, 0:n], norms[2, 0:n], norms[3, 0:n]
                         for i in range(n):
-                            for k in range(_OFFSET_GROUP):
-                                w[k, i] = max(_phi2_vector(a_p[i], b_p[i], c_p[i], v0_p[i], norm_0[i],
-                                                           a_q[i + k], b_q[i + k], c_q[i + k], v0_q[i + k]),
-                                              _phi2_vector(d_p[i], e_p[i], g_p[i], v1_p[i], norm_1[i],
-                                                           d_q[i + k], e_q[i + k], g_q[i + k], v1_q[i + k]))
+                            for member in range(_OFFSET_GROUP):
+                                q = i + member
+                                w[member, i] = max(_phi2_vector(a_p[i], b_p[i], c_p[i], v0_p[i], norm_0[i],
+                                                                a_q[q], b_q[q], c_q[q], v0_q[q]),
+                                                   _phi2_vector(d_p[i], e_p[i], g_p[i], v1_p[i], norm_1[i],
+                                                                d_q[q], e_q[q], g_q[q], v1_q[q]))
                         for i in range(n):
-                            for k in range(_OFFSET_GROUP):
-                                phi2 = max(w[k, i],
-                                           max(_phi2_scalar(h_p[i], v2_p[i], norm_2[i], h_q[i + k], v2_q[i + k]),
-                                               _phi2_scalar(k_p[i], v3_p[i], norm_3[i], k_q[i + k], v3_q[i + k])))
+                            for member in range(_OFFSET_GROUP):
+                                q = i + member
+                                phi2 = max(w[member, i],
+                                           max(_phi2_scalar(h_p[i], v2_p[i], norm_2[i], h_q[q], v2_q[q]),
+                                               _phi2_scalar(k_p[i], v3_p[i], norm_3[i], k_q[q], v3_q[q])))
                                 # w = exp(−distance), 0 where the candidate may not contribute
-                                w[k, i] = (exp_neg(max(max(np.float32(0.0), distance[k, i] * patch_norm), phi2))
-                                           * (contributes[i + k] * in_window[k]))
+                                d_c2 = max(np.float32(0.0), distance[member, i] * patch_norm)
+                                w[member, i] = exp_neg(max(d_c2, phi2)) * (contributes[q] * in_window[member])
                     if channels == 3 and not want_variance:  # the common case, fused
                         u_0, u_1, u_2 = q_values[0, q0:q_end], q_values[1, q0:q_end], q_values[2, q0:q_end]
                         acc_0, acc_1, acc_2 = numerator[0], numerator[1], numerator[2]
                         for i in range(n):
-                            for k in range(_OFFSET_GROUP):
-                                denominator[i] += w[k, i]
-                                acc_0[i] += w[k, i] * u_0[i + k]
-                                acc_1[i] += w[k, i] * u_1[i + k]
-                                acc_2[i] += w[k, i] * u_2[i + k]
+                            for member in range(_OFFSET_GROUP):
+                                q = i + member
+                                denominator[i] += w[member, i]
+                                acc_0[i] += w[member, i] * u_0[q]
+                                acc_1[i] += w[member, i] * u_1[q]
+                                acc_2[i] += w[member, i] * u_2[q]
                         continue
                     for i in range(n):
-                        for k in range(_OFFSET_GROUP):
-                            denominator[i] += w[k, i]
+                        for member in range(_OFFSET_GROUP):
+                            denominator[i] += w[member, i]
                     for c in range(channels):
                         u_q = q_values[c, q0:q_end]
                         acc = numerator[c]
                         for i in range(n):
-                            for k in range(_OFFSET_GROUP):
-                                acc[i] += w[k, i] * u_q[i + k]
+                            for member in range(_OFFSET_GROUP):
+                                q = i + member
+                                acc[i] += w[member, i] * u_q[q]
                         if want_variance:
                             var_q = q_variances[c, q0:q_end]
                             acc_var = numerator_var[c]
                             for i in range(n):
-                                for k in range(_OFFSET_GROUP):
-                                    acc_var[i] += w[k, i] * w[k, i] * var_q[i + k]
+                                for member in range(_OFFSET_GROUP):
+                                    q = i + member
+                                    acc_var[i] += w[member, i] * w[member, i] * var_q[q]
         for ly in range(rows):
             for x in range(cols):
                 i = ly * pitch + x
