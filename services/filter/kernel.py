@@ -202,7 +202,8 @@ def _tile_planes(planes, y_begin, x_begin, rows, columns):
     columns + _OFFSET_GROUP − 1): each plane of the tile one contiguous run, so that a loop over
     the whole tile is one loop and not one per row, and zeros after it, which the
     members of a group past the window read (see the offset loop)."""
-    copied = np.zeros((planes.shape[0], rows * columns + _OFFSET_GROUP - 1), np.float32)
+    copied = np.empty((planes.shape[0], rows * columns + _OFFSET_GROUP - 1), np.float32)
+    copied[:, rows * columns:] = 0.0
     for plane in range(planes.shape[0]):
         for y in range(rows):
             copied[plane, y * columns:(y + 1) * columns] = planes[plane, y_begin + y, x_begin:x_begin + columns]
