@@ -72,14 +72,20 @@ _DISTANCE_CAP = np.float32(1e4)
 # tiles of 64 rows left one of two cores half idle: 2.0 s against 1.45 s).
 _TILE_ROWS = 32
 # Tile widths, the widest first (see widest_fitting_tile). One dense 1280x720 component
-# (3 frames, 4 features) on 2 cores: on an AMD EPYC Zen 3 (AVX2, 512 KB L2 a core)
-# 32 x 320 0.79-0.80 s, 16 x 320 0.88-0.95 s, 32 x 160 0.87-0.98 s, 48 x 320
-# 0.84-0.93 s; on an AVX-512 Xeon 16 x 96 to 48 x 256 within 15% of 16 x 320; on an
-# AMD EPYC Zen 5 (AVX-512, 1 MB L2 a core) 32 x 320 0.73-0.83 s, 32 x 160 0.60-0.72 s,
-# 24 x 128 0.54-0.64 s, 32 x 96 0.79 s, 64 x 160 1.41 s (best of 5, interleaved).
-# Full-width tiles, whose copies (6 MB) overflow L2, took 1.5x the CPU time when the
-# loops ran per row.
-TILE_WIDTHS = (320, 160)
+# (3 frames, 4 features) on 2 cores, a pass per offset (before _OFFSET_GROUP): on an AMD
+# EPYC Zen 3 (AVX2, 512 KB L2 a core) 32 x 320 0.79-0.80 s, 16 x 320 0.88-0.95 s, 32 x 160
+# 0.87-0.98 s, 48 x 320 0.84-0.93 s; on an AVX-512 Xeon (2 MB L2) 16 x 96 to 48 x 256
+# within 15% of 16 x 320, 640 columns 60-70% slower; on an AMD EPYC Zen 5 (AVX-512, 1 MB L2)
+# 32 x 320 0.73-0.83 s, 32 x 160 0.60-0.72 s, 24 x 128 0.54-0.64 s (best of 5,
+# interleaved). With three offsets a pass, which read each plane of the tile a third as
+# often, the Zen 5 gained more from the halo of wider tiles (2r + 2f columns of each row
+# computed and never kept, 10% at 160 columns) than from a pass that fits in its L2:
+# medians of 15 interleaved runs, twice, 0.52 s at 160 columns, 0.52-0.53 s at 320 and
+# 0.45-0.48 s at 640;
+# on one thread 0.90 s, 0.77 s at 640, 0.79 s at 1280 (whose 23 tiles share out worse
+# between two threads); whole frames, best of 3 in separate processes, three times,
+# the dense one 4.40-4.47 -> 3.97-4.33 s and cornell-glass 2.55-3.46 -> 2.40-2.86 s.
+TILE_WIDTHS = (640, 320)
 # The candidates at offsets (dx, dx + 1, dx + 2) of a window row are weighed in the same
 # passes: p's planes are read once for the three and the sums written once, and the
 # second and third candidates' planes are the first's one and two elements on, in cache
@@ -103,10 +109,10 @@ def widest_fitting_tile(level2_bytes: int, pad: int) -> int:
     width and the pad on both sides) fits in it, so that the pass over the next offset
     group finds its planes there; the widest where none fits (or the size is unknown, 0):
     then every width streams from L3, and the widest has the least halo. With r = 5
-    and f = 3 that is 320 on the Zen 1 and Zen 3 EPYCs (512 KB of L2) and on the Xeon
-    (2 MB, which holds the pass at 320 but not at 640: 60-70% slower there), and 160
-    on the Zen 5 (1 MB), where it took a dense component's kernel 18-24% faster, to
-    the same bits (each pixel's sums run over the same rows at any width)."""
+    and f = 3 that is 320 on the Xeon (2 MB, which holds the pass at 320 but not at 640,
+    where it ran 60-70% slower), and 640 on the Zen 5 (1 MB) and on the Zen 1 and Zen 3
+    EPYCs (512 KB), to the same bits (each pixel's sums run over the same rows at any
+    width)."""
     for columns in TILE_WIDTHS:
         if _PASS_PLANES * _TILE_ROWS * (columns + 2 * pad) * 4 <= level2_bytes:
             return columns

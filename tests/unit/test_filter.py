@@ -210,10 +210,11 @@ def test_a_blob_is_filtered_as_the_equations_say_and_nothing_beyond_its_reach():
 
 def test_the_tile_width_is_the_widest_whose_feature_pass_fits_in_l2():
     pad = NLMeansParams().radius + NLMeansParams().patch
-    assert widest_fitting_tile(2 << 20, pad) == 320  # a 2 MB L2
-    assert widest_fitting_tile(1 << 20, pad) == 160  # the Zen 5's 1 MB
-    assert widest_fitting_tile(512 << 10, pad) == 320  # none fits: the least halo
-    assert widest_fitting_tile(0, pad) == 320  # unknown
+    assert widest_fitting_tile(4 << 20, pad) == 640
+    assert widest_fitting_tile(2 << 20, pad) == 320  # the Xeon's 2 MB
+    assert widest_fitting_tile(1 << 20, pad) == 640  # the Zen 5's 1 MB: none fits, the least halo
+    assert widest_fitting_tile(512 << 10, pad) == 640
+    assert widest_fitting_tile(0, pad) == 640  # unknown
 
 
 def test_the_level2_cache_is_read_as_linux_describes_it(tmp_path):
@@ -252,10 +253,10 @@ def test_a_sparse_component_gives_the_same_pixels_at_every_tile_width():
     for frame in window:
         frame.value[:] = 0
         frame.value[5:8, 100:110] = 1 + rng.normal(0, 0.1, (3, 10, 3))
-        frame.value[20:25, 200:210] = 1 + rng.normal(0, 0.1, (5, 10, 3))
+        frame.value[20:25, 400:410] = 1 + rng.normal(0, 0.1, (5, 10, 3))
     packed = pack_window(window, 3, 0.6, 0.001, ["albedo", "depth"])
     results = [filter_packed(packed, 2, 1, 0.45, 1e-10, tile_columns=columns)[0] for columns in TILE_WIDTHS]
-    assert np.count_nonzero(results[0][20:25, 200:210]) > 0
+    assert np.count_nonzero(results[0][20:25, 400:410]) > 0
     for filtered in results[1:]:
         np.testing.assert_array_equal(filtered, results[0])
 
