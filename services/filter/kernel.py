@@ -438,7 +438,6 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
                     p0, q0, n = pixel_start, pixel_start + shift, pixel_count
                     q_end = q0 + n + _OFFSET_GROUP - 1
                     for member in range(_OFFSET_GROUP):
-                        q = i + member
                         _patch_sums(delta2[member], vertical, distance[member], rows, pitch, span, n, f)
                     contributes = q_valid[q0:q_end]
                     if not compares_features:  # no feature in any slot (the features' own prefilter): w = w_c
