@@ -351,3 +351,18 @@ def test_a_flow_file_of_another_size_is_refused_by_name(tmp_path):
     spec = JobSpec(frames="0:3", spp=1)
     with pytest.raises(ValueError, match=r"flow/0001\.exr does not match the renders: .* \(6, 8\), the renders \(12, 16\)"):
         filter_frame(layout, spec, 1)
+
+
+def test_a_missing_render_or_flow_of_the_window_is_named(tmp_path):
+    """Whichever of the window's files is missing, the error names it and the stage
+    that has not run, and nothing is written."""
+    layout, _ = run_job(tmp_path, [contract_frame(12, 16, seed=2, t=t) for t in range(3)])
+    spec = JobSpec(frames="0:3", spp=1)
+    layout.filtered(1).unlink()
+    layout.flow(1).unlink()
+    with pytest.raises(FileNotFoundError, match=r"flow/0001\.exr does not exist \(its flow stage has not run\)"):
+        filter_frame(layout, spec, 1)
+    layout.render(2).unlink()
+    with pytest.raises(FileNotFoundError, match=r"render/0002\.exr does not exist \(its render stage has not run\)"):
+        filter_frame(layout, spec, 1)
+    assert not layout.filtered(1).exists()
