@@ -81,10 +81,11 @@ _TILE_ROWS = 32
 # often, the Zen 5 gained more from the halo of wider tiles (2r + 2f columns of each row
 # computed and never kept, 10% at 160 columns) than from a pass that fits in its L2:
 # medians of 15 interleaved runs, twice, 0.52 s at 160 columns, 0.52-0.53 s at 320 and
-# 0.45-0.48 s at 640;
-# on one thread 0.90 s, 0.77 s at 640, 0.79 s at 1280 (whose 23 tiles share out worse
-# between two threads); whole frames, best of 3 in separate processes, three times,
-# the dense one 4.40-4.47 -> 3.97-4.33 s and cornell-glass 2.55-3.46 -> 2.40-2.86 s.
+# 0.45-0.48 s at 640; on one thread 0.90 s at 160, 0.77 s at 640, 0.79 s at 1280 (whose
+# 23 tiles share out worse between two threads); whole frames, best of 3 in separate
+# processes, three times, the dense one 4.40-4.47 -> 3.97-4.33 s and cornell-glass
+# 2.55-3.46 -> 2.40-2.86 s. On the Zen 3, medians of 10: 0.75 s at 160, 0.71 s at 320,
+# 0.72 s at 640.
 TILE_WIDTHS = (640, 320)
 # The candidates at offsets (dx, dx + 1, dx + 2) of a window row are weighed in the same
 # passes: p's planes are read once for the three and the sums written once, and the
