@@ -71,21 +71,14 @@ _DISTANCE_CAP = np.float32(1e4)
 # 720-row frame's 23 rows of tiles still share out evenly between the threads (12
 # tiles of 64 rows left one of two cores half idle: 2.0 s against 1.45 s).
 _TILE_ROWS = 32
-# Tile widths, the widest first (see widest_fitting_tile). One dense 1280x720 component
-# (3 frames, 4 features) on 2 cores, a pass per offset (before _OFFSET_GROUP): on an AMD
-# EPYC Zen 3 (AVX2, 512 KB L2 a core) 32 x 320 0.79-0.80 s, 16 x 320 0.88-0.95 s, 32 x 160
-# 0.87-0.98 s, 48 x 320 0.84-0.93 s; on an AVX-512 Xeon (2 MB L2) 16 x 96 to 48 x 256
-# within 15% of 16 x 320, 640 columns 60-70% slower; on an AMD EPYC Zen 5 (AVX-512, 1 MB L2)
-# 32 x 320 0.73-0.83 s, 32 x 160 0.60-0.72 s, 24 x 128 0.54-0.64 s (best of 5,
-# interleaved). With three offsets a pass, which read each plane of the tile a third as
-# often, the Zen 5 gained more from the halo of wider tiles (2r + 2f columns of each row
-# computed and never kept, 10% at 160 columns) than from a pass that fits in its L2:
-# medians of 15 interleaved runs, twice, 0.52 s at 160 columns, 0.52-0.53 s at 320 and
-# 0.45-0.48 s at 640; on one thread 0.90 s at 160, 0.77 s at 640, 0.79 s at 1280 (whose
-# 23 tiles share out worse between two threads); whole frames, best of 3 in separate
-# processes, three times, the dense one 4.40-4.47 -> 3.97-4.33 s and cornell-glass
-# 2.55-3.46 -> 2.40-2.86 s. On the Zen 3, medians of 10: 0.75 s at 160, 0.71 s at 320,
-# 0.72 s at 640.
+# Tile widths, the widest first (see widest_fitting_tile). With three offsets a pass
+# (_OFFSET_GROUP), each plane of the tile read a third as often, the halo of a narrow
+# tile (2r + 2f columns of each row computed and never kept, 10% at 160 columns) costs
+# more than a pass that fits in L2 saves: one dense 1280x720 component took 0.52 s at
+# 160 columns and 0.45-0.48 s at 640 on the Zen 5 (1 MB L2), 0.75 s and 0.72 s on the
+# Zen 3 (512 KB), 1280 columns shared out worse between two threads; on the Xeon (2 MB),
+# whose L2 holds the pass at 320, 640 ran 60-70% slower. ARCHITECTURE.md ("The width is
+# ...") and MEASUREMENTS.md have every run.
 TILE_WIDTHS = (640, 320)
 # The candidates at offsets (dx, dx + 1, dx + 2) of a window row are weighed in the same
 # passes: p's planes are read once for the three and the sums written once, and the
@@ -434,7 +427,7 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
                                 for member in range(_OFFSET_GROUP):
                                     q = i + member
                                     delta2[member, i] += _delta2(u_p[i], u_q[q], var_p[i], var_q[q],
-                                                            fl_p[i] + fl_q[q], k_c2, eps)
+                                                                 fl_p[i] + fl_q[q], k_c2, eps)
                     # From here on, one entry per pixel p of the tile.
                     p0, q0, n = pixel_start, pixel_start + shift, pixel_count
                     q_end = q0 + n + _OFFSET_GROUP - 1
@@ -446,7 +439,7 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
                             for member in range(_OFFSET_GROUP):
                                 q = i + member
                                 w[member, i] = (exp_neg(max(np.float32(0.0), distance[member, i] * patch_norm))
-                                           * (contributes[q] * in_window[member]))
+                                                * (contributes[q] * in_window[member]))
                     else:
                         # Φ_j²(p,q) = [‖f_j(p) − f_j(q)‖² − (Var_j[p] + min(Var_j[p], Var_j[q]))]
                         #             · norm_j(p),
