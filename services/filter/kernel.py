@@ -44,7 +44,9 @@ Layout: every image is channel-planar (frame, channel, row, column) and padded b
 r + f pixels on each side (edge replicated) so that no index is ever clamped inside
 the loops; a `valid` plane per frame is 0 in the pad and wherever the frame's
 motion is unknown or occluded, so such q contribute nothing; a `scale_floor` plane per
-frame holds β V̄ (`nlmeans.local_variance_floor`).
+frame holds β V̄ (`nlmeans.local_variance_floor`). Frame `centres_as_candidates` holds
+frame t's pixels as candidates, with the centres' planes but for its variances
+(`nlmeans.PackedWindow`; 0: window[0], the centres themselves, are the candidates).
 
 Components are sparse in real scenes (emission is the lamps, transmission the glass,
 reflection the metal), so a tile is narrowed to the rows within r of a non-zero
@@ -292,7 +294,8 @@ def _band_extents(values, variances, with_variances, height, pad):
 # the filter's: two components are filtered at once, from two threads (stage.py).
 @njit(parallel=True, nogil=True, fastmath={"contract"}, cache=True, error_model="numpy")
 def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, feature_variances, group_start,
-                         inv_feature_norm, height, width, pad, r, f, k_c, epsilon, want_variance, tile_columns):
+                         inv_feature_norm, height, width, pad, r, f, k_c, epsilon, want_variance, tile_columns,
+                         centres_as_candidates):
     frames, channels = values.shape[0], values.shape[1]
     slots = _feature_slots(group_start)
     # Empty slots give Φ² = 0, which changes no weight: with none filled, the Φ² pass is skipped.
@@ -381,11 +384,19 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
             q_valid = _tile_planes(valid[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
             if not np.any(q_valid):
                 continue  # no candidate of frame s may contribute to this tile
-            q_values = _tile_planes(values[s], y_begin, x_begin, copy_rows, pitch)
             q_variances = _tile_planes(variances[s], y_begin, x_begin, copy_rows, pitch)
-            q_floor = _tile_planes(scale_floor[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
-            q_features, q_feature_variances = _slotted_tile(features[s], feature_variances[s], group_start, slots,
-                                                            y_begin, x_begin, copy_rows, pitch)
+            if s == centres_as_candidates:
+                # frame t's pixels as candidates: all but their variances are the
+                # centres' planes, already copied (nlmeans.PackedWindow). Read from the
+                # one copy, the pass over this frame streams 12 planes fewer (one dense
+                # 1280x720 component's kernel 7-12% faster, `docs/MEASUREMENTS.md`).
+                q_values, q_floor = p_values, p_floor
+                q_features, q_feature_variances = p_features, p_feature_variances
+            else:
+                q_values = _tile_planes(values[s], y_begin, x_begin, copy_rows, pitch)
+                q_floor = _tile_planes(scale_floor[s:s + 1], y_begin, x_begin, copy_rows, pitch)[0]
+                q_features, q_feature_variances = _slotted_tile(features[s], feature_variances[s], group_start,
+                                                                slots, y_begin, x_begin, copy_rows, pitch)
             for dy in range(-r, r + 1):
                 # The offsets of a row of the window in groups of _OFFSET_GROUP, (dx, dx + 1,
                 # ...): every pass reads p's planes and writes the sums once for the group,

@@ -120,10 +120,13 @@ class PackedWindow:
     height: int
     width: int
     pad: int
-    # The frame whose variances give the centres' local mean V̄ (kernel.py): their own
-    # where the centres are candidates too, frame t's pooled ones where window[0]
-    # holds a centre's own variance, which a firefly's would raise all around it.
-    centre_noise_slot: int = 0
+    # The frame that holds frame t's pixels again, as candidates: the centres' values,
+    # features and feature variances, with the pooled variances where window[0] holds
+    # each centre's own (`WindowPacker`), 0 where no frame does. The centres take V̄
+    # (kernel.py) from its variances, not from their own, which a firefly's would raise
+    # all around it; the kernel reads the planes it shares with window[0] from the
+    # centres' tile copies instead of copying them again.
+    centres_as_candidates: int = 0
 
 
 @njit(parallel=True, nogil=True, fastmath=False, cache=True)
@@ -214,7 +217,7 @@ def local_variance_floor(window: PackedWindow, patch: int, variance_floor: float
     for slot in range(1, frames):
         floors[slot] = padded_floor(slot)
     # the centres' is made once: a candidates' slot's where that holds their noise
-    floors[0] = floors[window.centre_noise_slot] if window.centre_noise_slot else padded_floor(0)
+    floors[0] = floors[window.centres_as_candidates] if window.centres_as_candidates else padded_floor(0)
     return floors
 
 
@@ -235,7 +238,8 @@ def filter_packed(window: PackedWindow, radius: int, patch: int, k_c: float, eps
                                              window.valid, window.features,
                                              window.feature_variances, window.group_start, window.inv_feature_norm,
                                              window.height, window.width, window.pad, radius, patch,
-                                             np.float32(k_c), np.float32(epsilon), want_variance, tile_columns)
+                                             np.float32(k_c), np.float32(epsilon), want_variance, tile_columns,
+                                             window.centres_as_candidates)
     return out, (out_variance if want_variance else None)
 
 

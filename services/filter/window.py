@@ -231,4 +231,4 @@ class WindowPacker:
             inv_feature_norm = np.where(without_features, np.float32(0), inv_feature_norm)
         return PackedWindow(buffers.values[:frames], buffers.variances[:frames], buffers.valid[:frames],
                             buffers.features[:frames], buffers.feature_variances[:frames], group_start,
-                            inv_feature_norm, buffers.height, buffers.width, pad, centre_noise_slot=1)
+                            inv_feature_norm, buffers.height, buffers.width, pad, centres_as_candidates=1)

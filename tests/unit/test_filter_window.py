@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from services.filter import NLMeansParams
-from services.filter.nlmeans import WindowFrame, feature_gradient_norm, joint_nlmeans, pack_window
+from services.filter.kernel import HOST_LEVEL2_BYTES, joint_nlmeans_kernel, widest_fitting_tile
+from services.filter.nlmeans import (WindowFrame, feature_gradient_norm, joint_nlmeans, local_variance_floor,
+                                     pack_window)
 from services.filter.stage import filter_component, filter_inputs, read_filter_inputs
 from services.filter.variance import centre_variance, pooled_variance, without_fireflies
 from services.filter.window import Motion, Neighbour, PreparedFrame, WindowPacker
@@ -120,6 +122,29 @@ def test_packed_windows_are_the_window_frames_packed_for_every_component_in_turn
                                VARIANCE_SCALE)
         assert_packed_alike(packed, expected)
         assert packed.values.shape[0] == 2 + count
+
+
+def test_frame_t_as_candidates_is_read_from_the_centres_tile_copies_to_the_same_bits():
+    """The packer's window[1] holds frame t's pixels again, with the centres' values
+    and features (`nlmeans.PackedWindow.centres_as_candidates`): the kernel reads all
+    of its planes but the variances from the centres' tile copies, and must give the
+    bits it gives copying them anew."""
+    rng = np.random.default_rng(6)
+    centre = prepared(rng, 1)
+    value, variance, pooled = signal(centre)
+    neighbours = [neighbour_of(rng, prepared(rng, t)) for t in (0, 2)]
+    packed = WindowPacker(2, NAMES, K_F, TAU, VARIANCE_SCALE).pack(centre, value, variance, pooled, neighbours, 8)
+    assert packed.centres_as_candidates == 1
+    for name in ("values", "features", "feature_variances"):
+        assert np.array_equal(getattr(packed, name)[1], getattr(packed, name)[0]), name
+    arguments = (packed.values, packed.variances, local_variance_floor(packed, 3, 0.1), packed.valid,
+                 packed.features, packed.feature_variances, packed.group_start, packed.inv_feature_norm,
+                 packed.height, packed.width, packed.pad, 5, 3, np.float32(0.45), np.float32(1e-4), True,
+                 widest_fitting_tile(HOST_LEVEL2_BYTES, packed.pad))
+    shared, copied = joint_nlmeans_kernel(*arguments, 1), joint_nlmeans_kernel(*arguments, 0)
+    assert np.any(shared[0])
+    for got, want in zip(shared, copied):
+        assert np.array_equal(got.view(np.uint8), want.view(np.uint8))
 
 
 @pytest.mark.parametrize("broken", [False, True])
