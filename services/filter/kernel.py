@@ -388,8 +388,8 @@ def joint_nlmeans_kernel(values, variances, scale_floor, valid, features, featur
             if s == centres_as_candidates:
                 # frame t's pixels as candidates: all but their variances are the
                 # centres' planes, already copied (nlmeans.PackedWindow). Read from the
-                # one copy, the pass over this frame streams 12 planes fewer (one dense
-                # 1280x720 component's kernel 7-12% faster, `docs/MEASUREMENTS.md`).
+                # one copy, the pass over this frame streams 12 planes fewer (the dense
+                # 1280x720 frame's compute 7% faster on a Zen 5, `docs/MEASUREMENTS.md`).
                 q_values, q_floor = p_values, p_floor
                 q_features, q_feature_variances = p_features, p_feature_variances
             else:
