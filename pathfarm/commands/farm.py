@@ -7,10 +7,9 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
 from pathfarm.commands.options import (
     AnimationOption,
+    FilterOption,
     FramesOption,
     HeightOption,
     OutOption,
@@ -19,17 +18,13 @@ from pathfarm.commands.options import (
     WidthOption,
     fail,
     job_spec_from_options,
+    progress_bar,
 )
 
 DEMO_SCENE = "builtin:cornell-glass"
 DEMO_FRAMES = "0:12"
 DEMO_SPP = 16
 DEMO_RESOLUTION = (240, 180)
-
-
-def _progress_bar() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
 
 
 def _print_outputs(root: Path, frames: range) -> None:
@@ -75,7 +70,7 @@ def _run_in_process(job) -> str:
     from services.pipeline.graph import StageGraph
 
     total = len(StageGraph.for_spec(job.spec))
-    with _progress_bar() as bar:
+    with progress_bar() as bar:
         task = bar.add_task(f"job {job.id}", total=total, last="")
 
         def on_event(event):
@@ -93,7 +88,7 @@ def _run_on_farm(job) -> str:
     from workers import scheduler
 
     scheduler.submit(job)
-    with _progress_bar() as bar:
+    with progress_bar() as bar:
         task = bar.add_task(f"job {job.id} (farm)", total=None, last="")
         for status in scheduler.watch(job):
             bar.update(task, total=status["total"], completed=status["done"], last=status["state"])
@@ -135,11 +130,16 @@ def _submit_over_http(scene: str, spec, api: str, token: str, wait: bool) -> Non
         typer.echo(f"job {job_id} {created['status']}: {base}{created['links']['self']}")
         if not wait:
             return
-        final = _follow(client, created["links"]["events"], job_id)
+        try:
+            final = _follow(client, created["links"]["events"], job_id)
+        except httpx.HTTPError as error:
+            raise fail(f"lost {base} while following job {job_id} ({error}); the job goes on: "
+                       f"{base}{created['links']['self']}") from None
         if final["state"] != "done":
             for error in final.get("errors", []):
                 typer.secho(f"{error['task']} failed after {error['attempts']} attempts: {error['error']}", err=True,
                             fg=typer.colors.RED)
+            typer.secho(f"job {job_id} {final['state']}", err=True, fg=typer.colors.RED)
             raise typer.Exit(1)
         typer.echo(f"report:        {base}{created['links']['report']}")
         frames = created["links"]["frames"]
@@ -182,7 +182,7 @@ def _follow(client, events_path: str, job_id: str) -> dict:
     import json
 
     final = None
-    with _progress_bar() as bar:
+    with progress_bar() as bar:
         task = bar.add_task(f"job {job_id}", total=None, last="")
         with client.stream("GET", events_path) as stream:
             if stream.status_code != 200:
@@ -212,12 +212,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         spp: int = SppOption,
         width: Optional[int] = WidthOption,
         height: Optional[int] = HeightOption,
-        filter_method: str = typer.Option("nlmeans", "--filter", help="nlmeans | none"),
+        filter_method: str = FilterOption,
         out: Path = OutOption,
     ):
         """Render, flow, filter and finalize a whole animation (DESIGN.md, "Stages")."""
-        if filter_method not in ("nlmeans", "none"):
-            raise fail(f"--filter must be nlmeans or none, got {filter_method!r}")
         spec = job_spec_from_options(scene, animation, frames, spp, width, height, filter_method)
         run_pipeline(scene, spec, out)
 
@@ -283,7 +281,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         spp: int = SppOption,
         width: Optional[int] = WidthOption,
         height: Optional[int] = HeightOption,
-        filter_method: str = typer.Option("nlmeans", "--filter", help="nlmeans | none"),
+        filter_method: str = FilterOption,
         priority: int = typer.Option(0, "--priority", min=0, max=9, help="9 runs first"),
         api: str = typer.Option("http://127.0.0.1:8000", "--api", envvar="PATHFARM_API", help="the farm's base URL"),
         token: Optional[str] = typer.Option(None, "--token", envvar="PATHFARM_TOKEN", help="a Bearer token"),

@@ -1,4 +1,5 @@
-"""Options shared by `render`, `run` and `submit`: SCENE and what to render of it."""
+"""What the commands share: SCENE and what to render of it (`render`, `run`, `submit`),
+the error exit, and the progress bar."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,6 +7,7 @@ from typing import Optional
 
 import typer
 from pydantic import ValidationError
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from services.pipeline.spec import DEFAULT_SPP, JobSpec, loads_user_json
 from services.scene.animation import AnimationSpec
@@ -18,6 +20,14 @@ SppOption = typer.Option(DEFAULT_SPP, "--spp", min=1, help="samples per pixel")
 WidthOption = typer.Option(None, "--width", min=1, help="film width in pixels (with --height)")
 HeightOption = typer.Option(None, "--height", min=1, help="film height in pixels (with --width)")
 OutOption = typer.Option(..., "--out", help="the job folder (created if missing)")
+FilterOption = typer.Option("nlmeans", "--filter", help="nlmeans | none")
+
+
+def progress_bar() -> Progress:
+    """The commands' one progress bar: what is running, done of total, the last step's
+    note (each task's `last` field), time taken and left."""
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
 
 
 def fail(message: str) -> "typer.Exit":

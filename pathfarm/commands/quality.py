@@ -59,15 +59,13 @@ def bench_tradeoff(
                               help="SCENE: builtin:NAME (default: moving glass and metal), an .xml or a .zip"),
     max_spp: int = typer.Option(256, "--max-spp", min=2, help="spp 1, 2, 4, ... up to this"),
     reference_factor: int = typer.Option(16, "--reference-factor", min=16, help="reference spp = this x max spp"),
-    frames: int = typer.Option(3, "--frames", min=2),
+    frames: int = typer.Option(3, "--frames", min=2, help="how many frames, from frame 0 (a count, not start:stop)"),
     width: int = typer.Option(320, "--width", min=1),
     height: int = typer.Option(240, "--height", min=1),
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """relMSE, temporal error and equal-error spp of the filter, spatial NL-means and OIDN, against time."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    from pathfarm.commands.options import fail, output_folder
+    from pathfarm.commands.options import fail, output_folder, progress_bar
     from services.quality.tradeoff import TradeoffConfig, run_tradeoff, spps_up_to
 
     try:

@@ -18,6 +18,7 @@ from pathfarm.commands.options import (
     fail,
     job_spec_from_options,
     output_folder,
+    progress_bar,
 )
 
 
@@ -31,8 +32,6 @@ def render(
     out: Path = OutOption,
 ) -> None:
     """Render the frames of SCENE to DIR/render/TTTT.exr (multi-layer OpenEXR)."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
     from services.pipeline.jobs import JobError, create_job
     from services.render.stage import render_frame
     from services.scene.bundle import SceneError
@@ -42,9 +41,7 @@ def render(
         job = create_job(spec, scene, root=out, owner="cli")
     except JobError as error:
         raise fail(f"{error.field}: {error}") from None
-    columns = (TextColumn("render"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[last]}"),
-               TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns) as bar:
+    with progress_bar() as bar:
         task = bar.add_task("render", total=len(job.spec.frame_range), last="")
         for t in job.spec.frame_range:
             try:

@@ -92,6 +92,23 @@ def test_submit_cli_follows_the_event_stream_to_the_result(api_server, two_worke
     assert len(frame_lines) == 3 and all("filtered.exr" in line for line in frame_lines)
 
 
+def test_submit_cli_says_so_when_the_job_it_follows_is_cancelled(api_server, two_workers, pathfarm_cli, tokens, alice):
+    follower = subprocess.Popen(
+        [*pathfarm_cli, "submit", "builtin:cornell-glass", "--frames", "0:8", "--spp", "32", "--width", "64", "--height",
+         "48", "--api", api_server.url, "--token", tokens["alice"], "--wait"], env=api_server.env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        created = follower.stdout.readline()  # "job ID queued: URL"
+        job_id = created.split()[1]
+        assert alice.post(f"/jobs/{job_id}/cancel").status_code == 200, created
+        stdout, stderr = follower.communicate(timeout=60)
+    finally:
+        follower.kill()
+    assert follower.returncode == 1, stdout + stderr
+    assert f"job {job_id} cancelled" in stderr
+    assert "report:" not in stdout
+
+
 def test_submit_cli_sends_an_xml_whose_include_lies_beside_it(api_server, two_workers, pathfarm_cli, tokens,
                                                              tmp_path):
     """`submit` zips the .xml with the files it names at their places: the include lands
