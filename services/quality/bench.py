@@ -7,6 +7,7 @@ the load average at the start is recorded.
 """
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import time
@@ -25,13 +26,17 @@ from services.pipeline.spec import FilterSpec, JobSpec
 from services.quality.metrics import rel_mse
 from services.quality.peers import oidn_denoise
 from services.quality.synthetic import MovingTexture, SyntheticScene, endpoint_error
-from services.quality.tables import BenchmarkOutput, write_benchmark
+from services.quality.tables import BenchmarkOutput, scene_folder, write_benchmark
 from services.store.exr import read_exr, write_exr
 from services.store.layout import JobLayout
 
 FLOW_TARGET_MS = 25.0
 FLOW_TARGET_EPE = 0.1
 FILTER_TARGET_S = 5.0
+# Issue 4's "under 5 s ... (Intel Open Image Denoise takes about 1 s for one 1280x720
+# image here)": the same target on a faster or slower host, as a multiple of OIDN's
+# time on the same frame in the same run. Both verdicts are printed.
+FILTER_TARGET_OIDN_RATIO = 5.0
 
 
 def timed(fn: Callable[[], object], repeats: int) -> tuple[dict, object]:
@@ -132,8 +137,7 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
                    "targets": {"ms_per_pair": FLOW_TARGET_MS, "epe_px": FLOW_TARGET_EPE}, "met": met, "rows": rows}
     columns = list(rows[0])
     if scene is not None:
-        scene_rows, result_json["scene"] = _flow_scene_rows(Path(out) / "bench-flow-scene", scene, scene_size,
-                                                            scene_spp, repeats)
+        scene_rows, result_json["scene"] = _flow_scene_rows(Path(out), scene, scene_size, scene_spp, repeats)
         rows += scene_rows
         columns += ["warp_error", "still_error"]
         notes += (f"\n{scene}: the flow stage on frames 0-1 (read, every flowed component, write). Its motion "
@@ -144,12 +148,12 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
                            columns=columns, notes=notes)
 
 
-def _flow_scene_rows(root: Path, scene: str, size: tuple[int, int], spp: int, repeats: int
+def _flow_scene_rows(out: Path, scene: str, size: tuple[int, int], spp: int, repeats: int
                      ) -> tuple[list[dict], dict]:
     from services.flow.inputs import RenderFrame
     from services.flow.warp import warp
 
-    layout, spec, _ = _rendered_job(root, scene, size[0], size[1], spp)
+    layout, spec, _ = _rendered_job(out, "bench-flow-scene", scene, size[0], size[1], spp)
     timing, _ = timed(lambda: flow_pair(layout, 0), repeats)
     name = f"{scene} ({size[0]}x{size[1]}, {spp} spp)"
     rows = [{"pair": f"{name}: flow stage, frames 0-1", "ms_per_pair": 1e3 * timing["best_s"],
@@ -185,14 +189,18 @@ def _synthetic_job(root: Path, scene: SyntheticScene, frames: int, spp: int) -> 
     return layout, _flow_pairs(layout, frames)
 
 
-def _rendered_job(root: Path, scene: str, width: int, height: int, spp: int) -> tuple[JobLayout, JobSpec, float]:
-    """Frames 0-2 of `scene` rendered and flowed by the stages; returns (layout, spec,
-    flow seconds per pair). Renders already on disk (an earlier run) are reused."""
+def _rendered_job(out: Path, job_id: str, scene: str, width: int, height: int, spp: int
+                  ) -> tuple[JobLayout, JobSpec, float]:
+    """Frames 0-2 of `scene` rendered and flowed by the stages, in a folder of `out`'s
+    `job_id` folder for this scene, size and spp; returns (layout, spec, flow seconds
+    per pair). Renders already on disk (an earlier run) are reused. The seeds are made
+    from the job's id (render.stage.frame_seed), the same in every such folder."""
     from services.pipeline.jobs import create_job
     from services.render.stage import render_frame
 
     spec = JobSpec(frames="0:3", spp=spp, resolution=(width, height))
-    job = create_job(spec, scene, root=root, job_id=root.name)
+    root = Path(out) / job_id / scene_folder(scene, f"{width}x{height}", f"{spp}-spp")
+    job = create_job(spec, scene, root=root, job_id=job_id)
     for t in job.spec.frame_range:
         if not job.layout.render(t).exists():
             render_frame(job.layout, job.spec, t)
@@ -216,8 +224,18 @@ def _scene_rows(scene: str, job: tuple[JobLayout, JobSpec, float], params: NLMea
     components = attributes["components"].split(",")
     breakdown = {"flow_per_pair_s": flow_s, "read_s": inputs.read_seconds, "prefilter_s": seconds["prefilter"],
                  **{f"{c}_s": seconds[c] for c in components}}
-    return rows, {"scene": scene, "components": components, "met": compute_timing["best_s"] < FILTER_TARGET_S,
+    return rows, {"scene": scene, "components": components, "compute_s": compute_timing["best_s"],
                   "breakdown": breakdown}
+
+
+def filter_verdict(compute_s: float, oidn_s: float) -> tuple[dict, str]:
+    """Whether a frame's filter compute meets the target, in seconds and as a multiple
+    of OIDN's time in the same run: (the JSON's `met`, the sentence for the notes)."""
+    ratio = compute_s / oidn_s if oidn_s > 0 else math.inf
+    met = {"seconds": compute_s < FILTER_TARGET_S, "oidn_ratio": ratio < FILTER_TARGET_OIDN_RATIO}
+    word = lambda ok: "met" if ok else "NOT met"
+    return met, (f"{compute_s:.2f} s < {FILTER_TARGET_S:g} s ({word(met['seconds'])}); {ratio:.1f}x OIDN's "
+                 f"{oidn_s:.2f} s < {FILTER_TARGET_OIDN_RATIO:g}x ({word(met['oidn_ratio'])})")
 
 
 def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: int = 16,
@@ -229,7 +247,7 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
     load = _load()
     # The scene is rendered first, so that a scene that cannot be is named at once.
     scene_job = None if rendered_scene is None else _rendered_job(
-        Path(out) / "bench-filter-scene", rendered_scene, width, height, spp)
+        Path(out), "bench-filter-scene", rendered_scene, width, height, spp)
     scene = SyntheticScene(height, width)
     layout, flow_s = _synthetic_job(Path(out) / "bench-filter-job", scene, 3, spp)
     reference = scene.clean(1)
@@ -266,22 +284,24 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
     components = attributes["components"].split(",")
     breakdown = {"read_s": inputs.read_seconds, "prefilter_s": seconds["prefilter"],
                  **{f"{c}_s": seconds[c] for c in components}}
-    met = compute_timing["best_s"] < FILTER_TARGET_S
+    met, verdict = filter_verdict(compute_timing["best_s"], oidn_timing["best_s"])
     notes = (f"{width}x{height}, {len(components)} components ({', '.join(components)}), frames 0-2 at {spp} spp, "
              f"frame 1 filtered; {os.cpu_count()} cores, load average at start {load}; best of {repeats} warm runs, "
              f"CPU seconds of that run beside it. Flow per pair (all flowed components, with EXR io): {flow_s:.2f} s.\n"
-             f"Target: filter compute < {FILTER_TARGET_S:g} s ({'met' if met else 'NOT met'}). Breakdown (s; reading "
+             f"Target: filter compute {verdict}. Breakdown (s; reading "
              f"from the files, then the last compute run, whose components are filtered {CONCURRENT_COMPONENTS} at a "
              f"time, so that their seconds overlap): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in breakdown.items()) + ".")
     result = {"width": width, "height": height, "spp": spp, "components": components, "load_average": load,
-              "params": asdict(params), "flow_seconds_per_pair": flow_s, "target_s": FILTER_TARGET_S, "met": met,
+              "params": asdict(params), "flow_seconds_per_pair": flow_s, "target_s": FILTER_TARGET_S,
+              "target_oidn_ratio": FILTER_TARGET_OIDN_RATIO, "met": met,
               "breakdown": breakdown, "rows": rows}
     if rendered_scene is not None:
         scene_rows, result["scene"] = _scene_rows(rendered_scene, scene_job, params, repeats)
         rows += scene_rows
         scene_result = result["scene"]
+        scene_result["met"], scene_verdict = filter_verdict(scene_result["compute_s"], oidn_timing["best_s"])
         notes += (f"\n{rendered_scene}: {len(scene_result['components'])} components "
-                  f"({', '.join(scene_result['components'])}); target {'met' if scene_result['met'] else 'NOT met'}; "
+                  f"({', '.join(scene_result['components'])}); target: {scene_verdict}; "
                   f"breakdown (s): " + ", ".join(f"{k[:-2]} {v:.2f}" for k, v in scene_result["breakdown"].items())
                   + ".")
     return write_benchmark(out, "filter", result, rows, "Filter: seconds per frame and relMSE", notes=notes)

@@ -1,11 +1,13 @@
 """Benchmark output: every `pathfarm bench ...` writes `bench-NAME.json` and
-`bench-NAME.md` (a markdown table) into its --out folder through this one helper."""
+`bench-NAME.md` (a markdown table) into its --out folder through this one helper,
+and names the job folders it renders into there (`scene_folder`)."""
 from __future__ import annotations
 
 import json
 import math
 import os
 import platform
+import re
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -25,6 +27,13 @@ class BenchmarkOutput:
 # numba's) and the renderer's.
 BENCHMARKED_LIBRARIES = ("numpy", "numba", "llvmlite", "opencv-contrib-python-headless", "mitsuba", "drjit",
                          "pyoidn", "OpenEXR")
+
+
+def scene_folder(scene: str, *details: str) -> str:
+    """A folder's name for the renders of `scene` with these details (size, spp,
+    frames): a run of another scene or spec into the same --out then renders into a
+    folder of its own, instead of stopping at a job of another spec."""
+    return "-".join([re.sub(r"[^A-Za-z0-9.]+", "-", scene).strip("-"), *details])
 
 
 def cpu_description(cpuinfo: str, llvm_cpu: str) -> dict:

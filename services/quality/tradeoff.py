@@ -20,7 +20,6 @@ from the relMSEs as measured.
 from __future__ import annotations
 
 import math
-import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,7 +32,7 @@ from services.pipeline.warmup import run_stages_on_tiny_job
 from services.quality.metrics import (EqualError, against_truth, component_rel_mse, equal_error_spp, noisy_curve_fit,
                                       reference_rel_mse, rel_mse, temporal_error)
 from services.quality.peers import oidn_denoise
-from services.quality.tables import BenchmarkOutput, markdown_table, write_benchmark
+from services.quality.tables import BenchmarkOutput, markdown_table, scene_folder, write_benchmark
 from services.store.exr import read_exr
 from services.store.layout import JobLayout
 
@@ -50,7 +49,7 @@ class TradeoffConfig:
     frames: int = 3
     # Not smaller: the sharp structure where the window holds no like patch (edges,
     # highlights) is a larger share of a smaller image; at 160x120 it pulled the
-    # equal-error ratio at 256 spp from 11.8x (320x240) to 6.4x (README).
+    # equal-error ratio at 256 spp from 12.8x (320x240) to 6.3x (README).
     width: int = 320
     height: int = 240
     pass_spp: int = 256
@@ -115,11 +114,9 @@ class SppResult:
 
 
 def jobs_folder(out: Path, config: TradeoffConfig) -> Path:
-    """Where a run keeps its job folders: one folder per scene, size and frame count,
-    so that a run with another of them in the same OUT renders its own instead of
-    stopping at a job of another spec."""
-    scene = re.sub(r"[^A-Za-z0-9.]+", "-", config.scene).strip("-")
-    return Path(out) / "tradeoff-jobs" / f"{scene}-{config.width}x{config.height}-{config.frames}-frames"
+    """Where a run keeps its job folders: one folder per scene, size and frame count."""
+    return Path(out) / "tradeoff-jobs" / scene_folder(config.scene, f"{config.width}x{config.height}",
+                                                      f"{config.frames}-frames")
 
 
 def _job(parent: Path, job_id: str, config: TradeoffConfig, spp: int):

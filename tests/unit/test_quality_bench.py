@@ -7,7 +7,7 @@ import json
 from typer.testing import CliRunner
 
 from pathfarm.cli import app
-from services.quality.bench import run_filter_benchmark, run_flow_benchmark
+from services.quality.bench import filter_verdict, run_filter_benchmark, run_flow_benchmark
 from services.quality.tables import cpu_description, write_benchmark
 
 
@@ -45,6 +45,13 @@ def test_filter_benchmark_compares_against_oidn(tmp_path):
     assert data["components"] == ["diffuse_direct", "diffuse_indirect", "reflection", "transmission",
                                   "emission", "residual"]
     assert set(data["breakdown"]) >= {"read_s", "prefilter_s", "residual_s"}
+
+
+def test_filter_verdict_judges_the_seconds_and_the_multiple_of_oidns_time():
+    assert filter_verdict(3.0, 0.5) == ({"seconds": True, "oidn_ratio": False},
+                                        "3.00 s < 5 s (met); 6.0x OIDN's 0.50 s < 5x (NOT met)")
+    assert filter_verdict(6.0, 1.5)[0] == {"seconds": False, "oidn_ratio": True}
+    assert filter_verdict(1.0, 0.0)[0]["oidn_ratio"] is False
 
 
 def test_bench_commands_are_registered(tmp_path):
@@ -106,6 +113,11 @@ def test_filter_benchmark_on_a_rendered_scene(tmp_path):
     assert len(scene_rows) == 2 and all(row["seconds"] > 0 and row["relmse"] is None for row in scene_rows)
     assert "transmission" in data["scene"]["components"] and data["scene"]["breakdown"]["flow_per_pair_s"] > 0
     assert "| — |" in result.markdown
+    assert set(data["met"]) == set(data["scene"]["met"]) == {"seconds", "oidn_ratio"}
+    # another spp of the scene into the same --out renders a job of its own
+    again = run_filter_benchmark(tmp_path, width=40, height=30, spp=1, repeats=1,
+                                 rendered_scene="builtin:cornell-glass")
+    assert "builtin:cornell-glass (40x30, 1 spp)" in again.markdown
     outcome = CliRunner().invoke(app, ["bench", "filter", "--width", "40", "--height", "30", "--scene",
                                        "builtin:nope", "--out", str(tmp_path / "bad")])
     assert outcome.exit_code == 2 and "unknown built-in scene 'builtin:nope'" in outcome.output
