@@ -55,14 +55,16 @@ def reference_rel_mse(half_a: np.ndarray, half_b: np.ndarray, samples_a: int, sa
     """The reference's own expected relMSE against the noise-free image, from two
     independent halves of its samples (their means, and how many samples each), and
     the standard error of that estimate: the spread of its per-pixel terms over the
-    root of their count, the pixels' noise being independent (a box filter)."""
+    root of their count, the pixels' noise being independent (a box filter) and a
+    pixel's channels not (one path carries all three): their terms are one pixel's."""
     if samples_a < 1 or samples_b < 1:
         raise ValueError(f"each half of the reference needs samples, got {samples_a} and {samples_b}")
     half_a, reference = _checked(half_a, reference)
     half_b, _ = _checked(half_b, reference)
     variance = (half_a - half_b) ** 2 * (samples_a * samples_b / (samples_a + samples_b) ** 2)
     terms = variance / (reference ** 2 + REL_MSE_EPSILON)
-    return float(np.mean(terms)), float(np.std(terms) / math.sqrt(terms.size))
+    pixel_terms = terms.reshape(-1, terms.shape[-1]).mean(axis=1) if terms.ndim == 3 else terms.ravel()
+    return float(np.mean(terms)), float(np.std(pixel_terms) / math.sqrt(pixel_terms.size))
 
 
 # A relMSE less the reference's own is resolved only this many standard errors of

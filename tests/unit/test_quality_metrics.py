@@ -67,14 +67,18 @@ def test_the_reference_own_error_from_its_halves_and_taken_off():
     assert against_truth(measured, own) == pytest.approx(against_the_truth, rel=0.02)
 
 
-def test_the_reference_error_s_standard_error_is_its_spread_over_renders():
+@pytest.mark.parametrize("channels", [3, 1], ids=["channels apart", "grey, one noise a pixel"])
+def test_the_reference_error_s_standard_error_is_its_spread_over_renders(channels):
     """Forty references of the same truth, each from two halves of 2 and 2 samples:
-    their estimates of their own relMSE spread as the standard error each reports."""
+    their estimates of their own relMSE spread as the standard error each reports,
+    whether a pixel's channels have noises of their own or, as a path tracer's on a
+    grey surface, one (counted as three independent terms, its error came out 0.65x)."""
     rng = np.random.default_rng(11)
-    truth = rng.uniform(0.5, 2.0, (40, 50, 3))
+    noise_shape = (40, 50, channels)
+    truth = rng.uniform(0.5, 2.0, noise_shape) * np.ones(3)
     estimates, standard_errors = [], []
     for _ in range(40):
-        half_a, half_b = (truth + 0.1 * rng.standard_normal(truth.shape) / np.sqrt(2) for _ in range(2))
+        half_a, half_b = (truth + 0.1 * rng.standard_normal(noise_shape) / np.sqrt(2) for _ in range(2))
         own, standard_error = reference_rel_mse(half_a, half_b, 2, 2, (half_a + half_b) / 2)
         estimates.append(own)
         standard_errors.append(standard_error)
