@@ -129,8 +129,12 @@ def _job(parent: Path, job_id: str, config: TradeoffConfig, spp: int):
 
 
 def _render_all(job, progress) -> float:
-    from services.render.stage import render_frame
+    """Seconds a frame to render the job's frames, the scene loaded and analysed before
+    the clock starts (where the reference's passes were on disk, the first spp's job
+    would load it; a scene file is loaded for each job, from its own bundle)."""
+    from services.render.stage import prepare_scene, render_frame, scene_argument
 
+    prepare_scene(scene_argument(job.layout, job.spec), job.spec)
     started = time.perf_counter()
     for t in job.spec.frame_range:
         render_frame(job.layout, job.spec, t)
