@@ -75,8 +75,7 @@ def bench_tradeoff(
         raise fail(str(error)) from None
     output_folder(out)
     steps = config.reference_passes + len(config.spps) * 2 * frames
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.fields[last]}")) as bar:
+    with progress_bar() as bar:
         task = bar.add_task("tradeoff", total=steps, last="")
         try:
             result = run_tradeoff(out, config, lambda message: bar.update(task, advance=1, last=message))
