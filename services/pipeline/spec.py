@@ -90,13 +90,19 @@ class JobSpec(BaseModel):
             return range(start, stop)
         return range(self.animation.frames if self.animation else 1)
 
+    @property
+    def frame_count(self) -> int:
+        """How many frames: a Python int however many (len of a range past 2^63 raises)."""
+        frames = self.frame_range
+        return frames.stop - frames.start
+
     def check_limits(self, limits) -> None:
         """Raise ValueError naming the field when a configured limit is exceeded."""
         if self.spp > limits.spp:
             raise ValueError(f"spp {self.spp} is over the limit of {limits.spp}")
         if self.resolution and max(self.resolution) > limits.resolution:
             raise ValueError(f"resolution {list(self.resolution)} is over the limit of {limits.resolution} pixels a side")
-        if len(self.frame_range) > limits.frames:
-            raise ValueError(f"{len(self.frame_range)} frames is over the limit of {limits.frames}")
+        if self.frame_count > limits.frames:
+            raise ValueError(f"{self.frame_count} frames is over the limit of {limits.frames}")
         if self.max_depth is not None and self.max_depth > limits.max_depth:
             raise ValueError(f"max_depth {self.max_depth} is over the limit of {limits.max_depth}")

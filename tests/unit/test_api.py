@@ -89,6 +89,15 @@ def test_json_job_needs_a_builtin_scene(client):
     assert response.status_code == 422 and response.json()["errors"][0]["field"] == "spec.spp"
 
 
+def test_more_frames_than_a_machine_word_counts_is_422_naming_the_frames(client):
+    auth = {"Authorization": "Bearer tok-a"}
+    for body in ({"scene": "builtin:cornell-glass", "frames": "0:9999999999999999999"},
+                 {"scene": "builtin:cornell-glass", "animation": {"frames": 10 ** 20, "tracks": []}}):
+        response = client.post("/api/v1/jobs", headers=auth, json=body)
+        assert response.status_code == 422, response.text
+        assert response.json()["errors"][0]["field"] == "spec.frames" and "over the limit" in response.json()["detail"]
+
+
 def test_json_nested_deeper_than_the_parser_goes_is_422_naming_the_field(client):
     auth = {"Authorization": "Bearer tok-a"}
     deep = "[" * 100_000
