@@ -153,8 +153,9 @@ class PinholeCamera:
             to_world = np.array(sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
         to_world = np.asarray(to_world, dtype=np.float64)
         # As the sensor shifts its samples: the offset is a fraction of the film, the
-        # sample one of the crop window.
-        offset = (np.array([float(params["principal_point_offset_x"][0]), float(params["principal_point_offset_y"][0])])
+        # sample one of the crop window. A thin lens has no offset to shift by.
+        offset = (np.array([float(params[f"principal_point_offset_{axis}"][0])
+                            if f"principal_point_offset_{axis}" in params else 0.0 for axis in "xy"])
                   * np.array(film.size(), np.float64) / np.array(film.crop_size(), np.float64))
         return cls(
             world_to_sample=camera_to_sample @ np.linalg.inv(to_world),

@@ -8,6 +8,8 @@ chain ends nearest to the moved end vertex; for a plane mirror also against the
 closed form (the mirrored point)."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import drjit as dr
 import numpy as np
 import pytest
@@ -238,6 +240,25 @@ def test_pinhole_camera_projects_hits_back_to_the_sample_that_saw_them(tmp_path,
     assert error.max() < 2e-3
     own = camera.ray(mi.Point2f(xs / width, ys / height))
     assert np.abs(own.d.numpy() - ray.d.numpy()).max() < 1e-4
+
+
+def test_a_thin_lens_projects_as_the_pinhole_at_its_centre(tmp_path):
+    """Mitsuba's thinlens has a field of view and no principal point offset."""
+    path = Path(_write_scene(tmp_path, FLOOR + BACK_WALL + _box((0.2, 0.1, 0.3))))
+    path.write_text(path.read_text().replace(
+        '<sensor type="perspective">',
+        '<sensor type="thinlens"><float name="aperture_radius" value="0.05"/>'
+        '<float name="focus_distance" value="3"/>'))
+    loaded = load_scene(path)
+    assert loaded.sensor.class_name() == "ThinLensCamera"
+    camera = PinholeCamera.from_sensor(loaded.sensor)
+    rng = np.random.default_rng(5)
+    xs, ys = rng.uniform(0, WIDTH, 300), rng.uniform(0, HEIGHT, 300)
+    _, si = _cast(loaded.scene, xs, ys)  # through the lens's centre
+    projected, _ = camera.project(si.p)
+    hit = si.is_valid().numpy()
+    assert hit.mean() > 0.9
+    assert np.linalg.norm(camera.to_pixels(projected).numpy().T - np.c_[xs, ys], axis=1)[hit].max() < 2e-3
 
 
 # ---------------------------------------------------------------------------- primary-hit motion
