@@ -114,7 +114,7 @@ def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:
     """Load, analyse and configure, cached per everything of the spec that the
     prepared scene depends on: two jobs of one scene with other animations or frame
     ranges must not share an analysis (it decides which motion is computed)."""
-    components = tuple((c.name, c.expression) for c in spec.components) if spec.components else None
+    components = tuple((c.name, c.expression) for c in spec.components) if spec.components is not None else None
     animation_key = spec.animation.model_dump_json() if spec.animation else None
     key = (scene, spec.resolution, spec.max_depth, components, animation_key, len(spec.frame_range) > 1)
     if key in _cache:
@@ -129,7 +129,7 @@ def prepare_scene(scene: str, spec: JobSpec) -> PreparedScene:
     integrator_settings = dict(loaded.integrator_settings)
     if spec.max_depth is not None:
         integrator_settings["max_depth"] = spec.max_depth
-    automaton = compile_components(list(components) if components else None)
+    automaton = compile_components(None if components is None else list(components))
     lobes = LobeTable.build(loaded.scene, settings.glossy_threshold)
     moving = animation is not None and bool(animation.tracks) and len(spec.frame_range) > 1
     analysis = analyze_scene(loaded, automaton, None, moving=moving,

@@ -172,6 +172,14 @@ def test_diffuse_scene_writes_no_specular_layers(tmp_path):
     assert attributes["components"] == "diffuse_direct,diffuse_indirect,emission"
 
 
+def test_no_named_components_render_everything_as_the_residual(tmp_path):
+    """`components: []` is a decomposition of its own, not `null`'s default one."""
+    job = make_job(tmp_path, "builtin:diffuse-box", spp=2, frames="0:1", components=[])
+    layers, attributes = read_exr(render_frame(job.layout, job.spec, 0))
+    assert attributes["components"] == "residual"
+    np.testing.assert_allclose(layers["residual"], layers["color"], rtol=1e-5, atol=1e-6)
+
+
 def test_one_sample_per_pixel_still_has_a_finite_variance(tmp_path):
     job = make_job(tmp_path, "builtin:studio", spp=1, frames="0:1")
     layers, _ = read_exr(render_frame(job.layout, job.spec, 0))
