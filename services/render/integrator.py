@@ -9,7 +9,12 @@ table; a contribution that reaches a light, by hitting an emitter or by next-eve
 estimation, belongs to the component `emit[state]`. Next-event estimation splits the
 BSDF value by lobe when a BSDF has several non-delta lobes (a rough coating over a
 diffuse base feeds both `ER...` and `ED...`), so each lobe's share follows its own
-symbol.
+symbol. BSDF sampling is split less exactly: the state moves by the sampled lobe's
+symbol, but the throughput takes Mitsuba's weight for the whole BSDF (f/p, all lobes),
+so where a BSDF picks its lobes in other proportions than their values at the sampled
+direction (a rough coating, a blend) some of the light found by BSDF sampling goes to
+the other lobe's component. The sum over components stays unbiased; smooth coatings
+(`plastic`, the built-ins') and single-lobe BSDFs are split exactly.
 
 The AOVs are, per component, the sample mean and the sample second moment (the
 per-pixel variance of the mean follows from both, given a box reconstruction
@@ -32,7 +37,7 @@ import numpy as np
 
 from services.mitsuba_env import mitsuba
 from services.render.lobes import NULL, SYMBOL_IDS, LobeTable
-from services.render.lpe import ComponentAutomaton, compile_components
+from services.render.lpe import ComponentAutomaton
 from services.store.exr import channel_letters
 
 mi = mitsuba()
@@ -56,12 +61,6 @@ class RenderPlan:
     lobes: LobeTable
     components: tuple[str, ...]
     diffuse_components: tuple[str, ...]
-
-    @classmethod
-    def for_scene(cls, scene, automaton: ComponentAutomaton | None = None, threshold: float = 0.1) -> "RenderPlan":
-        automaton = automaton or compile_components()
-        diffuse = tuple(name for name in automaton.names[:-1] if automaton.first_symbols(name) == {"D"})
-        return cls(automaton, LobeTable.build(scene, threshold), automaton.names, diffuse)
 
     def aov_layers(self) -> list[tuple[str, int]]:
         """(layer, channels) in AOV order: component means, their second moments,
@@ -123,13 +122,11 @@ class FSMIntegrator(mi.SamplingIntegrator):
             mi.UInt32(lobes.by_component),
         )
 
-    def _plan_for(self, scene) -> RenderPlan:
-        if self.plan is None:  # loaded as a plain plugin: default components
-            self.configure(RenderPlan.for_scene(scene))
-        return self.plan
-
     def _loop_constants(self, scene) -> tuple[int, int, int, bool, bool]:
-        plan = self._plan_for(scene)
+        plan = self.plan
+        if plan is None:  # Mitsuba sizes the film from aov_names(), before sample() could make one
+            raise RuntimeError(f"{PLUGIN_NAME} renders the components of a RenderPlan: configure() it first "
+                               "(render.stage.prepare_scene does)")
         return (plan.automaton.start, len(plan.components), plan.lobes.lobes,
                 plan.lobes.several_smooth_lobes, bool(plan.diffuse_components))
 

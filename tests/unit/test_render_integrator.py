@@ -10,7 +10,8 @@ import pytest
 
 from services.mitsuba_env import mitsuba
 from services.render.integrator import PLUGIN_NAME, PRIMARY_ALBEDO, PRIMARY_PASS_PLUGIN_NAME, RenderPlan
-from services.render.lpe import RENDERER_AOV_NAMES, compile_components
+from services.render.lobes import LobeTable
+from services.render.lpe import RENDERER_AOV_NAMES, ComponentAutomaton, compile_components
 from services.render.stage import split_aovs
 
 mi = mitsuba()
@@ -39,9 +40,17 @@ def cornell(small_box: dict, large_box: dict, size: int = SIZE, back_wall: dict 
     return mi.load_dict(scene)
 
 
+def plan_for(scene, automaton: ComponentAutomaton | None = None) -> RenderPlan:
+    """A plan without the stage's analysis: every component of the automaton, those
+    whose paths start with a diffuse vertex filtered as diffuse."""
+    automaton = automaton or compile_components()
+    diffuse = tuple(name for name in automaton.names[:-1] if automaton.first_symbols(name) == {"D"})
+    return RenderPlan(automaton, LobeTable.build(scene, 0.1), automaton.names, diffuse)
+
+
 def fsm_integrator(scene, components=None, max_depth=6):
     integrator = mi.load_dict({"type": PLUGIN_NAME, "max_depth": max_depth})
-    integrator.configure(RenderPlan.for_scene(scene, compile_components(components)))
+    integrator.configure(plan_for(scene, compile_components(components)))
     return integrator
 
 
@@ -114,7 +123,7 @@ def test_hidden_emitters_as_in_path():
     scene_dict["back"]["bsdf"] = {"type": "dielectric"}
     scene = mi.load_dict(scene_dict)
     fsm = mi.load_dict({"type": PLUGIN_NAME, "max_depth": 6, "hide_emitters": True})
-    fsm.configure(RenderPlan.for_scene(scene))
+    fsm.configure(plan_for(scene))
     path = mi.load_dict({"type": "path", "max_depth": 6, "hide_emitters": True})
     assert_statistically_equal("hide_emitters", scene, fsm, path)
     aovs = split_aovs(render(scene, fsm, 4, seed=1), fsm.plan)
@@ -136,7 +145,7 @@ def test_hidden_environment_stays_hidden_through_null_surfaces(surface):
         "floor": {"type": "rectangle", "to_world": T().translate([0, 0, -1]).scale(0.5), "bsdf": {"type": "diffuse"}},
         "env": {"type": "constant", "radiance": {"type": "rgb", "value": [1, 1, 1]}}})
     fsm = mi.load_dict({"type": PLUGIN_NAME, "max_depth": 6, "hide_emitters": True})
-    fsm.configure(RenderPlan.for_scene(scene))
+    fsm.configure(plan_for(scene))
     path = mi.load_dict({"type": "path", "max_depth": 6, "hide_emitters": True})
     ours, theirs = render(scene, fsm, 16, seed=1)[..., :3], render(scene, path, 16, seed=1)
     assert abs(ours.mean() - theirs.mean()) < 0.02 * max(theirs.mean(), 1e-3) + 1e-4
@@ -243,7 +252,7 @@ def test_the_primary_pass_sees_what_the_paths_first_vertex_sees(name, hide_emitt
     scene_dict["small-box"]["bsdf"], scene_dict["large-box"]["bsdf"] = SCENES[name]
     scene = mi.load_dict(scene_dict)
     fsm = mi.load_dict({"type": PLUGIN_NAME, "max_depth": 6, "hide_emitters": hide_emitters})
-    fsm.configure(RenderPlan.for_scene(scene))
+    fsm.configure(plan_for(scene))
     pass_integrator = mi.load_dict({"type": PRIMARY_PASS_PLUGIN_NAME, "hide_emitters": hide_emitters})
     pass_integrator.configure(fsm.plan.lobes)
     aovs = split_aovs(render(scene, fsm, 64, seed=2), fsm.plan)
