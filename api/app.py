@@ -10,7 +10,6 @@ import logging
 import threading
 from contextlib import asynccontextmanager
 
-import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -22,6 +21,7 @@ from api.routes.jobs import API_PREFIX, SpecInvalid
 from api.uploads import UploadError
 from services.pipeline.jobs import JobError, store_root
 from workers import scheduler
+from workers.celery_app import BROKER_ERRORS
 
 log = logging.getLogger("pathfarm.api")
 RECONCILE_EVERY_S = 15.0
@@ -61,17 +61,23 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException):
         return _error(exc.status_code, [("", str(exc.detail))], headers=getattr(exc, "headers", None))
 
-    @app.exception_handler(redis.RedisError)
-    async def redis_down(request: Request, exc: redis.RedisError):
+    async def redis_down(request: Request, exc: Exception):
         return _error(503, [("redis", f"the farm's Redis is unavailable: {exc}")], headers={"Retry-After": "5"})
+
+    for error_class in BROKER_ERRORS:
+        app.add_exception_handler(error_class, redis_down)
 
 
 def _reconcile_forever(stop: threading.Event) -> None:
+    """Every RECONCILE_EVERY_S until `stop`; a round that fails is logged and the next
+    one tried: the thread is the farm's only recovery of jobs Redis lost."""
     while not stop.wait(RECONCILE_EVERY_S):
         try:
             scheduler.reconcile_all()
-        except redis.RedisError as error:
+        except BROKER_ERRORS as error:
             log.warning("cannot rebuild jobs now: %s", error)
+        except Exception:
+            log.exception("rebuilding jobs failed; trying again in %.0f s", RECONCILE_EVERY_S)
 
 
 def _include_dashboard(app: FastAPI) -> None:

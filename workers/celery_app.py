@@ -19,7 +19,9 @@ Long CPU tasks on Redis, done the careful way:
 """
 from __future__ import annotations
 
+import redis
 from celery import Celery
+from kombu.exceptions import OperationalError
 
 from services.settings import get_settings
 
@@ -32,6 +34,10 @@ TASK_NAMES = {"render": "pathfarm.render", "flow": "pathfarm.flow", "filter": "p
 MAX_PRIORITY = 9
 SEP = ":"  # kombu names a queue's priority lists `post`, `post:1`, ... `post:9`
 UNACKED_KEY = "unacked"  # kombu's hash of delivered, unacknowledged messages (workers/broker.py reads it)
+# What Redis going away raises: redis-py's errors from the ledger's own calls, kombu's
+# OperationalError (no subclass of them) from anything that goes through Celery's
+# connection (publishing, revoking, inspecting workers).
+BROKER_ERRORS = (redis.RedisError, OperationalError)
 
 
 def redis_url() -> str:

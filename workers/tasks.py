@@ -13,10 +13,8 @@ import socket
 import threading
 from pathlib import Path
 
-import redis
 from celery.exceptions import Reject
 from celery.signals import worker_ready
-from kombu.exceptions import OperationalError
 
 from services.pipeline.graph import StageGraph, TaskKey, is_done
 from services.pipeline.runner import describe, execute
@@ -25,7 +23,7 @@ from services.pipeline.state import save_record
 from services.settings import get_settings
 from services.store.layout import JobLayout
 from workers import scheduler
-from workers.celery_app import TASK_NAMES, app
+from workers.celery_app import BROKER_ERRORS, TASK_NAMES, app
 
 log = logging.getLogger("pathfarm.tasks")
 TASK_OPTIONS = dict(bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None, ignore_result=True)
@@ -37,7 +35,7 @@ def run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str:
     of being acknowledged as failed: the stage is then simply delivered again."""
     try:
         return _run_stage_task(task, job_id, root, key, gen)
-    except (redis.RedisError, OperationalError) as error:
+    except BROKER_ERRORS as error:
         log.warning("%s of job %s: Redis unavailable (%s); requeueing", key, job_id, error)
         raise Reject(str(error), requeue=True) from None
 

@@ -25,7 +25,7 @@ from api.routes.jobs import job_status, links
 from services.pipeline.jobs import Job, find_job, iter_jobs
 from services.pipeline.state import ACTIVE_JOB_STATES, RETRYABLE_JOB_STATES
 from services.scene.builtin import builtin_names
-from workers.celery_app import redis_url
+from workers.celery_app import BROKER_ERRORS, redis_url
 from workers.ledger import unreachable
 
 PACKAGE = Path(__file__).resolve().parent
@@ -169,7 +169,7 @@ def jobs_fragment(request: Request, owner: str = Depends(current_owner)):
 def workers_fragment(request: Request, owner: str = Depends(current_owner)):
     try:
         seen, problem = watch.seen(owner), None
-    except (redis.RedisError, OSError) as error:  # the broker is down: say so in place of the list
+    except (*BROKER_ERRORS, OSError) as error:  # the broker is down: say so in place of the list
         seen, problem = [], str(error)
     return _page(request, "_workers.html", {"workers": seen, "problem": problem})
 

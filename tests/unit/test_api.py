@@ -138,3 +138,41 @@ def test_uploads_are_cut_off_at_the_limit(client, settings_env):
     # nothing of the refused uploads stays behind
     uploads = settings_env / ".uploads"
     assert not uploads.exists() or not any(uploads.iterdir())
+
+
+def test_the_broker_going_away_under_celery_is_503_and_the_job_is_not_kept(client, settings_env, monkeypatch):
+    """kombu's OperationalError, which is no redis.RedisError, answers as Redis's own do."""
+    from kombu.exceptions import OperationalError
+
+    from workers import scheduler
+
+    def publish_fails(job):
+        raise OperationalError("Error 111 connecting to 127.0.0.1:6379. Connection refused.")
+
+    monkeypatch.setattr(scheduler, "submit", publish_fails)
+    response = client.post("/api/v1/jobs", headers={"Authorization": "Bearer tok-a"},
+                           json={"scene": "builtin:cornell-glass", "frames": "0:1", "spp": 1, "resolution": [8, 6]})
+    assert response.status_code == 503 and response.headers["Retry-After"] == "5"
+    assert response.json()["errors"][0]["field"] == "redis" and "Connection refused" in response.json()["detail"]
+    assert list(settings_env.iterdir()) == []  # the store root, which the app made, holds no job
+
+
+def test_the_reconcile_thread_outlives_a_failed_round(monkeypatch):
+    import threading
+
+    import api.app as app_module
+    from kombu.exceptions import OperationalError
+
+    rounds = []
+
+    def reconcile_all():
+        rounds.append(len(rounds))
+        if len(rounds) == 3:
+            stop.set()
+        raise (OperationalError("broker gone") if len(rounds) == 1 else RuntimeError("a bug"))
+
+    monkeypatch.setattr(app_module, "RECONCILE_EVERY_S", 0.01)
+    monkeypatch.setattr(app_module.scheduler, "reconcile_all", reconcile_all)
+    stop = threading.Event()
+    app_module._reconcile_forever(stop)
+    assert rounds == [0, 1, 2]
