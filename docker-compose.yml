@@ -23,6 +23,8 @@ x-farm: &farm
     # How long a task of a vanished worker waits before another worker gets it; longer
     # than the longest stage (a big render), shorter than anyone's patience.
     PATHFARM_VISIBILITY_TIMEOUT_S: ${PATHFARM_VISIBILITY_TIMEOUT_S:-1800}
+    # How long a stopping worker lets its running stage finish (stop_grace_period is longer).
+    PATHFARM_WORKER_STOP_WAIT_S: ${PATHFARM_WORKER_STOP_WAIT_S:-10}
   volumes:
     - store:/var/lib/pathfarm/store
   depends_on:
@@ -58,9 +60,13 @@ services:
   worker:
     <<: [*image, *farm]
     command: ["pathfarm", "worker"]
-    # A render in flight is redelivered to another worker if this one dies (acks late),
-    # so stopping need not wait for it.
-    stop_grace_period: 10s
+    # SIGQUIT is Celery's cold shutdown: the running stage may finish within
+    # PATHFARM_WORKER_STOP_WAIT_S (10 s), else it is stopped and its message goes back
+    # to the queue for another worker at once. SIGTERM's warm shutdown would wait for
+    # the stage, and the SIGKILL at the end of the grace period would leave its message
+    # unacknowledged for the whole visibility timeout (30 minutes).
+    stop_signal: SIGQUIT
+    stop_grace_period: 30s
 
   flower:
     <<: [*image, *farm]

@@ -56,6 +56,9 @@ class Settings(BaseSettings):
     retry_backoff_s: float = Field(2.0, ge=0, description="first retry delay; doubles with each further attempt")
     visibility_timeout_s: int = Field(
         7200, gt=0, description="broker redelivers a task whose worker vanished after this long; must exceed the longest task")
+    worker_stop_wait_s: float = Field(
+        10.0, ge=0, description="a worker told to stop now (SIGQUIT, which docker compose sends) lets its running "
+        "stage finish for up to this long, then stops it and gives its message back to the queue for another worker")
 
     @field_validator("tokens")
     @classmethod

@@ -2,14 +2,19 @@
 
 Long CPU tasks on Redis, done the careful way:
 - `task_acks_late` + `worker_prefetch_multiplier=1`: a message is acknowledged only
-  after its stage finished, and a worker holds one message beyond what it runs, so a
-  dead worker loses nothing and a priority-9 job does not wait behind a prefetched
+  after its stage finished, and a worker holds no message beyond the one it runs, so
+  a dead worker loses nothing and a priority-9 job does not wait behind a prefetched
   backlog;
 - `task_reject_on_worker_lost`: a worker process killed mid-stage puts the message
   back; Celery alone would then redeliver a poisoned frame forever, so the ledger
   counts starts and fails a stage after `task_attempts` (workers/ledger.py);
 - the broker's visibility timeout (after which an unacknowledged message of a worker
   that vanished is delivered again) is longer than the longest stage, from settings;
+- a worker stopped by SIGQUIT (a cold shutdown, as docker compose stops one) gives its
+  running stage `worker_stop_wait_s` to finish, then stops it and puts its message
+  back at the head of its queue for another worker at once, where a warm shutdown
+  (SIGTERM) cut short by a SIGKILL left it unacknowledged for the whole visibility
+  timeout;
 - renders go to the `render` queue, flow/filter/finalize to `post`, so post-processing
   is never starved behind a long render backlog: queues are read in the order given
   (`queue_order_strategy=priority`), post before render, so a worker that just
@@ -92,6 +97,7 @@ def make_app() -> Celery:
         # A lost broker connection must not kill running renders: their outputs are
         # still good, and the ledger makes a redelivery harmless.
         worker_cancel_long_running_tasks_on_connection_loss=False,
+        worker_soft_shutdown_timeout=settings.worker_stop_wait_s,
         worker_hijack_root_logger=False,
         worker_send_task_events=False,
         worker_enable_remote_control=True,  # cancel revokes running stages
