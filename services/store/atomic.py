@@ -9,9 +9,12 @@ from pathlib import Path
 from typing import Iterable, Iterator
 
 
-# What atomic_path names its temporaries: "." + the final name + "." + mkstemp's eight
-# random characters + the final suffix (".0003.exr.k2v9_x1a.exr").
-_TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}(\.[^.]+)?$")
+# What atomic_path names its temporaries: "." + the final name + ".pathfarm-" +
+# mkstemp's eight random characters + the final suffix
+# (".0003.exr.pathfarm-k2v9_x1a.exr"). The tag keeps a user's own dotfiles in a job
+# folder (".env.defaults" has the shape of the rest) from being taken for one.
+_TEMPORARY_TAG = ".pathfarm-"
+_TEMPORARY = re.compile(r"^\..+" + re.escape(_TEMPORARY_TAG) + r"[a-z0-9_]{8}(\.[^.]+)?$")
 
 
 @contextmanager
@@ -23,7 +26,7 @@ def atomic_path(final: Path) -> Iterator[Path]:
     arrived) must fail with FileNotFoundError, not bring the job's folder back."""
     final = Path(final)
     final.parent.mkdir(exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=final.suffix, dir=final.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}{_TEMPORARY_TAG}", suffix=final.suffix, dir=final.parent)
     os.close(fd)
     os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide outputs from other users of the store
     try:

@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import tempfile
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -16,6 +14,7 @@ from services.pipeline.finalize import LABEL_HEIGHT, finalize
 from services.pipeline.graph import StageGraph, TaskKey, outputs
 from services.pipeline.spec import JobSpec
 from services.pipeline.state import TaskRecord, save_record
+from services.store.atomic import atomic_path
 from services.store.exr import write_exr
 from services.store.layout import JobLayout
 
@@ -120,9 +119,11 @@ def test_finalize_removes_what_killed_writers_left(finished_stages):
     """A stage SIGKILLed mid-write (a cancel, a lost worker) leaves atomic_path's
     temporary, the size of the output; once every stage is done none is anyone's."""
     layout, spec = finished_stages
-    left = [Path(tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)[1])
-            for path in (layout.render(3), layout.filtered(4), layout.task_record("flow-0002"))]
-    users = [layout.render(0).parent / ".keep", layout.preview(0).parent / "notes.0003.exr"]
+    # entered and never left, as a writer killed inside atomic_path leaves its temporary
+    left = [atomic_path(path).__enter__() for path in (layout.render(3), layout.filtered(4),
+                                                       layout.task_record("flow-0002"))]
+    users = [layout.render(0).parent / ".keep", layout.preview(0).parent / "notes.0003.exr",
+             layout.root / ".env.defaults", layout.render(0).parent / ".0003.exr.k2v9_x1a.exr"]
     for path in users:
         path.write_text("the user's")
     finalize(layout, spec)
