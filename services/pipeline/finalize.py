@@ -23,7 +23,7 @@ from services.pipeline.graph import StageGraph
 from services.pipeline.spec import JobSpec
 from services.pipeline.state import errors, rebuild_records, stage_timings
 from services.store.atomic import atomic_path, remove_leftover_temporaries, write_bytes_atomic
-from services.store.exr import read_exr
+from services.store.exr import read_exr, read_exr_attributes
 from services.store.layout import JobLayout
 
 log = logging.getLogger(__name__)
@@ -105,10 +105,7 @@ def modelled_components(layout: JobLayout, frames: range) -> dict:
             decoded[name] = json.loads(value)
         except ValueError:
             decoded[name] = value
-    nonfinite = {}
-    for t in frames:
-        _, frame_attributes = read_exr(layout.render(t))
-        nonfinite[t] = int(frame_attributes.get("nonfinite", "0"))
+    nonfinite = {t: int(read_exr_attributes(layout.render(t)).get("nonfinite", "0")) for t in frames}
     return {"attributes": decoded, "layers": sorted(layers), "nonfinite_per_frame": nonfinite}
 
 

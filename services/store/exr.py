@@ -111,6 +111,17 @@ def write_exr(path: Path, layers: dict[str, np.ndarray], attributes: dict[str, s
     return nonfinite
 
 
+def _pathfarm_attributes(header: dict) -> dict[str, str]:
+    return {k[len("pathfarm."):]: str(v) for k, v in header.items() if k.startswith("pathfarm.")}
+
+
+def read_exr_attributes(path: Path) -> dict[str, str]:
+    """The pathfarm.* attributes of an EXR without their prefix, its pixels unread (a
+    1280x720 render's are 250 MB and 0.65 s to decode)."""
+    with OpenEXR.File(str(path), header_only=True) as exr:
+        return _pathfarm_attributes(dict(exr.header()))
+
+
 def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """Return (layers, pathfarm.* attributes without their prefix)."""
     _use_threads()
@@ -132,5 +143,4 @@ def read_exr(path: Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     for layer, by_letter in planes.items():
         letters = channel_letters(layer, len(by_letter))
         layers[layer] = np.stack([by_letter[c] for c in letters], axis=-1)
-    attributes = {k[len("pathfarm."):]: str(v) for k, v in header.items() if k.startswith("pathfarm.")}
-    return layers, attributes
+    return layers, _pathfarm_attributes(header)

@@ -10,7 +10,7 @@ import pytest
 import OpenEXR
 
 from services.settings import get_settings
-from services.store.exr import channel_letters, read_exr, write_exr
+from services.store.exr import channel_letters, read_exr, read_exr_attributes, write_exr
 
 
 def test_round_trip_with_design_channel_names(tmp_path):
@@ -43,6 +43,7 @@ def test_non_finite_values_are_replaced_and_counted(tmp_path):
     # an overflowed sample stays the brightest thing there, clamped, not black
     assert back["color"][1, 1, 2] == np.finfo(np.float32).max
     assert attributes["nonfinite"] == "2"
+    assert read_exr_attributes(path) == attributes  # the header alone
     # a variance that is not known is the largest, not 0 (which says "exact")
     variance = np.zeros((2, 2, 3), np.float32)
     variance[0, 1, 1], variance[1, 0, 0] = np.nan, np.inf
