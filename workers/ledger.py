@@ -30,7 +30,6 @@ from services.pipeline.graph import TaskKey
 from services.pipeline.state import TaskRecord, now
 
 PREFIX = "pathfarm"
-JOBS = f"{PREFIX}:jobs"
 METRIC_TASKS = f"{PREFIX}:metrics:tasks"
 METRIC_DURATIONS = f"{PREFIX}:metrics:durations"
 DURATION_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 1800.0)
@@ -49,7 +48,7 @@ def remaining_key(job_id: str) -> str:
 
 
 _INIT = """
--- KEYS: job, tasks, remaining, jobs set. ARGV: job id, gen, root, priority, owner,
+-- KEYS: job, tasks, remaining. ARGV: job id, gen, root, priority, owner,
 -- then (task, record json, remaining inputs or -1 when done) triples
 redis.call('DEL', KEYS[2], KEYS[3])
 redis.call('HSET', KEYS[1], 'gen', ARGV[2], 'root', ARGV[3], 'priority', ARGV[4], 'owner', ARGV[5], 'cancelled', '0')
@@ -57,7 +56,6 @@ for i = 6, #ARGV, 3 do
   redis.call('HSET', KEYS[2], ARGV[i], ARGV[i + 1])
   if tonumber(ARGV[i + 2]) >= 0 then redis.call('HSET', KEYS[3], ARGV[i], ARGV[i + 2]) end
 end
-redis.call('SADD', KEYS[4], ARGV[1])
 return redis.call('HINCRBY', KEYS[1], 'version', 1)
 """
 
@@ -272,7 +270,7 @@ class Ledger:
         argv: list = [job_id, gen, root, priority, owner]
         for key, record in records.items():
             argv += [str(key), record.model_dump_json(), remaining.get(key, -1)]
-        self._scripts["init"](keys=[job_key(job_id), tasks_key(job_id), remaining_key(job_id), JOBS], args=argv)
+        self._scripts["init"](keys=[job_key(job_id), tasks_key(job_id), remaining_key(job_id)], args=argv)
 
     def begin(self, job_id: str, gen: str, key: TaskKey, worker: str, pid: int, task_id: str, max_attempts: int,
               dependents: tuple[TaskKey, ...]) -> Verdict:
@@ -326,13 +324,7 @@ class Ledger:
         return int(value) if value is not None else None
 
     def forget(self, job_id: str) -> None:
-        with self.redis.pipeline(transaction=True) as pipe:
-            pipe.delete(job_key(job_id), tasks_key(job_id), remaining_key(job_id))
-            pipe.srem(JOBS, job_id)
-            pipe.execute()
-
-    def job_ids(self) -> set[str]:
-        return set(self.redis.smembers(JOBS))
+        self.redis.delete(job_key(job_id), tasks_key(job_id), remaining_key(job_id))
 
     def count(self, stage: str, outcome: str) -> None:
         self.redis.hincrby(METRIC_TASKS, f"{stage}:{outcome}", 1)

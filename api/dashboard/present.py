@@ -6,6 +6,8 @@ import math
 from dataclasses import dataclass
 from datetime import datetime, timezone
 
+from services.pipeline.graph import TaskKey
+
 GRID_STAGES = ("render", "flow", "filter")
 # What a person reads in a cell; the API's state plus `queued` (dispatched, no worker yet).
 CELL_GLYPHS = {"pending": "·", "queued": "○", "running": "◐", "done": "✓", "failed": "✕"}
@@ -67,7 +69,7 @@ def cell_state(stage: dict | None) -> str:
 
 def log_name(stage: str, t: int | None) -> str:
     """The API's log name: render-0003, finalize."""
-    return stage if t is None else f"{stage}-{t:04d}"
+    return TaskKey(stage, t).filename
 
 
 @dataclass(frozen=True)

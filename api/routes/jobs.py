@@ -27,7 +27,6 @@ from services.settings import get_settings
 from workers import scheduler
 
 API_PREFIX = "/api/v1"
-JOB_ID_PATH = r"^[0-9a-f]{12}$"
 LOG_NAME_PATH = r"^((render|flow|filter)-\d{4,}|finalize)$"  # TTTT pads to four digits, never cuts
 SSE_POLL_S = 0.25
 SSE_KEEPALIVE_S = 15.0
@@ -250,8 +249,7 @@ def log(name: str, job: Job = Depends(owned_job)) -> PlainTextResponse:
     """A stage's log (every attempt, with tracebacks): name is render-0003, flow-0003, filter-0003 or finalize."""
     if not re.fullmatch(LOG_NAME_PATH, name):
         raise HTTPException(404, f"no log {name!r}: names are render-TTTT, flow-TTTT, filter-TTTT or finalize")
-    stage, _, frame = name.partition("-")
-    path = job.layout.log(stage, int(frame) if frame else None)
+    path = job.layout.log(name)
     if not path.is_file():
         raise HTTPException(404, f"no log {name} (the stage has not run)")
     return PlainTextResponse(path.read_text(errors="replace"))

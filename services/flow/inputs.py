@@ -68,11 +68,6 @@ class RenderFrame:
         return self.layers["color"].shape[:2]
 
     @property
-    def index(self) -> int | None:
-        frame = self.attributes.get("frame")
-        return int(frame) if frame not in (None, "") else None
-
-    @property
     def spp(self) -> int:
         """The render's samples per pixel; 1 where a file does not say."""
         return int(self.attributes.get("spp") or 1)

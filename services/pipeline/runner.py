@@ -87,7 +87,7 @@ def execute(layout: JobLayout, spec: JobSpec, key: TaskKey, attempt: int) -> flo
     propagates after its traceback is in the log."""
     started = time.perf_counter()
     header = f"=== {key} attempt {attempt} on {worker_name()} at {time.strftime('%Y-%m-%d %H:%M:%S')}"
-    with captured_log(layout.log(key.stage, key.t), header):
+    with captured_log(layout.log(key.filename), header):
         run_stage(layout, spec, key)
         seconds = round(time.perf_counter() - started, 6)
         logging.getLogger("pathfarm.pipeline").info("%s done in %.3f s", key, seconds)

@@ -68,15 +68,15 @@ def classify_bsdf(bsdf, threshold: float) -> tuple[str, ...]:
     return lobe_symbols(bsdf, glossy_counts_as_diffuse(bsdf, threshold))
 
 
-def scene_bsdfs(scene) -> list:
-    """Every distinct BSDF attached to a shape of the scene."""
-    seen, bsdfs = set(), []
+def scene_bsdfs(scene) -> list[tuple[object, list[str]]]:
+    """Every distinct BSDF attached to a shape of the scene, with the ids of the
+    shapes that use it, in the order the scene first uses them."""
+    by_registry: dict[int, tuple[object, list[str]]] = {}
     for shape in scene.shapes():
         bsdf = shape.bsdf()
-        if bsdf is not None and registry_id(bsdf) not in seen:
-            seen.add(registry_id(bsdf))
-            bsdfs.append(bsdf)
-    return bsdfs
+        if bsdf is not None:
+            by_registry.setdefault(registry_id(bsdf), (bsdf, []))[1].append(shape.id())
+    return list(by_registry.values())
 
 
 # Where `evaluates_by_component` evaluates each BSDF: light arriving from above the
@@ -126,7 +126,7 @@ def registry_id(bsdf) -> int:
 
 def classify_scene_lobes(scene, threshold: float) -> dict[str, tuple[str, ...]]:
     """BSDF id (the XML id, or Mitsuba's generated one) -> symbol per lobe."""
-    return {bsdf.id(): classify_bsdf(bsdf, threshold) for bsdf in scene_bsdfs(scene)}
+    return {bsdf.id(): classify_bsdf(bsdf, threshold) for bsdf, _ in scene_bsdfs(scene)}
 
 
 @dataclass(frozen=True)
@@ -161,7 +161,7 @@ class LobeTable:
 
     @classmethod
     def build(cls, scene, threshold: float) -> "LobeTable":
-        bsdfs = scene_bsdfs(scene)
+        bsdfs = [bsdf for bsdf, _ in scene_bsdfs(scene)]
         size = 1 + max((registry_id(b) for b in bsdfs), default=0)
         lobes = max((b.component_count() for b in bsdfs), default=1)
         symbol = np.full(size * lobes, NULL, dtype=np.uint32)

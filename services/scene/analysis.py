@@ -21,7 +21,7 @@ import json
 from dataclasses import asdict, dataclass, field
 
 from services.mitsuba_env import mitsuba
-from services.render.lobes import classify_bsdf, registry_id
+from services.render.lobes import classify_bsdf, scene_bsdfs
 from services.render.lpe import LIGHT, RESIDUAL, SYMBOLS, ComponentAutomaton, restrict
 from services.settings import get_settings
 
@@ -86,20 +86,9 @@ def _emitter_summary(scene) -> list[dict]:
             for emitter in scene.emitters()]
 
 
-def _scene_bsdfs(scene) -> list[tuple[object, list[str]]]:
-    """Each distinct BSDF with the ids of the shapes that use it."""
-    by_registry: dict[int, tuple[object, list[str]]] = {}
-    for shape in scene.shapes():
-        bsdf = shape.bsdf()
-        if bsdf is None:
-            continue
-        by_registry.setdefault(registry_id(bsdf), (bsdf, []))[1].append(shape.id())
-    return list(by_registry.values())
-
-
 def _lobes_of_scene(scene, lobe_symbols, threshold):
     """(summary key -> symbols, alphabet, NEE-capable symbols) over the scene's BSDFs."""
-    bsdfs = _scene_bsdfs(scene)
+    bsdfs = scene_bsdfs(scene)
     id_uses: dict[str, list[str]] = {}
     for bsdf, shapes in bsdfs:
         id_uses.setdefault(bsdf.id(), []).extend(shapes)

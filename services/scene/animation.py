@@ -258,10 +258,6 @@ def _key_pose(key: Key) -> Pose:
     return Pose(np.asarray(key.translate or (0.0, 0.0, 0.0), dtype=np.float64), rotation, _scale3(key.scale), look_at)
 
 
-def identity_pose() -> Pose:
-    return Pose(np.zeros(3), np.eye(3), np.ones(3))
-
-
 def track_pose(track: Track, t: float) -> Pose:
     """The track at (possibly fractional) frame t: linear between keys, held outside."""
     if not math.isfinite(t):

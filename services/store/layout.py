@@ -81,6 +81,6 @@ class JobLayout:
         return [self.root, self.state_dir, self.render(0).parent, self.flow(0).parent, self.filtered(0).parent,
                 self.preview(0).parent]
 
-    def log(self, stage: str, t: int | None = None) -> Path:
-        name = stage if t is None else f"{stage}-{t:04d}"
+    def log(self, name: str) -> Path:
+        """`name` is a stage instance's file name, as for `task_record`."""
         return self.logs_dir / f"{name}.log"
