@@ -22,7 +22,7 @@ from numba.extending import intrinsic
 _LN2_HI = np.float32(0.693145751953125)
 _LN2_LO = np.float32(1.428606765330187e-06)
 _INV_LN2 = np.float32(1.4426950408889634)
-_EXP_LIMIT = np.float32(87.0)  # exp(−87) ≈ 1.6e-38, the smallest normal float32
+_EXP_LIMIT = np.float32(87.0)  # exp(−87) ≈ 1.6e-38, within 40% of the smallest normal float32 (1.2e-38)
 _MANTISSA = np.int32(0x7FFFFF)
 _ONE_BITS = np.int32(0x3F800000)  # 1.0f
 _SQRT2_MANTISSA = np.int32(0x3504F3)  # the mantissa bits of sqrt(2)f
@@ -46,8 +46,8 @@ def bits_from_float32(typingctx, value):
 
 @njit(inline="always", fastmath={"contract"}, cache=True, error_model="numpy")
 def exp_neg(d):
-    """exp(−d) for d ≥ 0 to float32 precision (< 2e-7 relative), 0 for d ≥ 87 (below
-    the smallest normal float32). Range reduction d = k ln 2 − r with k the nearest
+    """exp(−d) for d ≥ 0 to float32 precision (< 2e-7 relative), 0 for d ≥ 87 (where
+    exp(−d) < 1.7e-38 is near the smallest normal float32 and nothing to any weight). Range reduction d = k ln 2 − r with k the nearest
     integer, |r| ≤ ln 2 / 2; exp(r) by its Taylor series to r⁷ (error < 1e-8),
     evaluated by Estrin's scheme, whose chain of dependent operations is three
     multiply-adds long where Horner's is seven (the vectorised loop waited on that

@@ -165,7 +165,8 @@ def filter_component(component: str, frames: dict[int, PreparedFrame], t: int,
         motion = motion_to_neighbour(component, centre.render, direction, flows[direction])
         if motion is not None and not np.any(motion.valid > 0):
             # no pixel of it may contribute: the frame is no neighbour, and the window
-            # widens as for a frame alone (r = 10, not 5 over frame t only)
+            # widens as for the frames left (NLMeansParams.radius_for: r = 7 beside the
+            # other neighbour, 10 for frame t alone; not 5 over fewer frames)
             described.append(f"{s}:no valid motion")
         else:
             described.append(f"{s}:no motion" if motion is None else f"{s}:{motion.source}")
@@ -237,7 +238,7 @@ class FilterInputs:
     renders: dict[int, RenderFrame]
     flows: dict[str, dict[str, np.ndarray] | None]  # 'prev': flow(t-1), 'next': flow(t)
     nonfinite: int  # NaN/Inf replaced while reading
-    clamped: int  # magnitudes over VALUE_LIMIT clamped to it
+    clamped: int  # magnitudes over their layer's limit (VALUE_, FEATURE_, VARIANCE_LIMIT) clamped to it
     read_seconds: float
 
 

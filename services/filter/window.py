@@ -12,7 +12,8 @@ Which motion, by component:
   is the sounder stand-in: the motion of the residual or of the primary hit would
   move a reflection with the mirror instead of with what it reflects.
 - no motion at all, or one valid at no pixel: the neighbour contributes nothing to that
-  component, and is no frame of its window (whose radius is then a lone frame's).
+  component, and is no frame of its window (whose radius is then that of the frames
+  left, `NLMeansParams.radius_for`).
 Pixels whose motion is invalid, occluded or leaves the image contribute nothing.
 """
 from __future__ import annotations

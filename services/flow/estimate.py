@@ -4,8 +4,14 @@
 
 The paper's energy and OpenCV's, side by side:
 
-    paper:   E(v) = ∫ Ψ(|I1(x+v) − I0(x)|²) + λ Ψ(|∇v|²) dx,      Ψ(s²) = sqrt(s² + ε²)
+    paper:   E(v) = ∫ m Ψ(|I1(x+v) − I0(x)|²) + λ Ψ(|∇v|²) dx,    Ψ(s²) = sqrt(s² + ε²)
     OpenCV:  E(v) = ∫ δ Ψ(E_I) + γ Ψ(E_G) + α Ψ(E_S) dx,         same Ψ, same ε
+
+OpenCV's energy has no mask m, which switches the data term off at occluded pixels:
+there the data term stays on, bounded by Ψ ≈ |s| (a wrong match pulls linearly, not
+quadratically), and the occlusions are found after the solve, by the round trip of
+`consistency_mask`, whose pixels the filter then leaves out (a mask needs the motion
+it is to correct; the solve would have to be run twice for it).
 
 so δ = 1 (brightness constancy), γ = 0 (the paper has no gradient-constancy term),
 α = λ and epsilon = ε = 0.001. OpenCV divides the brightness term by |∇I|² + ζ²

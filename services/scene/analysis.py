@@ -135,7 +135,9 @@ def _why_dropped(automaton: ComponentAutomaton, name: str, paths: _ScenePaths, e
     """Loosen the scene's constraints one at a time; the first that matters is the reason."""
     expression = automaton.expressions[automaton.index(name)]
     if automaton.example_path(name, set(SYMBOLS)) is None:
-        return f"every path of {expression} is taken by an earlier component (first match wins)"
+        # the residual's expression is empty: it is every path no other component takes
+        paths_of = f"every path of {expression}" if expression else "every path"
+        return f"{paths_of} is taken by an earlier component (first match wins)"
     if not emitters:
         return "the scene has no emitter, so no path reaches a light"
     if automaton.example_path(name, paths.alphabet) is None:
