@@ -254,8 +254,12 @@ def motion_requests(analysis: SceneAnalysis, written: list[str]) -> tuple[list[s
     """Which components get primary-hit motion and which path-space motion (name ->
     "R" or "T"). Residual has none: the flow stage estimates its motion from images.
     A component whose paths start with both R and T has no single chain kind to
-    follow, so it gets no motion either and the filter falls back to flow."""
+    follow, so it gets no motion either and the filter falls back to flow. In a scene
+    that does not move, every motion is zero: the specular components take the
+    primary hit's (zero, valid where it is) rather than an image flow of their noise."""
     primary = [c for c in written if c in analysis.diffuse_components or c in analysis.emission_components]
+    if not analysis.needs_motion:
+        primary += [c for c in written if c in analysis.specular_components]
     specular = {}
     if analysis.needs_path_space_motion:
         for c in analysis.specular_components:

@@ -172,6 +172,14 @@ def test_diffuse_scene_writes_no_specular_layers(tmp_path):
     assert attributes["components"] == "diffuse_direct,diffuse_indirect,emission"
 
 
+def test_a_scene_that_does_not_move_gives_its_mirrors_and_glass_zero_motion(tmp_path):
+    job = make_job(tmp_path, "builtin:cornell-glass", spp=2, frames="0:2", animation={"frames": 2, "tracks": []})
+    layers, _ = read_exr(render_frame(job.layout, job.spec, 0))
+    for component in ("reflection", "transmission"):
+        assert np.abs(layers[f"{component}.motion"]).max() < 1e-4  # zero, to the reprojection's rounding
+        assert layers[f"{component}.motion_valid"].mean() > 0.2  # the balls and whatever else they show
+
+
 def test_no_named_components_render_everything_as_the_residual(tmp_path):
     """`components: []` is a decomposition of its own, not `null`'s default one."""
     job = make_job(tmp_path, "builtin:diffuse-box", spp=2, frames="0:1", components=[])
