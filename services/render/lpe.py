@@ -384,7 +384,18 @@ class ComponentAutomaton:
                      nee_symbols: set[str] | None = None, max_vertices: int | None = None,
                      hide_emitters: bool = False) -> str | None:
         """The shortest path over these scattering symbols that ends in this component
-        (such as "ERDL"), or None if there is none; arguments as for `can_produce`."""
+        (such as "ERDL"), or None if no path can.
+
+        A path reaches L by hitting an emitter after its last vertex — only where one
+        is hittable (`light_reachable`: area lights, environment maps) — or by
+        next-event estimation from its last vertex. Delta lights (point, spot,
+        directional) are reached only the second way, so `EL` is impossible without a
+        hittable emitter, and the last vertex must be a lobe that can be evaluated
+        towards a light: one of `nee_symbols` (default the whole alphabet; delta lobes
+        such as smooth glass cannot). `max_vertices`: the most scattering vertices a
+        path may have (Mitsuba's max_depth - 1), None for no bound. `hide_emitters`:
+        emitters seen directly from the eye are not drawn (Mitsuba's integrator flag).
+        """
         index = self.index(component)
         alphabet = set(alphabet)
         unknown = alphabet - set(SYMBOLS)
@@ -403,24 +414,6 @@ class ComponentAutomaton:
         if not candidates:
             return None
         return EYE + min(candidates, key=lambda word: (len(word), word)) + LIGHT
-
-    def can_produce(self, component: str, alphabet: set[str], light_reachable: bool = True,
-                    nee_symbols: set[str] | None = None, max_vertices: int | None = None,
-                    hide_emitters: bool = False) -> bool:
-        """Can any path over these scattering symbols end in this component?
-
-        A path reaches L by hitting an emitter after its last vertex — only where one
-        is hittable (`light_reachable`: area lights, environment maps) — or by
-        next-event estimation from its last vertex. Delta lights (point, spot,
-        directional) are reached only the second way, so `EL` is impossible without a
-        hittable emitter, and the last vertex must be a lobe that can be evaluated
-        towards a light: one of `nee_symbols` (default the whole alphabet; delta lobes
-        such as smooth glass cannot). `max_vertices`: the most scattering vertices a
-        path may have (Mitsuba's max_depth - 1), None for no bound. `hide_emitters`:
-        emitters seen directly from the eye are not drawn (Mitsuba's integrator flag).
-        """
-        return self.example_path(component, alphabet, light_reachable, nee_symbols, max_vertices,
-                                 hide_emitters) is not None
 
     def first_symbols(self, component: str, alphabet: set[str] | None = None) -> set[str]:
         """The first letters after E of this component's paths over `alphabet`:

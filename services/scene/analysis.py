@@ -4,7 +4,7 @@ Before rendering, the scene's BSDF lobes (their Heckbert symbols), its emitters 
 its animation decide which components of the job's light-path automaton can ever
 receive a path. The test is on the automaton, not on names: the alphabet is the union
 of the scene's lobe symbols, and a component is kept iff some path over that alphabet
-that can actually reach a light ends in it (`ComponentAutomaton.can_produce`). A path
+that can actually reach a light ends in it (`ComponentAutomaton.example_path`). A path
 reaches a light either by hitting an emitter — area lights and environment maps can
 be hit, delta lights (point, spot, directional) cannot — or by next-event estimation
 from its last vertex, which a delta lobe (smooth mirror, smooth glass) cannot do.

@@ -19,6 +19,11 @@ from services.render.lpe import (
 )
 
 
+def produces(automaton, *args, **options) -> bool:
+    """Whether any path ends in the component: `example_path` finds one."""
+    return automaton.example_path(*args, **options) is not None
+
+
 def reference_component(components: list[tuple[str, str]], path: str) -> str:
     """First component whose expression, read as a Python regex, matches the whole path."""
     for name, expression in components:
@@ -158,7 +163,7 @@ def test_disjoint_by_order_first_wins():
     assert swapped.run("EDL") == "any_diffuse"
     assert swapped.run("EDDL") == "any_diffuse"
     # the shadowed component can never be produced, even with every symbol available
-    assert not swapped.can_produce("direct", set(SYMBOLS))
+    assert not produces(swapped, "direct", set(SYMBOLS))
 
 
 FUZZ_COMPONENT_LISTS = [
@@ -179,34 +184,34 @@ def test_partition_agrees_with_regex_reference(components):
         assert automaton.run(path) == reference_component(components, path), path
     # the components seen on short paths are exactly the ones the automaton says it can produce
     seen = {automaton.run(path) for path in exhaustive}
-    assert seen == {name for name in automaton.names if automaton.can_produce(name, set(SYMBOLS))}
+    assert seen == {name for name in automaton.names if produces(automaton, name, set(SYMBOLS))}
 
 
-def test_can_produce_by_alphabet_and_light(default):
+def test_what_can_be_produced_by_alphabet_and_light(default):
     diffuse = {"D"}
-    assert default.can_produce("diffuse_direct", diffuse)
-    assert default.can_produce("diffuse_indirect", diffuse)
-    assert not default.can_produce("reflection", diffuse)
-    assert not default.can_produce("transmission", diffuse)
-    assert not default.can_produce(RESIDUAL, diffuse)
-    assert default.can_produce("transmission", {"D", "T"})
-    assert default.can_produce(RESIDUAL, {"D", "T"})  # ETL: a light seen through glass
+    assert produces(default, "diffuse_direct", diffuse)
+    assert produces(default, "diffuse_indirect", diffuse)
+    assert not produces(default, "reflection", diffuse)
+    assert not produces(default, "transmission", diffuse)
+    assert not produces(default, RESIDUAL, diffuse)
+    assert produces(default, "transmission", {"D", "T"})
+    assert produces(default, RESIDUAL, {"D", "T"})  # ETL: a light seen through glass
     # only delta lights: nothing hits an emitter, so EL is impossible; NEE from D still works
-    assert not default.can_produce("emission", diffuse, light_reachable=False)
-    assert default.can_produce("diffuse_direct", diffuse, light_reachable=False)
+    assert not produces(default, "emission", diffuse, light_reachable=False)
+    assert produces(default, "diffuse_direct", diffuse, light_reachable=False)
     # glass and diffuse under a point light: ET+L needs the glass lobe to be evaluated
     # towards the light, which a delta lobe cannot; ET+D.*L ends at D and still can
-    assert not default.can_produce(RESIDUAL, {"D", "T"}, light_reachable=False, nee_symbols={"D"})
-    assert default.can_produce("transmission", {"D", "T"}, light_reachable=False, nee_symbols={"D"})
+    assert not produces(default, RESIDUAL, {"D", "T"}, light_reachable=False, nee_symbols={"D"})
+    assert produces(default, "transmission", {"D", "T"}, light_reachable=False, nee_symbols={"D"})
     # max_depth 2 in Mitsuba (one scattering vertex): no indirect light
-    assert not default.can_produce("diffuse_indirect", diffuse, max_vertices=1)
-    assert default.can_produce("diffuse_direct", diffuse, max_vertices=1)
-    assert not default.can_produce("diffuse_direct", diffuse, max_vertices=0)
-    assert default.can_produce("emission", diffuse, max_vertices=0)
+    assert not produces(default, "diffuse_indirect", diffuse, max_vertices=1)
+    assert produces(default, "diffuse_direct", diffuse, max_vertices=1)
+    assert not produces(default, "diffuse_direct", diffuse, max_vertices=0)
+    assert produces(default, "emission", diffuse, max_vertices=0)
     with pytest.raises(LPEError, match="unknown component 'caustics'"):
-        default.can_produce("caustics", diffuse)
+        produces(default, "caustics", diffuse)
     with pytest.raises(LPEError, match="scattering symbols"):
-        default.can_produce("emission", {"L"})
+        produces(default, "emission", {"L"})
 
 
 def test_can_produce_agrees_with_enumeration(default):
@@ -218,7 +223,7 @@ def test_can_produce_agrees_with_enumeration(default):
                     if light_reachable or length > 0:
                         produced.add(default.run("E" + "".join(vertices) + "L"))
             for name in default.names:
-                assert default.can_produce(name, alphabet, light_reachable) == (name in produced), (alphabet, name)
+                assert produces(default, name, alphabet, light_reachable) == (name in produced), (alphabet, name)
 
 
 def test_first_symbols(default):
@@ -337,6 +342,6 @@ def test_example_path_is_the_shortest_witness(default):
 
 
 def test_hidden_emitters_remove_only_the_directly_seen_light(default):
-    assert not default.can_produce("emission", {"D"}, hide_emitters=True)
-    assert default.can_produce("diffuse_direct", {"D"}, hide_emitters=True)
+    assert not produces(default, "emission", {"D"}, hide_emitters=True)
+    assert produces(default, "diffuse_direct", {"D"}, hide_emitters=True)
     assert default.example_path(RESIDUAL, {"R"}, hide_emitters=True) == "ERL"
