@@ -65,7 +65,7 @@ def test_run_without_a_filter_has_no_flow(pathfarm_cli, tmp_path):
 @pytest.mark.parametrize("args, words", [
     (["builtin:nope", "--out", "X"], "unknown built-in scene"),
     (["builtin:cornell-glass", "--frames", "4:2", "--out", "X"], "empty or reversed"),
-    (["builtin:cornell-glass", "--filter", "median", "--out", "X"], "--filter must be nlmeans or none"),
+    (["builtin:cornell-glass", "--filter", "median", "--out", "X"], "filter.method: Input should be 'nlmeans' or 'none'"),
 ])
 def test_bad_options_end_with_a_message(pathfarm_cli, tmp_path, args, words):
     args = [str(tmp_path / "x") if a == "X" else a for a in args]

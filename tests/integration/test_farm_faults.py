@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -19,6 +18,7 @@ import yaml
 from services.pipeline.graph import StageGraph, TaskKey
 from services.pipeline.spec import JobSpec
 from services.pipeline.state import load_record
+from services.store.atomic import atomic_path
 from services.store.exr import read_exr
 from tests.integration.conftest import VISIBILITY_TIMEOUT_S, Workers, wait_until
 from workers.broker import message_id, priority_lists
@@ -161,7 +161,7 @@ def test_cancel_mid_job_stops_queued_and_running_work(farm, alice):
     # retry resumes a cancelled job with what it already has, less what the killed
     # stages left half-written (planted here too: whether the kill caught one mid-write
     # is chance)
-    planted = Path(tempfile.mkstemp(prefix=".0007.exr.", suffix=".exr", dir=layout.render(0).parent)[1])
+    planted = atomic_path(layout.render(7)).__enter__()  # entered and never left
     assert alice.post(f"/jobs/{job_id}/retry").status_code == 202
     assert not planted.exists()
     farm.wait(job_id, "done", timeout=180)
