@@ -232,7 +232,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         set), so that a new worker's first job does not spend a minute compiling them."""
         from services.pipeline.warmup import compile_kernels
 
-        cache = compile_kernels()
+        with progress_bar() as bar:
+            task = bar.add_task("warm-up", total=1, last="the stages on a tiny job")
+            cache = compile_kernels()
+            bar.update(task, advance=1, last="done")
         typer.echo(f"{len(cache.compiled)} kernels compiled, {len(cache.loaded)} read from numba's cache")
         for name in cache.compiled:
             typer.echo(f"compiled: {name}")

@@ -20,12 +20,15 @@ def bench_flow(
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """Time per pair and endpoint error on synthetic pairs with known motion (and a scene's pair)."""
-    from pathfarm.commands.options import fail, output_folder
+    from pathfarm.commands.options import fail, output_folder, progress_bar
     from services.quality.bench import run_flow_benchmark
 
     try:
-        result = run_flow_benchmark(output_folder(out), size=size, repeats=repeats, scene=scene, scene_size=(width, height),
-                                    scene_spp=spp)
+        with progress_bar() as bar:
+            task = bar.add_task("bench flow", total=None, last="")
+            result = run_flow_benchmark(output_folder(out), size=size, repeats=repeats, scene=scene,
+                                        scene_size=(width, height), scene_spp=spp,
+                                        progress=lambda step: bar.update(task, advance=1, last=step))
     except ValueError as error:
         raise fail(str(error)) from None
     typer.echo(result.markdown)
@@ -43,11 +46,15 @@ def bench_filter(
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """Seconds per frame (all default components, 3 frames) against OIDN, with relMSE."""
-    from pathfarm.commands.options import fail, output_folder
+    from pathfarm.commands.options import fail, output_folder, progress_bar
     from services.quality.bench import run_filter_benchmark
 
     try:
-        result = run_filter_benchmark(output_folder(out), width=width, height=height, spp=spp, repeats=repeats, rendered_scene=scene)
+        with progress_bar() as bar:
+            task = bar.add_task("bench filter", total=None, last="")
+            result = run_filter_benchmark(output_folder(out), width=width, height=height, spp=spp, repeats=repeats,
+                                          rendered_scene=scene,
+                                          progress=lambda step: bar.update(task, advance=1, last=step))
     except ValueError as error:
         raise fail(str(error)) from None
     typer.echo(result.markdown)

@@ -64,8 +64,11 @@ def bench_render(
     from services.render.benchmark import run_render_benchmark
 
     try:
-        result = run_render_benchmark(scene, spp=spp, resolution=(width, height), repeats=repeats,
-                                      out=output_folder(out))
+        with progress_bar() as bar:
+            task = bar.add_task("bench render", total=3 + repeats, last="")
+            result = run_render_benchmark(scene, spp=spp, resolution=(width, height), repeats=repeats,
+                                          out=output_folder(out),
+                                          progress=lambda step: bar.update(task, advance=1, last=step))
     except ValueError as error:  # SceneError among them: an unknown or broken scene
         raise fail(str(error)) from None
     typer.echo(result.markdown)

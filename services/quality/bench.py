@@ -63,10 +63,12 @@ EPE_BORDER = 16
 
 
 def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str | None = None,
-                       scene_size: tuple[int, int] = (640, 360), scene_spp: int = 16) -> BenchmarkOutput:
+                       scene_size: tuple[int, int] = (640, 360), scene_spp: int = 16,
+                       progress: Callable[[str], None] = lambda step: None) -> BenchmarkOutput:
     """The synthetic pairs (known motion: endpoint error); with `scene`, also the flow
     stage on frames 0-1 of that scene rendered at `scene_size`, whose motion nobody
-    knows: there each flowed component's warp error says how well it is followed."""
+    knows: there each flowed component's warp error says how well it is followed.
+    `progress` is told each step done."""
     if size <= 2 * EPE_BORDER:
         raise ValueError(f"a synthetic pair of {size}x{size} leaves nothing inside the {EPE_BORDER}-pixel border that "
                          f"the endpoint error leaves out; use a size of at least {2 * EPE_BORDER + 1}")
@@ -80,6 +82,7 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
     for name, texture in cases.items():
         frames = (texture.frame(0), texture.frame(1))
         timing, result = timed(lambda: flow_between(*frames, params=params), repeats)
+        progress(f"timed {name}")
         rows.append({"pair": name, "ms_per_pair": 1e3 * timing["best_s"], "median_ms": 1e3 * timing["median_s"],
                      "cpu_ms": 1e3 * timing["cpu_s"],
                      "epe_fwd_px": endpoint_error(result.forward, texture.forward_motion(), EPE_BORDER),
@@ -137,7 +140,7 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
                    "targets": {"ms_per_pair": FLOW_TARGET_MS, "epe_px": FLOW_TARGET_EPE}, "met": met, "rows": rows}
     columns = list(rows[0])
     if scene is not None:
-        scene_rows, result_json["scene"] = _flow_scene_rows(Path(out), scene, scene_size, scene_spp, repeats)
+        scene_rows, result_json["scene"] = _flow_scene_rows(Path(out), scene, scene_size, scene_spp, repeats, progress)
         rows += scene_rows
         columns += ["warp_error", "still_error"]
         notes += (f"\n{scene}: the flow stage on frames 0-1 (read, every flowed component, write). Its motion "
@@ -148,13 +151,14 @@ def run_flow_benchmark(out: Path, size: int = 512, repeats: int = 15, scene: str
                            columns=columns, notes=notes)
 
 
-def _flow_scene_rows(out: Path, scene: str, size: tuple[int, int], spp: int, repeats: int
-                     ) -> tuple[list[dict], dict]:
+def _flow_scene_rows(out: Path, scene: str, size: tuple[int, int], spp: int, repeats: int,
+                     progress: Callable[[str], None]) -> tuple[list[dict], dict]:
     from services.flow.inputs import RenderFrame
     from services.flow.warp import warp
 
-    layout, spec, _ = _rendered_job(out, "bench-flow-scene", scene, size[0], size[1], spp)
+    layout, spec, _ = _rendered_job(out, "bench-flow-scene", scene, size[0], size[1], spp, progress)
     timing, _ = timed(lambda: flow_pair(layout, 0), repeats)
+    progress(f"timed {scene}'s flow stage")
     name = f"{scene} ({size[0]}x{size[1]}, {spp} spp)"
     rows = [{"pair": f"{name}: flow stage, frames 0-1", "ms_per_pair": 1e3 * timing["best_s"],
              "median_ms": 1e3 * timing["median_s"], "cpu_ms": 1e3 * timing["cpu_s"]}]
@@ -189,8 +193,8 @@ def _synthetic_job(root: Path, scene: SyntheticScene, frames: int, spp: int) -> 
     return layout, _flow_pairs(layout, frames)
 
 
-def _rendered_job(out: Path, job_id: str, scene: str, width: int, height: int, spp: int
-                  ) -> tuple[JobLayout, JobSpec, float]:
+def _rendered_job(out: Path, job_id: str, scene: str, width: int, height: int, spp: int,
+                  progress: Callable[[str], None]) -> tuple[JobLayout, JobSpec, float]:
     """Frames 0-2 of `scene` rendered and flowed by the stages, in a folder of `out`'s
     `job_id` folder for this scene, size and spp; returns (layout, spec, flow seconds
     per pair). Renders already on disk (an earlier run) are reused. The seeds are made
@@ -204,18 +208,23 @@ def _rendered_job(out: Path, job_id: str, scene: str, width: int, height: int, s
     for t in job.spec.frame_range:
         if not job.layout.render(t).exists():
             render_frame(job.layout, job.spec, t)
-    return job.layout, job.spec, _flow_pairs(job.layout, len(job.spec.frame_range))
+        progress(f"{scene}: frame {t} rendered")
+    flow_s = _flow_pairs(job.layout, len(job.spec.frame_range))
+    progress(f"{scene}: flowed")
+    return job.layout, job.spec, flow_s
 
 
 def _scene_rows(scene: str, job: tuple[JobLayout, JobSpec, float], params: NLMeansParams,
-                repeats: int) -> tuple[list[dict], dict]:
+                repeats: int, progress: Callable[[str], None]) -> tuple[list[dict], dict]:
     """The filter on frame 1 of a rendered scene, whose components are sparse where the
     synthetic ones are dense everywhere; no reference, so no relMSE."""
     layout, spec, flow_s = job
     width, height = spec.resolution
     stage_timing, _ = timed(lambda: filter_frame(layout, spec, 1, params), repeats)
+    progress(f"timed {scene}'s filter stage")
     inputs = read_filter_inputs(layout, spec, 1)
     compute_timing, (_, attributes, seconds) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
+    progress(f"timed {scene}'s filter compute")
     name = f"{scene} ({width}x{height}, {spec.spp} spp)"
     rows = [{"method": f"{name}: stage (read + filter + write)", "seconds": stage_timing["best_s"],
              "cpu_s": stage_timing["cpu_s"], "relmse": None},
@@ -239,17 +248,20 @@ def filter_verdict(compute_s: float, oidn_s: float) -> tuple[dict, str]:
 
 
 def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: int = 16,
-                         repeats: int = 2, rendered_scene: str | None = None) -> BenchmarkOutput:
+                         repeats: int = 2, rendered_scene: str | None = None,
+                         progress: Callable[[str], None] = lambda step: None) -> BenchmarkOutput:
     """Frame 1 of a 3-frame synthetic job with all default components: the filter
     (from files, and its compute alone), spatial-only NL-means, and OIDN; with
-    `rendered_scene`, also frame 1 of that scene rendered at the same size and spp."""
+    `rendered_scene`, also frame 1 of that scene rendered at the same size and spp.
+    `progress` is told each step done."""
     params = NLMeansParams()
     load = _load()
     # The scene is rendered first, so that a scene that cannot be is named at once.
     scene_job = None if rendered_scene is None else _rendered_job(
-        Path(out), "bench-filter-scene", rendered_scene, width, height, spp)
+        Path(out), "bench-filter-scene", rendered_scene, width, height, spp, progress)
     scene = SyntheticScene(height, width)
     layout, flow_s = _synthetic_job(Path(out) / "bench-filter-job", scene, 3, spp)
+    progress("synthetic frames written and flowed")
     reference = scene.clean(1)
     noisy_layers, _ = read_exr(layout.render(1))
     noisy = noisy_layers["color"]
@@ -257,16 +269,20 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
     spatial_spec = JobSpec(frames="0:3", spp=spp, filter=FilterSpec(temporal=False))
 
     stage_timing, _ = timed(lambda: filter_frame(layout, spec, 1, params), repeats)
+    progress("timed the filter stage")
     filtered, _ = read_exr(layout.filtered(1))
     inputs = read_filter_inputs(layout, spec, 1)
     # the parts' seconds come back from filter_inputs (the file holds none)
     compute_timing, (_, attributes, seconds) = timed(lambda: filter_inputs(inputs, spec, params), repeats)
+    progress("timed the filter compute")
     spatial_inputs = read_filter_inputs(layout, spatial_spec, 1)
     spatial_timing, (spatial_layers, _, _) = timed(lambda: filter_inputs(spatial_inputs, spatial_spec, params),
                                                    repeats)
+    progress("timed the spatial filter")
     albedo, normal = noisy_layers["albedo"], noisy_layers["normal"]
     oidn_timing, oidn_color = timed(lambda: oidn_denoise(noisy), repeats)
     oidn_aux_timing, oidn_aux_color = timed(lambda: oidn_denoise(noisy, albedo, normal), repeats)
+    progress("timed OIDN")
 
     rows = [
         {"method": "noisy input", "seconds": 0.0, "cpu_s": 0.0, "relmse": rel_mse(noisy, reference["color"])},
@@ -296,7 +312,7 @@ def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: i
               "target_oidn_ratio": FILTER_TARGET_OIDN_RATIO, "met": met,
               "breakdown": breakdown, "rows": rows}
     if rendered_scene is not None:
-        scene_rows, result["scene"] = _scene_rows(rendered_scene, scene_job, params, repeats)
+        scene_rows, result["scene"] = _scene_rows(rendered_scene, scene_job, params, repeats, progress)
         rows += scene_rows
         scene_result = result["scene"]
         scene_result["met"], scene_verdict = filter_verdict(scene_result["compute_s"], oidn_timing["best_s"])

@@ -11,6 +11,7 @@ import os
 import statistics
 import time
 from pathlib import Path
+from typing import Callable
 
 import drjit as dr
 
@@ -58,7 +59,8 @@ def _motion_cost(prepared, n_frames: int) -> dict:
 
 
 def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], repeats: int, out: Path,
-                         frames: int = 4) -> BenchmarkOutput:
+                         frames: int = 4, progress: Callable[[str], None] = lambda step: None) -> BenchmarkOutput:
+    """`progress` is told each step done."""
     animation = None
     if scene.startswith("builtin:"):
         animation = builtin_scene(scene)[1]
@@ -73,8 +75,10 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
     render_aovs(prepared, spp, seed=0)
     dr.sync_thread()
     first_frame_s = time.perf_counter() - started
+    progress("first frame (loading and compiling)")
     steady = [_timed(lambda t=t: (prepared.loaded.set_frame(animation, t), render_aovs(prepared, spp, seed=t)))
               for t in range(1, max(n_frames, 2))]
+    progress("warm frames")
 
     path = mi.load_dict({"type": "path", **prepared.loaded.integrator_settings,
                          **({"max_depth": spec.max_depth} if spec.max_depth else {})})
@@ -93,10 +97,12 @@ def run_render_benchmark(scene: str, *, spp: int, resolution: tuple[int, int], r
         wall, cpu = _timed_both(lambda: render_with(path, 1 + i))
         path_times.append(wall)
         path_cpu.append(cpu)
+        progress(f"both integrators, repeat {i + 1} of {repeats}")
     path_s, fsm_s = statistics.median(path_times), statistics.median(fsm_times)
     path_cpu_s, fsm_cpu_s = statistics.median(path_cpu), statistics.median(fsm_cpu)
 
     motion = _motion_cost(prepared, n_frames)
+    progress("motion layers")
 
     result = {
         "scene": scene,
