@@ -243,8 +243,8 @@ def filter_verdict(compute_s: float, oidn_s: float) -> tuple[dict, str]:
     ratio = compute_s / oidn_s if oidn_s > 0 else math.inf
     met = {"seconds": compute_s < FILTER_TARGET_S, "oidn_ratio": ratio < FILTER_TARGET_OIDN_RATIO}
     word = lambda ok: "met" if ok else "NOT met"
-    return met, (f"{compute_s:.2f} s < {FILTER_TARGET_S:g} s ({word(met['seconds'])}); {ratio:.1f}x OIDN's "
-                 f"{oidn_s:.2f} s < {FILTER_TARGET_OIDN_RATIO:g}x ({word(met['oidn_ratio'])})")
+    return met, (f"{compute_s:.2f} s (under {FILTER_TARGET_S:g} s: {word(met['seconds'])}), {ratio:.1f}x OIDN's "
+                 f"{oidn_s:.2f} s (under {FILTER_TARGET_OIDN_RATIO:g}x: {word(met['oidn_ratio'])})")
 
 
 def run_filter_benchmark(out: Path, width: int = 1280, height: int = 720, spp: int = 16,

@@ -49,7 +49,7 @@ def test_filter_benchmark_compares_against_oidn(tmp_path):
 
 def test_filter_verdict_judges_the_seconds_and_the_multiple_of_oidns_time():
     assert filter_verdict(3.0, 0.5) == ({"seconds": True, "oidn_ratio": False},
-                                        "3.00 s < 5 s (met); 6.0x OIDN's 0.50 s < 5x (NOT met)")
+                                        "3.00 s (under 5 s: met), 6.0x OIDN's 0.50 s (under 5x: NOT met)")
     assert filter_verdict(6.0, 1.5)[0] == {"seconds": False, "oidn_ratio": True}
     assert filter_verdict(1.0, 0.0)[0]["oidn_ratio"] is False
 
