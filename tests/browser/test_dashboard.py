@@ -21,10 +21,9 @@ WIDE = {"width": 1280, "height": 800}
 NARROW = {"width": 400, "height": 860}
 
 # Installed before the job page's own script runs: remembers every state a grid cell
-# was repainted to, so the test can tell the grid changed in place (no reload would
-# keep this list, and a reload would lose the marker).
+# was repainted to. Init scripts run again in every document, reloads included, so the
+# marker that the page was never reloaded is set by the test once the page is there.
 WATCH_GRID = """
-window.__sameDocument = true;
 window.__repaints = [];
 document.addEventListener('DOMContentLoaded', () => {
   new MutationObserver(changes => {
@@ -98,6 +97,7 @@ def test_submit_watch_done_live_and_look_at_everything(wide_page, dashboard_farm
     submit_new_job(page, "builtin:cornell-glass", spp=2, size=(32, 24), frames="0:4")
     job_id = page.url.rsplit("/", 1)[1]
     page.wait_for_selector("#grid")
+    page.evaluate("window.__sameDocument = true")  # a reload would lose it
     cells = page.locator("#grid [data-task]")
     assert cells.count() == 4 + 3 + 4 + 1  # render ×4, flow ×3 (none out of the last frame), filter ×4, finalize
     initially_done = page.locator("#grid [data-task].state-done").count()

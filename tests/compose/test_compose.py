@@ -44,10 +44,12 @@ def engine_problem() -> str | None:
         return "the Docker engine did not answer `docker info` within 30 s"
     if info.returncode != 0:
         return f"no Docker engine answers: {info.stderr.strip().splitlines()[-1] if info.stderr.strip() else info.returncode}"
-    has_plugin = subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
-    if not has_plugin and shutil.which("docker-compose") is None:
-        return "neither `docker compose` nor `docker-compose` is installed"
     return None
+
+
+def has_compose() -> bool:
+    return (subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0
+            or shutil.which("docker-compose") is not None)
 
 
 class ComposeFarm:
@@ -143,6 +145,9 @@ def farm(tmp_path_factory):
     problem = engine_problem()
     if problem:
         pytest.skip(problem)
+    if not has_compose():  # make setup installs it; only the engine is the machine's
+        pytest.fail("neither `docker compose` nor `docker-compose` is installed: run `make setup` (Debian package "
+                    "docker-compose)")
     logs = ROOT / "test-artifacts" / "compose"
     logs.mkdir(parents=True, exist_ok=True)
     farm = ComposeFarm(f"pathfarm-test-{uuid.uuid4().hex[:8]}", free_port(), logs)
@@ -218,9 +223,11 @@ def test_job_completes_when_a_worker_is_killed_mid_job(farm):
     by_task = {f"{stage}:{frame['t']}": frame[stage] for frame in done["frames"] for stage in ("render", "flow", "filter")
                if frame.get(stage)}
     by_task["finalize"] = done["finalize"]
-    # The stage the dead worker held ran again elsewhere (unless it had just finished).
+    # The stage the dead worker held ran again elsewhere, its lost start counted (unless
+    # it had just finished on the victim, once).
     rerun = by_task[task]
-    assert rerun["worker"] != record["worker"] or rerun["attempts"] == 1, rerun
+    assert ((rerun["worker"] != record["worker"] and rerun["attempts"] == 2)
+            or (rerun["worker"] == record["worker"] and rerun["attempts"] == 1)), (record, rerun)
     # Bring the farm back to two workers for the next test.
     farm.compose("up", "-d", "--wait", "--scale", "worker=2", "--no-recreate", timeout=600)
     assert len(farm.containers("worker")) == 2
@@ -234,10 +241,15 @@ def test_job_completes_when_redis_restarts_mid_job(farm):
         return current if current and current["done"] >= 1 and current["state"] == "running" else None
 
     wait_until(started, 300, interval=0.1, what="the job to be under way")
+    marker = f"pathfarm-test:{job_id}"  # no part of the farm writes it, nor rebuilds it from the store
+    farm.compose("exec", "-T", "redis", "redis-cli", "SET", marker, "kept")
     farm.compose("restart", "redis", timeout=120)
     done = farm.wait_done(job_id)
     assert_complete(farm, job_id, done)
-    assert done["live"] is True  # redis kept the job's state through its restart (AOF)
+    # redis kept its data through the restart (AOF on its volume): the farm's recovery of
+    # a Redis that lost everything (the store is the truth) would complete the job too
+    kept = farm.compose("exec", "-T", "redis", "redis-cli", "GET", marker).stdout.strip()
+    assert kept == "kept", kept
 
 
 def test_down_removes_containers_volumes_and_network(farm):

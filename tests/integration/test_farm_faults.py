@@ -183,14 +183,20 @@ def test_a_stage_outrun_by_its_jobs_deletion_does_not_bring_the_folder_back(farm
     layout = farm.layout(job_id)
     assert delete_job(load_job(layout.root))
 
-    def outcome():
+    def render_outcomes() -> dict[str, str]:
+        """Each of the job's renders that ended: its task id -> the worker's line."""
+        ended = {}
         for log in farm.workers.folder.glob("worker-*.log"):
             for line in log.read_text(errors="replace").splitlines():
-                if f"[{record['task_id']}] succeeded" in line:
-                    return line
-    line = wait_until(outcome, 60, what="the render to end")
-    assert "'job deleted'" in line, line
-    time.sleep(1.0)  # the job's other render, queued, is delivered meanwhile
+                if f"[{job_id}." in line and ".render:" in line and "] succeeded" in line:
+                    ended[line.split("[", 2)[2].split("]")[0]] = line
+        return ended
+    def both_ended():  # the running render, and the job's other one, delivered after the folder went
+        found = render_outcomes()
+        return found if len(found) == 2 else None
+
+    ended = wait_until(both_ended, 60, what="both renders to end")
+    assert "'job deleted'" in ended[record["task_id"]], ended
     assert not layout.root.exists(), sorted(str(p.relative_to(layout.root)) for p in layout.root.rglob("*"))
     assert len(farm.workers.alive()) == 2
     Ledger(farm.redis_server.client()).forget(job_id)  # what DELETE would have done

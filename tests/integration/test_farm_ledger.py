@@ -63,7 +63,7 @@ def test_the_last_input_to_land_dispatches_its_dependent_exactly_once(ledger):
     assert records[TaskKey("filter", 0)].state == "pending"
     # a finish asked again (lost reply) changes nothing and hands back what is still unsent
     again = ledger.finish(job_id, gen, TaskKey("render", 1), 0.1, graph.dependents(TaskKey("render", 1)))
-    assert again.status == "duplicate" and set(again.publish) <= {TaskKey("flow", 0), TaskKey("flow", 1)}
+    assert again.status == "duplicate" and set(again.publish) == {TaskKey("flow", 0), TaskKey("flow", 1)}
     ledger.mark_sent(job_id, gen, published)
     assert ledger.read(job_id)[1][TaskKey("flow", 0)].state == "queued"
     redelivered = ledger.begin(job_id, gen, TaskKey("render", 1), "host", 99, "r1", 3, graph.dependents(TaskKey("render", 1)))

@@ -55,8 +55,14 @@ def test_no_or_unknown_token_is_401(client):
 
 
 def test_cookie_and_header_name_the_owner(client, settings_env):
+    from services.pipeline.jobs import create_job
+    from services.pipeline.spec import JobSpec
+
+    bobs = create_job(JobSpec(frames="0:1", spp=1, resolution=(8, 6)), "builtin:diffuse-box", owner="bob").id
+    log = f"/api/v1/jobs/{bobs}/logs/finalize"  # read from the store alone: no Redis behind this client
     client.cookies.set(COOKIE_NAME, "tok-b")
-    assert client.get("/api/v1/jobs").json() == {"jobs": []}
+    assert "the stage has not run" in client.get(log).json()["detail"]  # bob's job, as bob
+    assert client.get(log, headers={"Authorization": "Bearer tok-a"}).json()["detail"] == f"no job {bobs}"
     # the header wins over a cookie
     assert client.get("/api/v1/jobs", headers={"Authorization": "Bearer nope"}).status_code == 401
 

@@ -464,7 +464,10 @@ def test_reflection_that_leaves_the_mirror_is_invalid_not_wrong(tmp_path):
     assert np.median(np.linalg.norm(got[on_box][good] - expected, axis=1)) < 0.05
 
 
-def _check_against_oracle(loaded, animation, t, layers, component, kind, specular_ids, min_valid=0.8):
+def _check_against_oracle(loaded, animation, t, layers, component, kind, specular_ids, min_valid=0.8) -> int:
+    """Checks both neighbours; returns how many pixels' chains are gone at the neighbour
+    (judged to be invalid there), for the tests that expect some."""
+    gone_pixels = 0
     for neighbour, name in ((t + 1, "motion"), (t - 1, "motion_prev")):
         oracle, exists, has_chain = _oracle_motion(loaded, animation, t, neighbour, kind, specular_ids)
         got, valid = _flat(layers[f"{component}.{name}"]), _flat(layers[f"{component}.{name}_valid"])[:, 0]
@@ -479,7 +482,10 @@ def _check_against_oracle(loaded, animation, t, layers, component, kind, specula
         assert np.percentile(error, 90) < 1.0, name
         # No valid motion where the chain no longer exists at the neighbour frame.
         gone = chain_interior & ~exists
-        assert (valid[gone] > 0.5).mean() < 0.1 if gone.any() else True
+        if gone.any():
+            assert (valid[gone] > 0.5).mean() < 0.1, name
+        gone_pixels += int(gone.sum())
+    return gone_pixels
 
 
 def test_curved_mirror_motion_matches_the_brute_force_oracle(tmp_path):
@@ -493,7 +499,8 @@ def test_curved_mirror_motion_matches_the_brute_force_oracle(tmp_path):
                                     _move_track("box", frames, (-0.6, 0.1, 0.2), angle=60),
                                     _move_track("chrome", frames, (0.15, 0.05, 0))])
     layers = motion_layers(loaded, animation, t, frames, [], {"reflection": "R"})
-    _check_against_oracle(loaded, animation, t, layers, "reflection", "R", {"chrome"})
+    gone = _check_against_oracle(loaded, animation, t, layers, "reflection", "R", {"chrome"})
+    assert gone > 5  # chains that leave the mirror: judged invalid, not wrong
 
 
 def test_glass_ball_over_a_textured_floor_matches_the_brute_force_oracle(tmp_path):
@@ -542,7 +549,8 @@ def test_curved_mesh_mirror_with_shading_normals_matches_the_brute_force_oracle(
                                     _move_track("box", frames, (-0.6, 0.1, 0.2), angle=60),
                                     _move_track("chrome", frames, (0.15, 0.05, 0), angle=40)])
     layers = motion_layers(loaded, animation, t, frames, [], {"reflection": "R"})
-    _check_against_oracle(loaded, animation, t, layers, "reflection", "R", {"chrome"})
+    gone = _check_against_oracle(loaded, animation, t, layers, "reflection", "R", {"chrome"})
+    assert gone > 5  # chains that leave the mirror: judged invalid, not wrong
 
 
 def test_a_sensor_without_a_perspective_projection_is_refused_by_name(tmp_path):

@@ -77,8 +77,8 @@ def test_contact_sheet_video_and_report(finished_stages):
     assert layout.report.read_bytes() == first
 
 
-@pytest.mark.skipif(shutil.which("ffmpeg") is None or shutil.which("ffprobe") is None, reason="ffmpeg is a make setup package")
 def test_video_has_every_frame(finished_stages):
+    assert shutil.which("ffmpeg") and shutil.which("ffprobe"), "ffmpeg is missing: run `make setup` (Debian package ffmpeg)"
     layout, spec = finished_stages
     finalize(layout, spec)
     probe = subprocess.run(["ffprobe", "-v", "error", "-count_frames", "-select_streams", "v:0", "-show_entries",

@@ -63,7 +63,7 @@ def test_bench_commands_are_registered(tmp_path):
     assert outcome.exit_code == 0, outcome.output
     assert (tmp_path / "bench-flow.json").exists() and (tmp_path / "bench-flow.md").exists()
     outcome = runner.invoke(app, ["bench", "tradeoff", "--reference-factor", "4", "--out", str(tmp_path)])
-    assert outcome.exit_code != 0
+    assert outcome.exit_code == 2 and "--reference-factor" in outcome.output, outcome.output
     # bad options are named, not tracebacks, and write nothing
     for size in ("32", "16", "0"):
         outcome = runner.invoke(app, ["bench", "flow", "--size", size, "--repeats", "1", "--out", str(tmp_path / "small")])

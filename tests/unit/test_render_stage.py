@@ -204,8 +204,8 @@ def test_variance_of_the_mean_from_sample_moments():
     np.testing.assert_allclose(variance_of_mean(mean, second, 64), expected, rtol=1e-3)
 
 
-@pytest.mark.skipif(shutil.which("oiiotool") is None, reason="oiiotool (openimageio-tools) is installed by make setup")
 def test_openimageio_reads_the_frame(glass_frame):
+    assert shutil.which("oiiotool"), "oiiotool is missing: run `make setup` (Debian package openimageio-tools)"
     path, _, _ = glass_frame
     info = subprocess.run(["oiiotool", "--info", "-v", str(path)], capture_output=True, text=True, check=True).stdout
     assert f"{TINY[0]} x   {TINY[1]}" in info or f"{TINY[0]} x {TINY[1]}" in info
