@@ -7,6 +7,7 @@ from typing import Optional
 
 import typer
 from pydantic import ValidationError
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from services.pipeline.spec import DEFAULT_SPP, JobSpec, loads_user_json
@@ -25,9 +26,12 @@ FilterOption = typer.Option("nlmeans", "--filter", help="nlmeans | none")
 
 def progress_bar() -> Progress:
     """The commands' one progress bar: what is running, done of total, the last step's
-    note (each task's `last` field), time taken and left."""
+    note (each task's `last` field), time taken and left. On stderr: stdout is the
+    command's result, which scripts read (not a terminal, rich prints the bar's last
+    state there when it stops)."""
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn())
+                    TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                    console=Console(stderr=True))
 
 
 def fail(message: str) -> "typer.Exit":
