@@ -49,7 +49,7 @@ services:
     <<: [*image, *farm]
     command: ["pathfarm", "serve", "--host", "0.0.0.0", "--port", "8000"]
     ports:
-      - "${API_PORT:-8000}:8000"
+      - "${API_HOST:-127.0.0.1}:${API_PORT:-8000}:8000"
     healthcheck:
       test: ["CMD", "python", "-c",
              "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3).status != 200)"]
@@ -73,7 +73,7 @@ services:
     profiles: ["flower"]
     command: ["celery", "--broker=redis://redis:6379/0", "flower", "--port=5555"]
     ports:
-      - "${FLOWER_PORT:-5555}:5555"
+      - "${FLOWER_HOST:-127.0.0.1}:${FLOWER_PORT:-5555}:5555"
 
 volumes:
   store:
