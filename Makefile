@@ -26,7 +26,7 @@ system-packages:
 	  apt-get update -qq && apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
 
-$(STAMP): pyproject.toml constraints.txt
+$(STAMP): pyproject.toml constraints.txt | system-packages  # python3-venv first, under make -j too
 	$(PY) -m pip --version >/dev/null 2>&1 || python3 -m venv --clear $(VENV)  # a venv made without ensurepip has no pip
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -c constraints.txt -e '.[test]'
