@@ -19,6 +19,7 @@ from pathfarm.commands.options import (
     fail,
     job_spec_from_options,
     progress_bar,
+    progress_steps,
 )
 
 DEMO_SCENE = "builtin:cornell-glass"
@@ -232,10 +233,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         set), so that a new worker's first job does not spend a minute compiling them."""
         from services.pipeline.warmup import compile_kernels
 
-        with progress_bar() as bar:
-            task = bar.add_task("warm-up", total=1, last="the stages on a tiny job")
+        with progress_steps("warm-up: the stages on a tiny job", 1) as step_done:
             cache = compile_kernels()
-            bar.update(task, advance=1, last="done")
+            step_done("done")
         typer.echo(f"{len(cache.compiled)} kernels compiled, {len(cache.loaded)} read from numba's cache")
         for name in cache.compiled:
             typer.echo(f"compiled: {name}")

@@ -2,8 +2,9 @@
 the error exit, and the progress bar."""
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Iterator, Optional
 
 import typer
 from pydantic import ValidationError
@@ -32,6 +33,15 @@ def progress_bar() -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                     TextColumn("{task.fields[last]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                     console=Console(stderr=True))
+
+
+@contextmanager
+def progress_steps(description: str, total: int | None = None) -> Iterator[Callable[[str], None]]:
+    """A progress bar for work that reports each step done: yields the callback it
+    calls with the step's note (`total` None where the count is not known ahead)."""
+    with progress_bar() as bar:
+        task = bar.add_task(description, total=total, last="")
+        yield lambda note: bar.update(task, advance=1, last=note)
 
 
 def fail(message: str) -> "typer.Exit":

@@ -20,15 +20,13 @@ def bench_flow(
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """Time per pair and endpoint error on synthetic pairs with known motion (and a scene's pair)."""
-    from pathfarm.commands.options import fail, output_folder, progress_bar
+    from pathfarm.commands.options import fail, output_folder, progress_steps
     from services.quality.bench import run_flow_benchmark
 
     try:
-        with progress_bar() as bar:
-            task = bar.add_task("bench flow", total=None, last="")
+        with progress_steps("bench flow") as step_done:
             result = run_flow_benchmark(output_folder(out), size=size, repeats=repeats, scene=scene,
-                                        scene_size=(width, height), scene_spp=spp,
-                                        progress=lambda step: bar.update(task, advance=1, last=step))
+                                        scene_size=(width, height), scene_spp=spp, progress=step_done)
     except ValueError as error:
         raise fail(str(error)) from None
     typer.echo(result.markdown)
@@ -46,15 +44,13 @@ def bench_filter(
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """Seconds per frame (all default components, 3 frames) against OIDN, with relMSE."""
-    from pathfarm.commands.options import fail, output_folder, progress_bar
+    from pathfarm.commands.options import fail, output_folder, progress_steps
     from services.quality.bench import run_filter_benchmark
 
     try:
-        with progress_bar() as bar:
-            task = bar.add_task("bench filter", total=None, last="")
+        with progress_steps("bench filter") as step_done:
             result = run_filter_benchmark(output_folder(out), width=width, height=height, spp=spp, repeats=repeats,
-                                          rendered_scene=scene,
-                                          progress=lambda step: bar.update(task, advance=1, last=step))
+                                          rendered_scene=scene, progress=step_done)
     except ValueError as error:
         raise fail(str(error)) from None
     typer.echo(result.markdown)
@@ -72,7 +68,7 @@ def bench_tradeoff(
     out: Path = typer.Option(Path("out/bench"), "--out"),
 ) -> None:
     """relMSE, temporal error and equal-error spp of the filter, spatial NL-means and OIDN, against time."""
-    from pathfarm.commands.options import fail, output_folder, progress_bar
+    from pathfarm.commands.options import fail, output_folder, progress_steps
     from services.quality.tradeoff import TradeoffConfig, run_tradeoff, spps_up_to
 
     try:
@@ -82,10 +78,9 @@ def bench_tradeoff(
         raise fail(str(error)) from None
     output_folder(out)
     steps = config.reference_passes + len(config.spps) * 2 * frames
-    with progress_bar() as bar:
-        task = bar.add_task("tradeoff", total=steps, last="")
+    with progress_steps("tradeoff", steps) as step_done:
         try:
-            result = run_tradeoff(out, config, lambda message: bar.update(task, advance=1, last=message))
+            result = run_tradeoff(out, config, step_done)
         except ValueError as error:
             raise fail(str(error)) from None
     typer.echo(result.markdown)

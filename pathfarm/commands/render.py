@@ -18,7 +18,7 @@ from pathfarm.commands.options import (
     fail,
     job_spec_from_options,
     output_folder,
-    progress_bar,
+    progress_steps,
 )
 
 
@@ -41,14 +41,13 @@ def render(
         job = create_job(spec, scene, root=out, owner="cli")
     except JobError as error:
         raise fail(f"{error.field}: {error}") from None
-    with progress_bar() as bar:
-        task = bar.add_task("render", total=len(job.spec.frame_range), last="")
+    with progress_steps("render", len(job.spec.frame_range)) as step_done:
         for t in job.spec.frame_range:
             try:
                 path = render_frame(job.layout, job.spec, t)
             except (SceneError, ValueError) as error:
                 raise fail(f"frame {t}: {error}") from None
-            bar.update(task, advance=1, last=str(path.relative_to(job.layout.root)))
+            step_done(str(path.relative_to(job.layout.root)))
     typer.echo(f"frames: {job.layout.render(job.spec.frame_range.start).parent}/")
 
 
@@ -64,11 +63,9 @@ def bench_render(
     from services.render.benchmark import run_render_benchmark
 
     try:
-        with progress_bar() as bar:
-            task = bar.add_task("bench render", total=3 + repeats, last="")
+        with progress_steps("bench render", 3 + repeats) as step_done:
             result = run_render_benchmark(scene, spp=spp, resolution=(width, height), repeats=repeats,
-                                          out=output_folder(out),
-                                          progress=lambda step: bar.update(task, advance=1, last=step))
+                                          out=output_folder(out), progress=step_done)
     except ValueError as error:  # SceneError among them: an unknown or broken scene
         raise fail(str(error)) from None
     typer.echo(result.markdown)
