@@ -20,9 +20,9 @@ x-farm: &farm
     # Addresses inside the compose network, not settings a user picks.
     PATHFARM_REDIS_URL: redis://redis:6379/0
     PATHFARM_STORE: /var/lib/pathfarm/store
-    # How long a task of a vanished worker waits before another worker gets it; longer
-    # than the longest stage (a big render), shorter than anyone's patience.
-    PATHFARM_VISIBILITY_TIMEOUT_S: ${PATHFARM_VISIBILITY_TIMEOUT_S:-1800}
+    # How long the stage of a worker whose machine vanished waits before another worker
+    # gets it (a running stage renews its lease, so any stage length is fine).
+    PATHFARM_VISIBILITY_TIMEOUT_S: ${PATHFARM_VISIBILITY_TIMEOUT_S:-300}
     # How long a stopping worker lets its running stage finish (stop_grace_period is longer).
     PATHFARM_WORKER_STOP_WAIT_S: ${PATHFARM_WORKER_STOP_WAIT_S:-10}
   volumes:
@@ -64,7 +64,7 @@ services:
     # PATHFARM_WORKER_STOP_WAIT_S (10 s), else it is stopped and its message goes back
     # to the queue for another worker at once. SIGTERM's warm shutdown would wait for
     # the stage, and the SIGKILL at the end of the grace period would leave its message
-    # unacknowledged for the whole visibility timeout (30 minutes).
+    # unacknowledged for the whole visibility timeout (5 minutes).
     stop_signal: SIGQUIT
     stop_grace_period: 30s
 

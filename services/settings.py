@@ -55,7 +55,9 @@ class Settings(BaseSettings):
     task_attempts: int = Field(3, ge=1, description="starts of one stage instance (a lost worker counts) before it is marked failed")
     retry_backoff_s: float = Field(2.0, ge=0, description="first retry delay; doubles with each further attempt")
     visibility_timeout_s: int = Field(
-        7200, gt=0, description="broker redelivers a task whose worker vanished after this long; must exceed the longest task")
+        300, gt=0, description="a running stage renews its message's lease with the broker a few times in this "
+        "span; once a worker stopped renewing (its machine lost) for this long, its stage goes to another worker. "
+        "Any stage length is fine; shorter brings a lost machine's work back sooner")
     worker_stop_wait_s: float = Field(
         10.0, ge=0, description="a worker told to stop now (SIGQUIT, which docker compose sends) lets its running "
         "stage finish for up to this long, then stops it and gives its message back to the queue for another worker")

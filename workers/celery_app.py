@@ -8,8 +8,10 @@ Long CPU tasks on Redis, done the careful way:
 - `task_reject_on_worker_lost`: a worker process killed mid-stage puts the message
   back; Celery alone would then redeliver a poisoned frame forever, so the ledger
   counts starts and fails a stage after `task_attempts` (workers/ledger.py);
-- the broker's visibility timeout (after which an unacknowledged message of a worker
-  that vanished is delivered again) is longer than the longest stage, from settings;
+- the broker's visibility timeout (after which an unacknowledged message is delivered
+  again) is minutes, from settings, and a running stage renews its message's lease
+  (workers/broker.py), so only a worker that stopped renewing (its machine gone) loses
+  its message, and a stage may run for any length of time;
 - a worker stopped by SIGQUIT (a cold shutdown, as docker compose stops one) gives its
   running stage `worker_stop_wait_s` to finish, then stops it and puts its message
   back at the head of its queue for another worker at once, where a warm shutdown
@@ -39,6 +41,7 @@ TASK_NAMES = {"render": "pathfarm.render", "flow": "pathfarm.flow", "filter": "p
 MAX_PRIORITY = 9
 SEP = ":"  # kombu names a queue's priority lists `post`, `post:1`, ... `post:9`
 UNACKED_KEY = "unacked"  # kombu's hash of delivered, unacknowledged messages (workers/broker.py reads it)
+UNACKED_INDEX_KEY = "unacked_index"  # kombu's delivery tag -> delivery time (workers/broker.py renews it)
 # What Redis going away raises: redis-py's errors from the ledger's own calls, kombu's
 # OperationalError (no subclass of them) from anything that goes through Celery's
 # connection (publishing, revoking, inspecting workers).
@@ -81,6 +84,7 @@ def make_app() -> Celery:
             "priority_steps": list(range(MAX_PRIORITY + 1)),
             "sep": SEP,
             "unacked_key": UNACKED_KEY,
+            "unacked_index_key": UNACKED_INDEX_KEY,
             # look for messages of vanished workers often enough that a short
             # visibility timeout (tests, small farms) is honoured to within seconds
             "unacked_restore_interval": max(1, min(10, visibility // 5)),

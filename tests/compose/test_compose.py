@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = str(ROOT / "deploy" / "compose.sh")
 DEV_TOKEN = "dev-token"  # what .env ships: PATHFARM_TOKENS=dev-token:dev
 TINY_JOB = {"scene": "builtin:cornell-glass", "frames": "0:4", "spp": 2, "resolution": [32, 24]}
-# A killed worker's task comes back after this long; short, so the test does not wait
-# the deployment default, long enough for a first (compiling) stage in a container.
+# A killed worker's task comes back after this long: short, so the test does not wait
+# the deployment default (5 minutes).
 VISIBILITY_TIMEOUT_S = 20
 JOB_TIMEOUT_S = 420
 

@@ -172,7 +172,7 @@ def farm_environment(redis_url: str, store: Path, **limits) -> dict:
         "PATHFARM_RETRY_BACKOFF_S": "0.2",
         "PATHFARM_LIMIT_UPLOAD_BYTES": str(limits.get("upload_bytes", 2 * 1024 * 1024)),
         "PATHFARM_LIMIT_RESOLUTION": str(limits.get("resolution", 256)),
-        "PATHFARM_LIMIT_SPP": str(limits.get("spp", 64)),
+        "PATHFARM_LIMIT_SPP": str(limits.get("spp", 256)),
         "PATHFARM_LIMIT_FRAMES": str(limits.get("frames", 16)),
         "PATHFARM_LIMIT_MAX_DEPTH": str(limits.get("max_depth", 16)),
         "PYTHONUNBUFFERED": "1",

@@ -1,4 +1,5 @@
-"""Faults on the real farm: a worker SIGKILLed mid-render, redis-server restarted
+"""Faults on the real farm: a worker SIGKILLed mid-render, a worker stopped mid-render,
+a stage longer than the visibility timeout, redis-server restarted
 mid-job, a message the broker lost, cancel mid-job, a forced failure then retry, and a
 poisoned frame that kills its worker process every time it runs."""
 from __future__ import annotations
@@ -65,7 +66,7 @@ def test_sigkill_a_worker_mid_render_and_the_job_completes_with_each_frame_once(
 def test_a_worker_stopped_mid_render_gives_the_render_back_at_once(farm, farm_env, farm_dir):
     """As docker compose stops a worker: its stop_signal to the main process alone. The
     render it ran goes back to the queue then, not after the broker's visibility timeout
-    (90 s here, 30 minutes in compose), and another worker does it."""
+    (90 s here, 5 minutes in compose), and another worker does it."""
     compose = yaml.safe_load((Path(__file__).parents[2] / "docker-compose.yml").read_text())
     stop_signal = signal.Signals[compose["services"]["worker"].get("stop_signal", "SIGTERM")]
     farm.workers.stop_all()
@@ -86,6 +87,30 @@ def test_a_worker_stopped_mid_render_gives_the_render_back_at_once(farm, farm_en
         _every_output_finite(farm, job_id, range(4))
     finally:
         stopping.stop_all()
+        farm.workers.ensure(2)
+
+
+def test_a_stage_outlasting_the_visibility_timeout_stays_with_its_worker(farm, farm_env, farm_dir):
+    """kombu gives an unacknowledged message back to its queue once its delivery is older
+    than the visibility timeout, whether or not its worker still runs it; the lease a
+    running stage renews keeps it with that worker. Here the timeout is 1 s, the one
+    render takes seconds, and a second worker is idle to take the message if it came back."""
+    farm.workers.stop_all()
+    short = Workers({**farm_env, "PATHFARM_VISIBILITY_TIMEOUT_S": "1"}, farm_dir)
+    try:
+        short.start()
+        short.start()
+        job_id = farm.submit(frames="0:1", spp=160, resolution=[256, 256], max_depth=16)
+        final = farm.wait(job_id, "done", timeout=180)
+        records = farm.records(job_id)
+        assert records["render:0"]["seconds"] > 3, \
+            "the render ended before the broker would give its message back: the test shows nothing"
+        assert final["errors"] == []
+        # (Lua's cjson writes an empty list as {}.)
+        assert {name: (record["attempts"], record["runs"], record["errors"] or []) for name, record in records.items()} \
+            == dict.fromkeys(records, (1, 1, []))
+    finally:
+        short.stop_all()
         farm.workers.ensure(2)
 
 
