@@ -21,9 +21,10 @@ import redis
 ROOT = Path(__file__).resolve().parents[2]
 PATHFARM = [str(Path(sys.executable).with_name("pathfarm"))]  # the console script of this venv
 TOKENS = {"alice": "alice-token", "bob": "bob-token"}
-# Longer than the longest stage, a cold start included (numba compiling the filter took
-# 34 s on two loaded cores): a stage still running when it expires would run twice.
-VISIBILITY_TIMEOUT_S = 90
+# How long a SIGKILLed worker's stage waits before another worker gets it: running
+# stages renew their lease, so it need not outlast any stage, only the longest pause of
+# a renewing thread (1.4 s seen while numba compiled every kernel cold).
+VISIBILITY_TIMEOUT_S = 10
 TASK_ATTEMPTS = 3
 
 

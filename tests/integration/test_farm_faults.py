@@ -21,7 +21,7 @@ from services.pipeline.spec import JobSpec
 from services.pipeline.state import load_record
 from services.store.atomic import atomic_path
 from services.store.exr import read_exr
-from tests.integration.conftest import VISIBILITY_TIMEOUT_S, Workers, wait_until
+from tests.integration.conftest import Workers, wait_until
 from workers.broker import message_id, priority_lists
 
 pytestmark = pytest.mark.integration
@@ -66,11 +66,13 @@ def test_sigkill_a_worker_mid_render_and_the_job_completes_with_each_frame_once(
 def test_a_worker_stopped_mid_render_gives_the_render_back_at_once(farm, farm_env, farm_dir):
     """As docker compose stops a worker: its stop_signal to the main process alone. The
     render it ran goes back to the queue then, not after the broker's visibility timeout
-    (90 s here, 5 minutes in compose), and another worker does it."""
+    (made long here, 5 minutes in compose), and another worker does it."""
     compose = yaml.safe_load((Path(__file__).parents[2] / "docker-compose.yml").read_text())
     stop_signal = signal.Signals[compose["services"]["worker"].get("stop_signal", "SIGTERM")]
     farm.workers.stop_all()
-    stopping = Workers({**farm_env, "PATHFARM_WORKER_STOP_WAIT_S": "0"}, farm_dir)
+    visibility_timeout_s = 90
+    stopping = Workers({**farm_env, "PATHFARM_WORKER_STOP_WAIT_S": "0",
+                        "PATHFARM_VISIBILITY_TIMEOUT_S": str(visibility_timeout_s)}, farm_dir)
     try:
         first = stopping.start()
         job_id = farm.submit(frames="0:4", **SLOW)
@@ -80,8 +82,8 @@ def test_a_worker_stopped_mid_render_gives_the_render_back_at_once(farm, farm_en
         stopping.processes[first].wait(30)
         assert farm.records(job_id)[name]["state"] != "done", "the render finished before the worker stopped"
         stopping.start()
-        final = farm.wait(job_id, "done", timeout=VISIBILITY_TIMEOUT_S / 2)
-        assert time.monotonic() - stopped_at < VISIBILITY_TIMEOUT_S / 2
+        final = farm.wait(job_id, "done", timeout=visibility_timeout_s / 2)
+        assert time.monotonic() - stopped_at < visibility_timeout_s / 2
         assert final["errors"] == []
         assert farm.records(job_id)[name]["attempts"] == 2
         _every_output_finite(farm, job_id, range(4))
