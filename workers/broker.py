@@ -9,8 +9,6 @@ message back, so the scheduler asks here which of its queued stages' messages ex
 """
 from __future__ import annotations
 
-import logging
-import threading
 import time
 
 import redis
@@ -18,7 +16,6 @@ import redis
 from services.pipeline.graph import TaskKey
 from workers.celery_app import MAX_PRIORITY, QUEUES, SEP, UNACKED_INDEX_KEY, UNACKED_KEY
 
-log = logging.getLogger("pathfarm.broker")
 # Renewals per visibility timeout, and the longest gap between two: a lease survives a
 # few missed renewals (a Redis restart, a busy interpreter) before it lapses.
 RENEWALS_PER_TIMEOUT = 4
@@ -68,42 +65,20 @@ def messages_present(client: redis.Redis, ids: list[str]) -> set[str]:
     return set(client.eval(_PRESENT, 1 + len(lists), UNACKED_KEY, *lists, *ids))
 
 
-class MessageLease:
-    """Keeps the message of a running stage from being delivered to another worker.
+
+def renewal_interval_s(visibility_timeout_s: float) -> float:
+    return min(LONGEST_RENEWAL_GAP_S, visibility_timeout_s / RENEWALS_PER_TIMEOUT)
+
+
+def renew_lease(client: redis.Redis, delivery_tag: str) -> None:
+    """Keep a running stage's message from being delivered to another worker.
 
     kombu's Redis transport gives an unacknowledged message back to its queue once its
     delivery time in `unacked_index` is older than the visibility timeout, whether or
     not the worker that took it is still running it: a stage longer than the timeout
-    would run twice and count its first start as a lost worker. While the stage runs,
-    a thread moves that time forward, so the message comes back only after its worker
-    stopped renewing (killed with its machine, say) for the whole timeout.
-
-    `ZADD XX` only updates: a message already acknowledged, or already given back, is
-    not brought into the index again."""
-
-    def __init__(self, client: redis.Redis, delivery_tag: str | None, visibility_timeout_s: float):
-        self.client = client
-        self.delivery_tag = delivery_tag
-        self.every_s = min(LONGEST_RENEWAL_GAP_S, visibility_timeout_s / RENEWALS_PER_TIMEOUT)
-        self._stopped = threading.Event()
-        self._thread = threading.Thread(target=self._renew_until_stopped, name="pathfarm-lease", daemon=True)
-
-    def __enter__(self) -> "MessageLease":
-        if self.delivery_tag:  # none when a task runs outside a worker
-            self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stopped.set()
-        if self._thread.is_alive():
-            self._thread.join()
-
-    def renew(self) -> None:
-        self.client.zadd(UNACKED_INDEX_KEY, {self.delivery_tag: time.time()}, xx=True)
-
-    def _renew_until_stopped(self) -> None:
-        while not self._stopped.wait(self.every_s):
-            try:
-                self.renew()
-            except redis.RedisError as error:  # the next renewal tries again; the stage runs on
-                log.warning("renewing the lease of message %s failed: %s", self.delivery_tag, error)
+    would run twice and count its first start as a lost worker. Moving that time
+    forward while the stage runs (workers/heartbeat.py) means the message comes back
+    only after its worker stopped renewing (killed with its machine, say) for the whole
+    timeout. `XX` only updates: a message already acknowledged, or already given back,
+    is not brought into the index again."""
+    client.zadd(UNACKED_INDEX_KEY, {delivery_tag: time.time()}, xx=True)

@@ -10,7 +10,7 @@ Long CPU tasks on Redis, done the careful way:
   counts starts and fails a stage after `task_attempts` (workers/ledger.py);
 - the broker's visibility timeout (after which an unacknowledged message is delivered
   again) is minutes, from settings, and a running stage renews its message's lease
-  (workers/broker.py), so only a worker that stopped renewing (its machine gone) loses
+  (workers/heartbeat.py), so only a worker that stopped renewing (its machine gone) loses
   its message, and a stage may run for any length of time;
 - a worker stopped by SIGQUIT (a cold shutdown, as docker compose stops one) gives its
   running stage `worker_stop_wait_s` to finish, then stops it and puts its message

@@ -23,7 +23,7 @@ from services.pipeline.state import save_record
 from services.settings import get_settings
 from services.store.layout import JobLayout
 from workers import scheduler
-from workers.broker import MessageLease
+from workers.heartbeat import Heartbeat
 from workers.celery_app import BROKER_ERRORS, TASK_NAMES, app
 
 log = logging.getLogger("pathfarm.tasks")
@@ -31,13 +31,13 @@ TASK_OPTIONS = dict(bind=True, acks_late=True, reject_on_worker_lost=True, max_r
 
 
 def run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str:
-    """Run the stage under the ledger's rules, holding its message's lease throughout.
-    If Redis stays away longer than the client rides out, the message goes back to its
-    queue (Reject, requeue) instead of being acknowledged as failed: the stage is then
-    simply delivered again."""
+    """Run the stage under the ledger's rules, its heartbeat (the message's lease, the
+    job's cancel) beside it. If Redis stays away longer than the client rides out, the
+    message goes back to its queue (Reject, requeue) instead of being acknowledged as
+    failed: the stage is then simply delivered again."""
     delivery_tag = (task.request.properties or {}).get("delivery_tag")
     try:
-        with MessageLease(scheduler.ledger().redis, delivery_tag, get_settings().visibility_timeout_s):
+        with Heartbeat(scheduler.ledger(), job_id, delivery_tag, get_settings().visibility_timeout_s):
             return _run_stage_task(task, job_id, root, key, gen)
     except BROKER_ERRORS as error:
         log.warning("%s of job %s: Redis unavailable (%s); requeueing", key, job_id, error)

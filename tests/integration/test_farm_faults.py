@@ -1,7 +1,7 @@
 """Faults on the real farm: a worker SIGKILLed mid-render, a worker stopped mid-render,
-a stage longer than the visibility timeout, redis-server restarted
-mid-job, a message the broker lost, cancel mid-job, a forced failure then retry, and a
-poisoned frame that kills its worker process every time it runs."""
+a stage longer than the visibility timeout, redis-server restarted mid-job, a message
+the broker lost, cancel mid-job, a cancel whose revoke never arrived, a forced failure
+then retry, and a poisoned frame that kills its worker process every time it runs."""
 from __future__ import annotations
 
 import json
@@ -21,13 +21,16 @@ from services.pipeline.spec import JobSpec
 from services.pipeline.state import load_record
 from services.store.atomic import atomic_path
 from services.store.exr import read_exr
-from tests.integration.conftest import Workers, wait_until
+from tests.integration.conftest import VISIBILITY_TIMEOUT_S, Workers, wait_until
 from workers.broker import message_id, priority_lists
+from workers.ledger import Ledger
 
 pytestmark = pytest.mark.integration
 
 # Renders long enough (a few hundred ms) to be caught running.
 SLOW = {"spp": 32, "resolution": [64, 48]}
+# A render of seconds (2.2 s at 64 spp on a Zen 5): longer than a heartbeat.
+LONG = {"spp": 160, "resolution": [256, 256], "max_depth": 16}
 
 
 def _every_output_finite(farm, job_id: str, frames: range) -> None:
@@ -102,7 +105,7 @@ def test_a_stage_outlasting_the_visibility_timeout_stays_with_its_worker(farm, f
     try:
         short.start()
         short.start()
-        job_id = farm.submit(frames="0:1", spp=160, resolution=[256, 256], max_depth=16)
+        job_id = farm.submit(frames="0:1", **LONG)
         final = farm.wait(job_id, "done", timeout=180)
         records = farm.records(job_id)
         assert records["render:0"]["seconds"] > 3, \
@@ -196,6 +199,32 @@ def test_cancel_mid_job_stops_queued_and_running_work(farm, alice):
     after = farm.records(job_id)
     assert finished_before and all(after[n]["finished"] == finished for n, finished in finished_before.items())
     _every_output_finite(farm, job_id, range(8))
+
+
+def test_a_cancel_whose_revoke_never_arrived_still_stops_the_running_stage(farm):
+    """The revoke that kills a cancelled job's running stages is a broadcast, which a
+    worker reconnecting to Redis at that moment never hears. Here the cancel is the
+    ledger's half alone, as such a worker sees it; the stage's heartbeat reads it and
+    stops the stage (SIGKILL, the revoke's own) within one beat (2.5 s here)."""
+    job_id = farm.submit(frames="0:1", **LONG)
+    _, record = wait_until(lambda: (farm.running(job_id) or [None])[0], 60, interval=0.01, what="the render to start")
+    Ledger(farm.redis_server.client()).cancel(job_id)
+    cancelled_at = time.monotonic()
+
+    def stage_process_gone() -> bool:
+        try:
+            os.kill(record["pid"], 0)
+        except ProcessLookupError:
+            return True
+        return False
+
+    wait_until(stage_process_gone, 30, what="the render's process to be stopped")
+    stopped_after_s = time.monotonic() - cancelled_at
+    assert not farm.layout(job_id).render(0).exists(), "the render ran to its end"
+    assert stopped_after_s < VISIBILITY_TIMEOUT_S / 4 + 2, stopped_after_s
+    assert farm.status(job_id)["state"] == "cancelled"
+    wait_until(lambda: len(farm.workers.alive()) == 2 and all(farm.workers.children(n) for n in farm.workers.alive()),
+               30, what="the worker's pool process replaced")
 
 
 def test_a_stage_outrun_by_its_jobs_deletion_does_not_bring_the_folder_back(farm):
