@@ -304,8 +304,10 @@ class Ledger:
     def cancel(self, job_id: str) -> list[str]:
         return list(self._scripts["cancel"](keys=[job_key(job_id), tasks_key(job_id)]))
 
-    def cancelled(self, job_id: str) -> bool:
-        return self.redis.hget(job_key(job_id), "cancelled") == "1"
+    def standing(self, job_id: str) -> tuple[bool, bool]:
+        """(whether Redis holds the job, whether it is cancelled)"""
+        gen, cancelled = self.redis.hmget(job_key(job_id), "gen", "cancelled")
+        return gen is not None, cancelled == "1"
 
     def read(self, job_id: str) -> tuple[dict[str, str], dict[TaskKey, TaskRecord]] | None:
         """The job's hash and its records, or None when Redis holds nothing of it."""

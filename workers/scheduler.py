@@ -5,6 +5,7 @@ farm) and the tasks themselves."""
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 import uuid
@@ -31,6 +32,16 @@ CONFIRM_LOST_S = 5.0
 
 _ledger: Ledger | None = None
 _ledger_lock = threading.Lock()
+
+
+def _forget_ledger_in_child() -> None:
+    """A pool process forked while another thread of its parent held the lock would
+    wait on it for ever; it makes a client of its own anyway."""
+    global _ledger, _ledger_lock
+    _ledger, _ledger_lock = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_ledger_in_child)
 
 
 def ledger() -> Ledger:

@@ -37,7 +37,8 @@ def run_stage_task(task, job_id: str, root: str, key: TaskKey, gen: str) -> str:
     failed: the stage is then simply delivered again."""
     delivery_tag = (task.request.properties or {}).get("delivery_tag")
     try:
-        with Heartbeat(scheduler.ledger(), job_id, delivery_tag, get_settings().visibility_timeout_s):
+        with Heartbeat(scheduler.ledger(), job_id, JobLayout(Path(root)), delivery_tag,
+                       get_settings().visibility_timeout_s):
             return _run_stage_task(task, job_id, root, key, gen)
     except BROKER_ERRORS as error:
         log.warning("%s of job %s: Redis unavailable (%s); requeueing", key, job_id, error)

@@ -22,15 +22,15 @@ from services.pipeline.state import load_record
 from services.store.atomic import atomic_path
 from services.store.exr import read_exr
 from tests.integration.conftest import VISIBILITY_TIMEOUT_S, Workers, wait_until
-from workers.broker import message_id, priority_lists
+from workers.broker import message_id, messages_present, priority_lists
 from workers.ledger import Ledger
 
 pytestmark = pytest.mark.integration
 
 # Renders long enough (a few hundred ms) to be caught running.
 SLOW = {"spp": 32, "resolution": [64, 48]}
-# A render of seconds (2.2 s at 64 spp on a Zen 5): longer than a heartbeat.
-LONG = {"spp": 160, "resolution": [256, 256], "max_depth": 16}
+# A render of seconds, longer than a heartbeat.
+LONG = {"spp": 256, "resolution": [256, 256], "max_depth": 16}
 
 
 def _every_output_finite(farm, job_id: str, frames: range) -> None:
@@ -98,17 +98,18 @@ def test_a_worker_stopped_mid_render_gives_the_render_back_at_once(farm, farm_en
 def test_a_stage_outlasting_the_visibility_timeout_stays_with_its_worker(farm, farm_env, farm_dir):
     """kombu gives an unacknowledged message back to its queue once its delivery is older
     than the visibility timeout, whether or not its worker still runs it; the lease a
-    running stage renews keeps it with that worker. Here the timeout is 1 s, the one
-    render takes seconds, and a second worker is idle to take the message if it came back."""
+    running stage renews keeps it with that worker. Here the timeout is 2 s (renewed
+    every 0.5 s, the broker looking every second), the one render takes several, and a
+    second worker is idle to take the message if it came back."""
     farm.workers.stop_all()
-    short = Workers({**farm_env, "PATHFARM_VISIBILITY_TIMEOUT_S": "1"}, farm_dir)
+    short = Workers({**farm_env, "PATHFARM_VISIBILITY_TIMEOUT_S": "2"}, farm_dir)
     try:
         short.start()
         short.start()
         job_id = farm.submit(frames="0:1", **LONG)
         final = farm.wait(job_id, "done", timeout=180)
         records = farm.records(job_id)
-        assert records["render:0"]["seconds"] > 3, \
+        assert records["render:0"]["seconds"] > 4, \
             "the render ended before the broker would give its message back: the test shows nothing"
         assert final["errors"] == []
         # (Lua's cjson writes an empty list as {}.)
@@ -223,6 +224,10 @@ def test_a_cancel_whose_revoke_never_arrived_still_stops_the_running_stage(farm)
     assert not farm.layout(job_id).render(0).exists(), "the render ran to its end"
     assert stopped_after_s < VISIBILITY_TIMEOUT_S / 4 + 2, stopped_after_s
     assert farm.status(job_id)["state"] == "cancelled"
+    # its message, given back by the killed process, is delivered again, finds the job
+    # cancelled and is acknowledged: nothing of it is left in the broker
+    wait_until(lambda: not messages_present(farm.redis_server.client(), [record["task_id"]]), 30,
+               what="the render's message acknowledged")
     wait_until(lambda: len(farm.workers.alive()) == 2 and all(farm.workers.children(n) for n in farm.workers.alive()),
                30, what="the worker's pool process replaced")
 
