@@ -43,9 +43,12 @@ bench: setup
 	$(VENV)/bin/pathfarm bench render --out out/bench
 
 # A fresh resolve of pyproject.toml's ranges, in a throwaway venv, becomes the new pins.
+# async-timeout too, which redis pulls in only on Python < 3.11.3: the image's
+# (bookworm's 3.11.2) and not this host's, so the image would get whatever is newest.
 lock:
 	rm -rf .venv-lock && python3 -m venv .venv-lock
 	.venv-lock/bin/pip install -q --upgrade pip && .venv-lock/bin/pip install -q -e '.[test]'
+	.venv-lock/bin/pip install -q async-timeout
 	{ sed -n '/^#/p' constraints.txt; .venv-lock/bin/pip list --format=freeze --exclude-editable \
 	  | grep -v -i -E '^(pip|setuptools|wheel)=='; } > constraints.txt.new
 	mv constraints.txt.new constraints.txt && rm -rf .venv-lock
