@@ -4,10 +4,13 @@
 # goes to stderr), so callers can write BASE_IMAGE=$(deploy/build-base-image.sh).
 #
 # Two images, each built only when missing:
-#   pathfarm/os:bookworm-HASH  Debian bookworm minbase made with debootstrap and
-#                              `docker import`: python3, libllvm19, libatomic1, libtbb12, redis.
-#                              HASH covers OS_PACKAGES: a package added here makes a new
-#                              image, where a fixed tag kept the old one without it.
+#   pathfarm/os:bookworm-HASH  Debian bookworm minbase made with debootstrap, its updates
+#                              and security fixes applied, and `docker import`: python3,
+#                              libllvm19, libatomic1, libtbb12, redis. HASH covers
+#                              OS_PACKAGES and the update sources: a package added here
+#                              makes a new image, where a fixed tag kept the old one without
+#                              it. Fixes published later: `docker rmi` the image, and the
+#                              next build makes it anew with them.
 #   pathfarm/base:deps-HASH    that plus /opt/venv holding the project's dependencies,
 #                              installed with --no-index from a wheelhouse. HASH covers
 #                              the dependency lists and the OS image, so a new dependency
@@ -17,11 +20,17 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 MIRROR=${DEBIAN_MIRROR:-http://deb.debian.org/debian}
+SECURITY_MIRROR=${DEBIAN_SECURITY_MIRROR:-http://deb.debian.org/debian-security}
+# debootstrap installs bookworm as released; its point-release and security fixes come
+# from these suites, applied once when the OS image is built.
+UPDATE_SOURCES="deb $MIRROR bookworm main
+deb $MIRROR bookworm-updates main
+deb $SECURITY_MIRROR bookworm-security main"
 # What the stages need at run time: Dr.Jit aborts inside LLVM 14/15 and needs
 # libatomic; libtbb12 is numba's TBB threading layer (the filter runs two components
 # at once); redis-server serves the compose file's redis from this same image.
 OS_PACKAGES=python3,python3-venv,libatomic1,libllvm19,libtbb12,ca-certificates,redis-server
-OS_IMAGE=pathfarm/os:bookworm-$(echo "$OS_PACKAGES" | sha1sum | cut -c1-8)
+OS_IMAGE=pathfarm/os:bookworm-$(printf '%s\n%s' "$OS_PACKAGES" "$UPDATE_SOURCES" | sha1sum | cut -c1-8)
 WHEELHOUSE=deploy/wheelhouse
 HOST_PYTHON=${HOST_PYTHON:-$( [ -x .venv/bin/python ] && echo .venv/bin/python || echo python3 )}
 
@@ -54,6 +63,14 @@ if ! docker image inspect "$OS_IMAGE" >/dev/null 2>&1; then
   trap 'rm -rf "$root"' EXIT
   log "debootstrap bookworm into $root"
   debootstrap --variant=minbase --include="$OS_PACKAGES" bookworm "$root" "$MIRROR" >&2
+  log "applying bookworm-updates and bookworm-security"
+  echo "$UPDATE_SOURCES" > "$root/etc/apt/sources.list"
+  mount -t proc proc "$root/proc"
+  trap 'umount -l "$root/proc" 2>/dev/null; rm -rf --one-file-system "$root"' EXIT
+  chroot "$root" apt-get -q update >&2
+  chroot "$root" env DEBIAN_FRONTEND=noninteractive apt-get -q -y upgrade >&2
+  chroot "$root" apt-get clean
+  umount "$root/proc"
   # An image needs no apt lists, package caches or docs.
   rm -rf "$root"/var/lib/apt/lists/* "$root"/var/cache/apt/*.bin "$root"/var/cache/apt/archives/*.deb \
          "$root"/usr/share/doc/* "$root"/usr/share/man/*
@@ -99,8 +116,9 @@ docker commit \
   "$builder" "$BASE_IMAGE" >&2
 docker rm "$builder" >/dev/null
 trap - EXIT
-# Base images of older dependency lists are superseded (one still in use stays).
-for old in $(docker images --format '{{.Repository}}:{{.Tag}}' pathfarm/base | grep -v -x -F "$BASE_IMAGE"); do
+# Base and OS images of older lists are superseded (one still in use stays).
+for old in $( (docker images --format '{{.Repository}}:{{.Tag}}' pathfarm/base
+              docker images --format '{{.Repository}}:{{.Tag}}' pathfarm/os) | grep -v -x -F -e "$BASE_IMAGE" -e "$OS_IMAGE"); do
   docker rmi "$old" >/dev/null 2>&1 || true
 done
 echo "$BASE_IMAGE"
