@@ -65,7 +65,6 @@ def messages_present(client: redis.Redis, ids: list[str]) -> set[str]:
     return set(client.eval(_PRESENT, 1 + len(lists), UNACKED_KEY, *lists, *ids))
 
 
-
 def renewal_interval_s(visibility_timeout_s: float) -> float:
     return min(LONGEST_RENEWAL_GAP_S, visibility_timeout_s / RENEWALS_PER_TIMEOUT)
 

@@ -1,5 +1,5 @@
 """What a running stage's worker does every few seconds beside the stage, on a thread of
-its pool process (the kernels release the GIL, so it keeps time while they run):
+its pool process (the parallel kernels release the GIL, so it keeps time while they run):
 
 - renews the lease on the stage's message (`broker.renew_lease`), so the broker gives
   the message to another worker only once this one stopped renewing for the whole

@@ -23,8 +23,8 @@ from services.pipeline.state import save_record
 from services.settings import get_settings
 from services.store.layout import JobLayout
 from workers import scheduler
-from workers.heartbeat import Heartbeat
 from workers.celery_app import BROKER_ERRORS, TASK_NAMES, app
+from workers.heartbeat import Heartbeat
 
 log = logging.getLogger("pathfarm.tasks")
 TASK_OPTIONS = dict(bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None, ignore_result=True)
