@@ -117,7 +117,7 @@ def home(request: Request):
     try:
         _redis_down()
         jobs = _owner_jobs(owner)
-    except redis.RedisError as error:
+    except BROKER_ERRORS as error:
         return _problem(request, 503, "The farm is unavailable", f"Its Redis does not answer: {error}", owner)
     return _page(request, "index.html", {"owner": owner, "jobs": jobs, "builtins": builtin_names()})
 
@@ -152,7 +152,7 @@ def job_page(request: Request, job_id: str):
     try:
         _redis_down()
         status = job_status(job).model_dump(mode="json")
-    except redis.RedisError as error:
+    except BROKER_ERRORS as error:
         return _problem(request, 503, "The farm is unavailable", f"Its Redis does not answer: {error}", owner)
     context = _panels(job, status)
     return _page(request, "job.html", {**context, "owner": owner, "rows": present.grid_rows(status),

@@ -1,10 +1,11 @@
 """Scene bundle intake (DESIGN.md, "Security of scene bundles").
 
 A SCENE is a Mitsuba 3 XML file (its folder is the bundle), a .zip whose scene is the
-one .xml at its root that no other includes (`find_scene_xml`), or `builtin:NAME`. Every file the XML names, through includes too,
-must be a regular file inside the bundle: absolute paths, `..`, links that leave the
-bundle and missing files are rejected here, before Mitsuba reads anything, with a
-message that names the file, the line and the attribute.
+one .xml at its root that no other includes (`find_scene_xml`), or `builtin:NAME`.
+Every file the XML names, through includes too, must be a regular file inside the
+bundle: absolute paths, `..`, links that leave the bundle and missing files are
+rejected here, before Mitsuba reads anything, with a message that names the file, the
+line and the attribute.
 
 `check_references` returns the scene as one flattened XML tree (includes inlined,
 `<default>` parameters substituted, every file reference replaced by the checked
